@@ -1,0 +1,293 @@
+"""``lsw run DATASET_DIR --out DIR`` and ``lsw demo``: run the SLAM front end (+ loop closure when the
+preset enables it) and write the trajectory (TUM), submaps (3DGS PLY), metrics.json and a plot.
+
+Outputs in DIR: trajectory.txt, submaps/submap_NNN.ply, metrics.json, trajectory.png, config.yaml.
+"""
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run SLAM on an RGB-D dataset folder",
+                              description="Run SLAM on DATASET_DIR and write trajectory, submaps, metrics and a plot.")
+    p.add_argument("dataset", metavar="DATASET_DIR", help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder")
+    p.add_argument("--config", default=None, help="preset name (tum, replica, scannet, scannetpp, synthetic, demo) "
+                   "or YAML file; default: chosen from the dataset kind")
+    p.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default cpu)")
+    p.add_argument("--out", required=True, help="output folder (must be empty unless --overwrite)")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--stride", type=int, default=1, help="use every S-th frame")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set mapping.iterations=50 (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+    d = subparsers.add_parser("demo", help="generate the synthetic loop scene and run SLAM on it (< 5 min on CPU)",
+                              description="Generate the small synthetic loop scene, run SLAM with the demo preset "
+                                          "and print the metrics.")
+    d.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
+    d.add_argument("--device", default="cpu", help="Warp device (default cpu)")
+    d.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    d.add_argument("--overwrite", action="store_true")
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=run_demo)
+
+
+_PRESET_FOR_KIND = {"tum": "tum", "replica": "replica", "scannet": "scannet", "scannetpp": "scannetpp",
+                    "7scenes": "tum", "generic": "tum"}
+
+
+def _prepare_out(out, overwrite: bool) -> Path:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise ValueError(f"--out {out}: folder is not empty (pass --overwrite to write into it)")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "submaps").mkdir(exist_ok=True)
+    return out
+
+
+def _nan_to_none(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    if isinstance(x, np.generic):
+        return _nan_to_none(x.item())
+    return x
+
+
+def _ate(est, gt):
+    from lsw.metrics import ate
+    r = ate(est, gt)
+    return {k: float(r[k]) if k != "n" else int(r[k]) for k in ("rmse", "mean", "median", "max", "n")}
+
+
+def run_slam(dataset, cfg, device="cpu", progress=True, out=None) -> tuple[object, dict]:
+    """Run SLAM over ``dataset``; if ``out`` is a folder, write the outputs there. Returns (slam, metrics)."""
+    import warp as wp
+
+    from lsw.slam.system import SLAM
+    wp.config.quiet = True
+    wp.init()
+    slam = SLAM(cfg, dataset.intrinsics, device=device)
+    gts: list = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        try:
+            total = len(dataset)
+        except TypeError:
+            total = None
+        bar = tqdm(total=total, unit="frame", desc=getattr(dataset, "name", "slam"), file=sys.stderr)
+
+    def on_frame(r):
+        if bar is None:
+            return
+        post = {"kf": sum(x.is_keyframe for x in slam.results), "submaps": len(slam.submaps), "G": r.n_gaussians}
+        have = [g is not None for g in gts]
+        if all(have) and len(gts) >= 3 and (len(gts) % 5 == 0):
+            try:
+                _, est = slam.trajectory()
+                post["ATE"] = f"{_ate(est, np.stack(gts))['rmse'] * 100:.2f}cm"
+            except Exception as exc:  # a progress figure must never stop a run
+                log.debug("live ATE failed: %s", exc)
+        bar.set_postfix(post, refresh=False)
+        bar.update(1)
+
+    t0 = time.perf_counter()
+    for frame in dataset:
+        r = slam.step(frame)
+        gts.append(frame.c2w_gt)
+        on_frame(r)
+    slam.finish()
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    metrics = collect_metrics(slam, gts, wall, dataset, cfg)
+    if out is not None:
+        write_outputs(Path(out), slam, gts, metrics, cfg)
+    return slam, metrics
+
+
+def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
+    ts, est = slam.trajectory()
+    res = slam.results
+    m = {"dataset": str(getattr(dataset, "name", "")), "kind": str(getattr(dataset, "kind", "")),
+         "config": cfg.name, "device": slam.device, "frames": len(res),
+         "resolution": [slam.intrinsics.width, slam.intrinsics.height],
+         "keyframes": sum(r.is_keyframe for r in res), "submaps": len(slam.submaps),
+         "gaussians": int(sum(len(s) for s in slam.submaps)),
+         "tracking_failures": [r.index for r in res if not r.tracked and r is not res[0]],
+         "reinitialisations": [r.index for r in res if r.reinitialised],
+         "wall_s": wall_s}
+    gt_ok = [g is not None for g in gts]
+    if len(gts) >= 2 and all(gt_ok):
+        m["ate"] = _ate(est, np.stack(gts))
+    elif any(gt_ok):
+        idx = [i for i, ok in enumerate(gt_ok) if ok]
+        if len(idx) >= 2:
+            m["ate"] = _ate(est[idx], np.stack([gts[i] for i in idx]))
+    kf = slam.evaluate_keyframes()
+    m["keyframe_render"] = {
+        "psnr": float(np.mean([k["psnr"] for k in kf])) if kf else float("nan"),
+        "ssim": float(np.mean([k["ssim"] for k in kf])) if kf else float("nan"),
+        "depth_l1": float(np.nanmean([k["depth_l1"] for k in kf])) if kf else float("nan"),
+        "per_keyframe": kf}
+    tr = [r.tracking_s for r in res[1:]]
+    mp = [r.mapping_s for r in res if r.is_keyframe]
+    m["timing"] = {"tracking_s_mean": float(np.mean(tr)) if tr else 0.0,
+                   "mapping_s_mean": float(np.mean(mp)) if mp else 0.0,
+                   "per_frame": [{"index": r.index, "tracking_s": r.tracking_s, "mapping_s": r.mapping_s,
+                                  "keyframe": r.is_keyframe} for r in res]}
+    if slam.loop_reports:
+        m["loop_reports"] = len(slam.loop_reports)
+    return _nan_to_none(m)
+
+
+def write_outputs(out: Path, slam, gts, metrics, cfg) -> None:
+    from lsw.io.atomic import atomic_open, atomic_write_bytes
+    from lsw.io.config import dump_config
+    from lsw.io.trajectory import write_tum_trajectory
+    ts, est = slam.trajectory()
+    write_tum_trajectory(out / "trajectory.txt", ts, est)
+    if cfg.run.save_ply:
+        from lsw.io.ply import write_gaussians_ply
+        (out / "submaps").mkdir(exist_ok=True)
+        for sm in slam.submaps:
+            g = sm.host_gaussians()
+            if len(g["means"]) == 0:
+                continue
+            # write in the corrected world frame: means ← R μ + t, quats ← q_R ⊗ q
+            g = transform_gaussians(g, sm.T_correction)
+            write_gaussians_ply(out / "submaps" / f"submap_{sm.id:03d}.ply", g["means"], g["log_scales"],
+                                g["quats"], g["opacity_logits"], g["colors"])
+    with atomic_open(out / "metrics.json", "w") as f:
+        json.dump(metrics, f, indent=1)
+    with atomic_open(out / "config.yaml", "w") as f:
+        f.write(dump_config(cfg))
+    if cfg.run.plot:
+        atomic_write_bytes(out / "trajectory.png", plot_trajectory(est, gts))
+
+
+def transform_gaussians(g: dict, T: np.ndarray) -> dict:
+    """Gaussians under the rigid transform T (4,4): means ← R μ + t, quats ← q_R ⊗ q."""
+    if np.allclose(T, np.eye(4)):
+        return g
+    from lsw.geometry import quat_multiply, rotmat_to_quat
+    R, t = T[:3, :3], T[:3, 3]
+    qR = rotmat_to_quat(R)
+    quats = np.stack([quat_multiply(qR, q) for q in g["quats"].astype(np.float64)]) if len(g["quats"]) else g["quats"]
+    return {**g, "means": (g["means"] @ R.T + t).astype(np.float32), "quats": np.asarray(quats, np.float32)}
+
+
+def plot_trajectory(est: np.ndarray, gts) -> bytes:
+    """PNG bytes: top view (x–z plane, OpenCV y down) of the estimate vs ground truth (aligned)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 5), dpi=100)
+    have_gt = len(gts) == len(est) and len(gts) >= 2 and all(g is not None for g in gts)
+    if have_gt:
+        gt = np.stack(gts)
+        try:
+            from lsw.metrics import ate
+            T = ate(est, gt)["T_align"]
+            est = np.einsum("ij,njk->nik", T, est)
+        except Exception as exc:
+            log.debug("alignment for the plot failed: %s", exc)
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k--", lw=1.5, label="ground truth")
+    ax.plot(est[:, 0, 3], est[:, 2, 3], "tab:red", lw=1.5, label="estimate")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("trajectory (top view)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def format_metrics(m: dict) -> str:
+    """Short human-readable table of a metrics dict."""
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+    rows = [("frames / keyframes / submaps", f"{m['frames']} / {m['keyframes']} / {m['submaps']}"),
+            ("resolution", f"{m['resolution'][0]}x{m['resolution'][1]}"),
+            ("Gaussians", str(m["gaussians"]))]
+    if "ate" in m:
+        rows.append(("ATE RMSE", f"{f(m['ate']['rmse'] * 100 if m['ate']['rmse'] is not None else None, '.2f')} cm"))
+    kr = m["keyframe_render"]
+    rows += [("keyframe PSNR", f"{f(kr['psnr'], '.2f')} dB"), ("keyframe SSIM", f(kr["ssim"], ".3f")),
+             ("keyframe depth L1", f"{f(kr['depth_l1'] * 100 if kr['depth_l1'] is not None else None, '.2f')} cm"),
+             ("tracking / frame", f"{m['timing']['tracking_s_mean']:.3f} s"),
+             ("mapping / keyframe", f"{m['timing']['mapping_s_mean']:.3f} s"),
+             ("tracking failures", str(len(m["tracking_failures"]))),
+             ("wall time", f"{m['wall_s']:.1f} s ({m['device']})")]
+    w = max(len(a) for a, _ in rows)
+    return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
+
+
+def run(args) -> int:
+    from lsw.io.config import load_config
+    from lsw.io.datasets import open_dataset
+    if args.stride < 1:
+        raise ValueError(f"--stride must be >= 1, got {args.stride}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if not Path(args.dataset).is_dir():
+        raise FileNotFoundError(f"DATASET_DIR {args.dataset}: no such folder")
+    ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames)
+    cfg = load_config(args.config or _PRESET_FOR_KIND.get(ds.kind, "base"), overrides=args.overrides)
+    out = _prepare_out(args.out, args.overwrite)
+    _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out)
+    print(f"lsw run: {ds.name} ({ds.kind}, preset {cfg.name}) -> {out}")
+    print(format_metrics(m))
+    return 0
+
+
+def run_demo(args) -> int:
+    from lsw.io.config import load_config
+    from lsw.io.datasets import open_dataset
+    from lsw.io.synthetic import generate_sequence
+    cfg = load_config("demo", overrides=args.overrides)
+    tmp = None
+    if args.out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="lsw_demo_")
+        out = Path(tmp.name) / "run"
+        out.mkdir()
+        (out / "submaps").mkdir()
+        scene_dir = Path(tmp.name) / "scene"
+    else:
+        out = _prepare_out(args.out, args.overwrite)
+        scene_dir = out / "scene"
+    t0 = time.perf_counter()
+    print("lsw demo: generating the synthetic loop scene ...", file=sys.stderr)
+    scene = generate_sequence(scene_dir, size="small", seed=0)
+    ds = open_dataset(scene)
+    print(f"lsw demo: {len(ds)} frames {ds.intrinsics.width}x{ds.intrinsics.height}, running SLAM "
+          f"(preset demo) on {args.device} ...", file=sys.stderr)
+    _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out)
+    print(f"lsw demo: done in {time.perf_counter() - t0:.1f} s" + (f", outputs in {out}" if tmp is None else ""))
+    print(format_metrics(m))
+    if tmp is not None:
+        tmp.cleanup()
+    return 0

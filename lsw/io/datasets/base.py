@@ -1,0 +1,264 @@
+"""Common machinery of the RGB-D dataset loaders.
+
+A loader parses its index files when opened (cheap) into a list of :class:`FrameRecord` and
+decodes images only in ``ds[i]`` (lazy). Every loaded frame is checked:
+
+- colour and depth must have the same size, and that size must match the intrinsics;
+- depth becomes float32 metres, 0 = invalid (NaN / inf / negative and the dataset's invalid
+  code, e.g. 65535 in 7-Scenes, become 0);
+- a ground-truth pose must be a finite rigid 4x4 transform (``lsw.geometry.rigid_error``).
+
+``ds[i]`` raises :class:`BadFrameError` (a ValueError) naming the file; iterating skips such a
+frame with ``logging.warning`` naming the file, and raises ValueError after
+``max_consecutive_bad`` bad frames in a row or when no frame at all could be read.
+
+A frame whose depth has no valid pixel is returned as it is (the SLAM side decides) and flagged
+by a ``logging.warning`` and by its index in ``ds.empty_depth_indices``.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lsw.geometry import rigid_error
+from lsw.io import images
+from lsw.io.types import Frame, Intrinsics
+
+log = logging.getLogger("lsw.io")
+
+
+class BadFrameError(ValueError):
+    """One frame of a dataset cannot be used (unreadable file, size mismatch, bad pose)."""
+
+
+@dataclass
+class FrameRecord:
+    """Where one frame lives: colour / depth files, timestamp [s or frame number], c2w or None."""
+
+    rgb_path: Path
+    depth_path: Path
+    timestamp: float
+    c2w: np.ndarray | None = None
+    pose_error: str | None = None  # a per-frame pose file that could not be parsed
+
+
+def _check_count(name, value, minimum, allow_none=False):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+class RGBDDataset:
+    """Random-access, lazily decoded RGB-D sequence. Subclasses build ``records`` and set ``kind``.
+
+    Attributes: ``kind`` (str), ``name`` (folder name), ``root`` (Path), ``intrinsics``
+    (:class:`Intrinsics` of the frames as returned, after resizing/cropping), ``depth_scale``
+    (stored units per metre), ``empty_depth_indices`` (set of indices seen with all-zero depth).
+    """
+
+    kind = "base"
+    depth_invalid_value: int | None = None
+    pose_tol = 1e-3
+
+    def __init__(self, root, records, intrinsics: Intrinsics, depth_scale: float, *, stride=1,
+                 max_frames=None, crop=0, max_consecutive_bad=10, name=None):
+        self.root = Path(root)
+        stride = _check_count("stride", stride, 1)
+        max_frames = _check_count("max_frames", max_frames, 1, allow_none=True)
+        self.max_consecutive_bad = _check_count("max_consecutive_bad", max_consecutive_bad, 1)
+        crop = _check_count("crop", crop, 0)
+        try:
+            depth_scale = float(depth_scale)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self.root}: depth_scale must be a number, got {depth_scale!r}") from None
+        if not (np.isfinite(depth_scale) and depth_scale > 0):
+            raise ValueError(f"{self.root}: depth_scale must be > 0, got {depth_scale}")
+        self.depth_scale = depth_scale
+        records = list(records)[::stride]
+        if max_frames is not None:
+            records = records[:max_frames]
+        if not records:
+            raise ValueError(f"{self.root}: no frames found for a {self.kind} dataset")
+        self._records = records
+        self.stride = stride
+        self.crop = crop
+        self.source_intrinsics = intrinsics  # of the images after loader resizing, before crop
+        self.intrinsics = intrinsics.cropped(crop) if crop else intrinsics
+        self.name = name or self.root.resolve().name
+        self.empty_depth_indices: set[int] = set()
+
+    # ---- sequence protocol -------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __getitem__(self, i) -> Frame:
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+            raise TypeError(f"dataset index must be an integer, got {type(i).__name__}")
+        n = len(self._records)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"frame index {i} out of range for {n} frames")
+        rec = self._records[i]
+        try:
+            return self._load(int(i), rec)
+        except BadFrameError:
+            raise
+        except (ValueError, OSError) as e:
+            raise BadFrameError(f"{self.kind} frame {i}: {e}") from None
+
+    def __iter__(self):
+        bad_run = 0
+        yielded = 0
+        for i in range(len(self)):
+            try:
+                frame = self[i]
+            except BadFrameError as e:
+                bad_run += 1
+                log.warning("skipping %s", e)
+                if bad_run >= self.max_consecutive_bad:
+                    raise ValueError(f"{self.root}: {bad_run} bad frames in a row (last: {e}); giving up") from None
+                continue
+            bad_run = 0
+            yielded += 1
+            yield frame
+        if yielded == 0:
+            raise ValueError(f"{self.root}: none of the {len(self)} frames could be read")
+
+    def __repr__(self) -> str:
+        k = self.intrinsics
+        return (f"<{type(self).__name__} {self.name!r}: {len(self)} frames, {k.width}x{k.height}, "
+                f"fx={k.fx:g} fy={k.fy:g}>")
+
+    # ---- metadata without decoding images -----------------------------------------------------
+    @property
+    def timestamps(self) -> np.ndarray:
+        """(N,) float64 timestamps of all frames."""
+        return np.array([r.timestamp for r in self._records], dtype=np.float64)
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        """(N,4,4) float64 ground-truth c2w (NaN where a frame has none), or None if none has one."""
+        if all(r.c2w is None for r in self._records):
+            return None
+        out = np.full((len(self._records), 4, 4), np.nan)
+        for k, r in enumerate(self._records):
+            if r.c2w is not None:
+                out[k] = r.c2w
+        return out
+
+    # ---- loading ------------------------------------------------------------------------------
+    def _read_rgb(self, rec: FrameRecord) -> np.ndarray:
+        return images.read_color(rec.rgb_path)
+
+    def _read_depth(self, rec: FrameRecord) -> np.ndarray:
+        return images.read_depth(rec.depth_path, self.depth_scale, self.depth_invalid_value)
+
+    def _adjust(self, rgb, depth, rec):
+        """Hook for per-dataset resizing / undistortion; returns (rgb, depth)."""
+        return rgb, depth
+
+    def _load(self, i: int, rec: FrameRecord) -> Frame:
+        rgb = self._read_rgb(rec)
+        depth = self._read_depth(rec)
+        rgb, depth = self._adjust(rgb, depth, rec)
+        if rgb.shape[:2] != depth.shape:
+            raise BadFrameError(
+                f"{self.kind} frame {i}: colour {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but depth "
+                f"{rec.depth_path} is {depth.shape[1]}x{depth.shape[0]}")
+        k = self.source_intrinsics
+        if rgb.shape[:2] != (k.height, k.width):
+            raise BadFrameError(
+                f"{self.kind} frame {i}: {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
+                f"the intrinsics expect {k.width}x{k.height}")
+        if self.crop:
+            c = self.crop
+            rgb, depth = rgb[c:-c, c:-c], depth[c:-c, c:-c]
+        c2w = None
+        if rec.pose_error is not None:
+            raise BadFrameError(f"{self.kind} frame {i}: {rec.pose_error}")
+        if rec.c2w is not None:
+            c2w = np.asarray(rec.c2w, dtype=np.float64)
+            if not np.all(np.isfinite(c2w)):
+                raise BadFrameError(f"{self.kind} frame {i} ({rec.rgb_path}): ground-truth pose is not finite")
+            err = rigid_error(c2w)
+            if err > self.pose_tol:
+                raise BadFrameError(f"{self.kind} frame {i} ({rec.rgb_path}): ground-truth pose is not rigid "
+                                    f"(error {err:.2e} > {self.pose_tol:.0e})")
+        if not np.any(depth > 0):
+            if i not in self.empty_depth_indices:
+                log.warning("%s frame %d: depth %s has no valid pixel", self.kind, i, rec.depth_path)
+            self.empty_depth_indices.add(i)
+        return Frame(index=i, timestamp=float(rec.timestamp), rgb=np.ascontiguousarray(rgb),
+                     depth=np.ascontiguousarray(depth), c2w_gt=c2w, source=str(rec.rgb_path))
+
+
+# ---- helpers shared by the loaders ----------------------------------------------------------------
+def read_matrix(path, shape, what="matrix") -> np.ndarray:
+    """Read a whitespace-separated text matrix of the given shape (float64); ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} file not found")
+    try:
+        vals = np.array(path.read_text(encoding="utf-8", errors="strict").replace(",", " ").split(),
+                        dtype=np.float64)
+    except (ValueError, UnicodeDecodeError):
+        raise ValueError(f"{path}: {what} file contains non-numeric text") from None
+    n = int(np.prod(shape))
+    if vals.size != n:
+        raise ValueError(f"{path}: {what} file has {vals.size} numbers, expected {n}")
+    return vals.reshape(shape)
+
+
+def intrinsics_from_K(K, width, height, source="") -> Intrinsics:
+    """Intrinsics from a (>=3, >=3) camera matrix; ValueError naming ``source`` if invalid."""
+    K = np.asarray(K, dtype=np.float64)
+    try:
+        return Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+def try_read_pose(path) -> tuple[np.ndarray | None, str | None]:
+    """A per-frame 4x4 pose file -> (c2w, None), (None, None) if absent, (None, message) if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        return None, None
+    try:
+        return read_matrix(path, (4, 4), "pose"), None
+    except (ValueError, OSError) as e:
+        return None, str(e)
+
+
+def first_image_size(paths, what="image") -> tuple[int, int]:
+    """(width, height) of the first readable image among the first 10 paths; ValueError if none."""
+    paths = list(paths)
+    for p in paths[:10]:
+        try:
+            return images.image_size(p)
+        except (ValueError, OSError):
+            continue
+    raise ValueError(f"none of the first {min(10, len(paths))} {what}s can be read (first: {paths[0] if paths else '-'})")
+
+
+def sorted_files(folder, patterns) -> list[Path]:
+    """Files in ``folder`` matching any glob pattern, sorted by (numeric part, name)."""
+    import re
+
+    folder = Path(folder)
+    seen = {}
+    for pat in patterns:
+        for p in folder.glob(pat):
+            if p.is_file():
+                seen[p.name] = p
+
+    def key(p: Path):
+        nums = re.findall(r"\d+", p.stem)
+        return (int(nums[-1]) if nums else -1, p.name)
+
+    return sorted(seen.values(), key=key)

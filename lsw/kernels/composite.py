@@ -1,0 +1,326 @@
+"""Per-pixel front-to-back alpha compositing over each tile's depth-sorted Gaussians (forward + adjoint).
+
+Threads are laid out tile-major (256 consecutive threads = one 16×16 tile) so a CUDA block of 256 shares one
+tile's list. Pixel (u, v) has its centre at image coordinates (u, v). A Gaussian contributes to a pixel only if
+|u − mean_x| ≤ r and |v − mean_y| ≤ r (r = its 3σ radius); α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is
+skipped; a Gaussian that would take the transmittance T below 1e-4 is not composited and ends the pixel.
+Outputs: color = Σ T_i α_i c_i + T_final·background, depth = Σ T_i α_i z_i, alpha = 1 − T_final (= Σ T_i α_i).
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from lsw.kernels.types import RASTER_MODULE
+
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1.0e-4
+TILE = 16
+TILE_PIXELS = TILE * TILE
+
+
+@wp.func
+def pixel_of(tid: int, tiles_x: int):
+    tile = tid / TILE_PIXELS
+    local = tid - tile * TILE_PIXELS
+    ty = tile / tiles_x
+    tx = tile - ty * tiles_x
+    return tile, tx * TILE + local % TILE, ty * TILE + local / TILE
+
+
+@wp.kernel(module=RASTER_MODULE)
+def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
+                     conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
+                     width: int, height: int, tiles_x: int, background: wp.vec3,
+                     out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
+                     out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
+                     last: wp.array2d(dtype=int)):
+    tid = wp.tid()
+    tile, u, v = pixel_of(tid, tiles_x)
+    if u >= width or v >= height:
+        return
+    start = ranges[tile, 0]
+    end = ranges[tile, 1]
+    fu = float(u)
+    fv = float(v)
+    T = float(1.0)
+    C = wp.vec3(0.0)
+    D = float(0.0)
+    last_j = start
+    for j in range(start, end):
+        g = ids[j]
+        P = pix[g]
+        dx = fu - P[0]
+        dy = fv - P[1]
+        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
+            continue
+        Q = conic_o[g]
+        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+        if power > 0.0:
+            continue
+        alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
+        if alpha < ALPHA_MIN:
+            continue
+        T_next = T * (1.0 - alpha)
+        if T_next < T_MIN:
+            break
+        w = alpha * T
+        C += w * colors[g]
+        D += w * P[3]
+        T = T_next
+        last_j = j + 1
+    out_color[v, u] = C + T * background
+    out_depth[v, u] = D
+    out_alpha[v, u] = 1.0 - T
+    T_final[v, u] = T
+    last[v, u] = last_j
+
+
+@wp.kernel(module=RASTER_MODULE)
+def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
+                             pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
+                             colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
+                             background: wp.vec3, T_final: wp.array2d(dtype=float), last: wp.array2d(dtype=int),
+                             d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
+                             d_alpha: wp.array2d(dtype=float),
+                             g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
+                             g_color: wp.array(dtype=wp.vec3)):
+    """Back to front from the saved T_final and last contributor: dL/d(mean2d, z) -> g_pix (x, y, -, z),
+    dL/d(conic, opacity) -> g_conic_o, dL/dcolor -> g_color (atomics)."""
+    tid = wp.tid()
+    tile, u, v = pixel_of(tid, tiles_x)
+    if u >= width or v >= height:
+        return
+    start = ranges[tile, 0]
+    stop = last[v, u]
+    gC = d_color[v, u]
+    gD = d_depth[v, u]
+    gA = d_alpha[v, u]
+    Tf = T_final[v, u]
+    fu = float(u)
+    fv = float(v)
+    T = Tf
+    S_C = Tf * background   # colour of everything behind the current Gaussian (incl. background)
+    S_D = float(0.0)
+    for k in range(stop - start):
+        j = stop - 1 - k
+        g = ids[j]
+        P = pix[g]
+        dx = fu - P[0]
+        dy = fv - P[1]
+        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
+            continue
+        Q = conic_o[g]
+        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+        if power > 0.0:
+            continue
+        G = wp.exp(power)
+        a0 = Q[3] * G
+        alpha = wp.min(ALPHA_MAX, a0)
+        if alpha < ALPHA_MIN:
+            continue
+        one_m = 1.0 - alpha
+        T = T / one_m
+        w = alpha * T
+        c = colors[g]
+        z = P[3]
+        dL_dalpha = (wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m)
+        S_C += w * c
+        S_D += w * z
+        wp.atomic_add(g_color, g, w * gC)
+        gmx = float(0.0)
+        gmy = float(0.0)
+        if a0 <= ALPHA_MAX:
+            g_pow = alpha * dL_dalpha
+            gmx = g_pow * (Q[0] * dx + Q[1] * dy)
+            gmy = g_pow * (Q[1] * dx + Q[2] * dy)
+            wp.atomic_add(g_conic_o, g, wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
+                                                G * dL_dalpha))
+        wp.atomic_add(g_pix, g, wp.vec4(gmx, gmy, 0.0, w * gD))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# CPU variants: Warp runs a CPU kernel on one thread, so instead of every pixel scanning its whole tile list,
+# one thread per tile walks the list once and touches only the pixels inside each Gaussian's box. The
+# per-pixel order of operations is the same as above, so results are identical to the per-pixel kernels.
+
+@wp.func
+def tile_rows(P: wp.vec4, Q: wp.vec4, v0: int, v1: int):
+    """Rows [by0, by1] of the tile that can hold a pixel passing both the box test and α ≥ 1/255, and the
+    level k of the conservative ellipse dᵀQd ≤ k (its true level 2·ln(255·o) plus a 0.1 margin) that holds
+    every such pixel. by1 < by0 if none can. The exact tests are still applied per pixel."""
+    o = Q[3]
+    if o < ALPHA_MIN:   # α ≤ o < 1/255 everywhere
+        return 1, 0, 0.0
+    k = 2.0 * wp.log(o / ALPHA_MIN) + 0.1
+    det = Q[0] * Q[2] - Q[1] * Q[1]
+    ey = wp.min(P[2], wp.sqrt(k * Q[0] / det))
+    by0 = int(wp.max(float(v0), wp.floor(P[1] - ey)))
+    by1 = int(wp.min(float(v1), wp.ceil(P[1] + ey)))
+    return by0, by1, k
+
+
+@wp.func
+def row_span(P: wp.vec4, Q: wp.vec4, k: float, dy: float, u0: int, u1: int):
+    """Columns [bx0, bx1] of row dy (relative to the mean) inside the k-ellipse (+1 px) and the box."""
+    disc = Q[1] * Q[1] * dy * dy - Q[0] * (Q[2] * dy * dy - k)
+    if disc < 0.0:
+        return 1, 0
+    sq = wp.sqrt(disc)
+    xa = wp.max((-Q[1] * dy - sq) / Q[0] - 1.0, -P[2])
+    xb = wp.min((-Q[1] * dy + sq) / Q[0] + 1.0, P[2])
+    bx0 = int(wp.max(float(u0), wp.floor(P[0] + xa)))
+    bx1 = int(wp.min(float(u1), wp.ceil(P[0] + xb)))
+    return bx0, bx1
+
+
+@wp.kernel(module=RASTER_MODULE)
+def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
+                           conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
+                           width: int, height: int, tiles_x: int, background: wp.vec3,
+                           out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
+                           out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
+                           last: wp.array2d(dtype=int), done: wp.array2d(dtype=int)):
+    tile = wp.tid()
+    ty = tile / tiles_x
+    tx = tile - ty * tiles_x
+    u0 = tx * TILE
+    v0 = ty * TILE
+    u1 = wp.min(u0 + TILE, width) - 1
+    v1 = wp.min(v0 + TILE, height) - 1
+    start = ranges[tile, 0]
+    end = ranges[tile, 1]
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            out_color[v, u] = wp.vec3(0.0)
+            out_depth[v, u] = 0.0
+            T_final[v, u] = 1.0
+            last[v, u] = start
+            done[v, u] = 0
+    active = (u1 - u0 + 1) * (v1 - v0 + 1)
+    for j in range(start, end):
+        g = ids[j]
+        P = pix[g]
+        Q = conic_o[g]
+        by0, by1, kq = tile_rows(P, Q, v0, v1)
+        for v in range(by0, by1 + 1):
+            dy = float(v) - P[1]
+            if wp.abs(dy) > P[2]:
+                continue
+            bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            for u in range(bx0, bx1 + 1):
+                if done[v, u] != 0:
+                    continue
+                dx = float(u) - P[0]
+                if wp.abs(dx) > P[2]:
+                    continue
+                power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+                if power > 0.0:
+                    continue
+                alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
+                if alpha < ALPHA_MIN:
+                    continue
+                T = T_final[v, u]
+                T_next = T * (1.0 - alpha)
+                if T_next < T_MIN:
+                    done[v, u] = 1
+                    active -= 1
+                    continue
+                w = alpha * T
+                out_color[v, u] = out_color[v, u] + w * colors[g]
+                out_depth[v, u] = out_depth[v, u] + w * P[3]
+                T_final[v, u] = T_next
+                last[v, u] = j + 1
+        if active == 0:
+            break
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            T = T_final[v, u]
+            out_color[v, u] = out_color[v, u] + T * background
+            out_alpha[v, u] = 1.0 - T
+
+
+@wp.kernel(module=RASTER_MODULE)
+def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
+                                   pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
+                                   colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
+                                   background: wp.vec3, T_final: wp.array2d(dtype=float),
+                                   last: wp.array2d(dtype=int),
+                                   d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
+                                   d_alpha: wp.array2d(dtype=float),
+                                   T_cur: wp.array2d(dtype=float), S_C: wp.array2d(dtype=wp.vec3),
+                                   S_D: wp.array2d(dtype=float),
+                                   g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
+                                   g_color: wp.array(dtype=wp.vec3)):
+    tile = wp.tid()
+    ty = tile / tiles_x
+    tx = tile - ty * tiles_x
+    u0 = tx * TILE
+    v0 = ty * TILE
+    u1 = wp.min(u0 + TILE, width) - 1
+    v1 = wp.min(v0 + TILE, height) - 1
+    start = ranges[tile, 0]
+    stop = start
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            Tf = T_final[v, u]
+            T_cur[v, u] = Tf
+            S_C[v, u] = Tf * background
+            S_D[v, u] = 0.0
+            stop = wp.max(stop, last[v, u])
+    for k in range(stop - start):
+        j = stop - 1 - k
+        g = ids[j]
+        P = pix[g]
+        Q = conic_o[g]
+        c = colors[g]
+        z = P[3]
+        acc_pix = wp.vec4(0.0)
+        acc_co = wp.vec4(0.0)
+        acc_c = wp.vec3(0.0)
+        by0, by1, kq = tile_rows(P, Q, v0, v1)
+        for v in range(by0, by1 + 1):
+            dy = float(v) - P[1]
+            if wp.abs(dy) > P[2]:
+                continue
+            bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            for u in range(bx0, bx1 + 1):
+                if j >= last[v, u]:
+                    continue
+                dx = float(u) - P[0]
+                if wp.abs(dx) > P[2]:
+                    continue
+                power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+                if power > 0.0:
+                    continue
+                G = wp.exp(power)
+                a0 = Q[3] * G
+                alpha = wp.min(ALPHA_MAX, a0)
+                if alpha < ALPHA_MIN:
+                    continue
+                gC = d_color[v, u]
+                gD = d_depth[v, u]
+                Tf = T_final[v, u]
+                one_m = 1.0 - alpha
+                T = T_cur[v, u] / one_m
+                w = alpha * T
+                sc = S_C[v, u]
+                sd = S_D[v, u]
+                dL_dalpha = (wp.dot(gC, c * T - sc / one_m) + gD * (z * T - sd / one_m)
+                             + d_alpha[v, u] * Tf / one_m)
+                S_C[v, u] = sc + w * c
+                S_D[v, u] = sd + w * z
+                T_cur[v, u] = T
+                acc_c += w * gC
+                gmx = float(0.0)
+                gmy = float(0.0)
+                if a0 <= ALPHA_MAX:
+                    g_pow = alpha * dL_dalpha
+                    gmx = g_pow * (Q[0] * dx + Q[1] * dy)
+                    gmy = g_pow * (Q[1] * dx + Q[2] * dy)
+                    acc_co += wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
+                                      G * dL_dalpha)
+                acc_pix += wp.vec4(gmx, gmy, 0.0, w * gD)
+        wp.atomic_add(g_pix, g, acc_pix)
+        wp.atomic_add(g_conic_o, g, acc_co)
+        wp.atomic_add(g_color, g, acc_c)

@@ -1,0 +1,167 @@
+"""Gaussian scene parameters and pinhole camera for the rasterizer, with argument validation.
+
+All rasterizer kernels live in one Warp module (``RASTER_MODULE``) so the CPU compiles once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lsw.geometry import check_rigid, invert_pose
+
+RASTER_MODULE = "lsw_raster"
+"""Name of the single Warp module that holds every rasterizer kernel (project, binning, composite)."""
+
+PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "colors")
+_PARAM_DIMS = {"means": 3, "log_scales": 3, "quats": 4, "opacity_logits": 1, "colors": 3}
+_PARAM_DTYPES = {"means": wp.vec3, "log_scales": wp.vec3, "quats": wp.vec4, "opacity_logits": wp.float32,
+                 "colors": wp.vec3}
+
+
+class Gaussians:
+    """N 3D Gaussians as Warp arrays on one device.
+
+    means (N,) vec3, world frame, metres; log_scales (N,) vec3, log of the per-axis standard deviation in
+    metres; quats (N,) vec4 (w, x, y, z), unnormalised (normalised inside the kernels); opacity_logits (N,)
+    float32 (opacity = sigmoid); colors (N,) vec3 RGB used as they are (no SH, no activation).
+    """
+
+    def __init__(self, means: wp.array, log_scales: wp.array, quats: wp.array, opacity_logits: wp.array,
+                 colors: wp.array):
+        arrays = dict(means=means, log_scales=log_scales, quats=quats, opacity_logits=opacity_logits,
+                      colors=colors)
+        n = None
+        device = None
+        for name, a in arrays.items():
+            if not isinstance(a, wp.array):
+                raise ValueError(f"Gaussians.{name}: expected a wp.array, got {type(a).__name__}")
+            if a.dtype != _PARAM_DTYPES[name] or a.ndim != 1:
+                raise ValueError(f"Gaussians.{name}: expected a 1-d wp.array of {_PARAM_DTYPES[name].__name__}, "
+                                 f"got {a.ndim}-d of {getattr(a.dtype, '__name__', a.dtype)}")
+            if n is None:
+                n, device = a.shape[0], a.device
+            elif a.shape[0] != n:
+                raise ValueError(f"Gaussians.{name}: length {a.shape[0]} does not match means length {n}")
+            elif a.device != device:
+                raise ValueError(f"Gaussians.{name}: on device {a.device}, means are on {device}")
+        self.means = means
+        self.log_scales = log_scales
+        self.quats = quats
+        self.opacity_logits = opacity_logits
+        self.colors = colors
+
+    @classmethod
+    def from_numpy(cls, means, log_scales, quats, opacity_logits, colors, device="cpu",
+                   requires_grad: bool = False) -> "Gaussians":
+        """Build from host arrays: means (N,3), log_scales (N,3), quats (N,4) wxyz, opacity_logits (N,),
+        colors (N,3). Raises ValueError on wrong shapes, mismatched lengths or non-finite values."""
+        host = dict(means=means, log_scales=log_scales, quats=quats, opacity_logits=opacity_logits, colors=colors)
+        n = None
+        arrays = {}
+        for name in PARAM_NAMES:
+            a = np.asarray(host[name], dtype=np.float32)
+            d = _PARAM_DIMS[name]
+            if d == 1:
+                a = a.reshape(-1) if a.ndim <= 1 else a
+                ok = a.ndim == 1
+            else:
+                if a.size == 0:
+                    a = a.reshape(0, d)
+                ok = a.ndim == 2 and a.shape[1] == d
+            if not ok:
+                want = "(N,)" if d == 1 else f"(N,{d})"
+                raise ValueError(f"{name}: expected shape {want}, got {np.shape(host[name])}")
+            if n is None:
+                n = a.shape[0]
+            elif a.shape[0] != n:
+                raise ValueError(f"{name}: length {a.shape[0]} does not match means length {n}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name}: contains non-finite values")
+            arrays[name] = wp.array(np.ascontiguousarray(a), dtype=_PARAM_DTYPES[name], device=device,
+                                    requires_grad=requires_grad)
+        return cls(**arrays)
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def device(self):
+        return self.means.device
+
+    def params(self) -> list:
+        """[means, log_scales, quats, opacity_logits, colors] (the Warp arrays themselves)."""
+        return [self.means, self.log_scales, self.quats, self.opacity_logits, self.colors]
+
+    def numpy(self) -> dict:
+        """Host copies: dict with keys means (N,3), log_scales (N,3), quats (N,4), opacity_logits (N,), colors (N,3)."""
+        return {name: getattr(self, name).numpy().copy() for name in PARAM_NAMES}
+
+    def zero_grad(self) -> None:
+        """Zero the .grad of every parameter array that has one."""
+        for a in self.params():
+            if a.grad is not None:
+                a.grad.zero_()
+
+    def __repr__(self) -> str:
+        return f"Gaussians(n={len(self)}, device={self.device})"
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera, OpenCV axes (x right, y down, z forward).
+
+    fx, fy, cx, cy in pixels; the centre of pixel (u, v) (column u, row v) is at image coordinates (u, v)
+    exactly (OpenCV convention, so cx = (W - 1)/2 is the image centre). T_cw: (4,4) float64 world->camera.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    T_cw: np.ndarray
+
+    def __post_init__(self):
+        for name in ("fx", "fy"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"Camera.{name}: must be a finite positive focal length in pixels, got {v}")
+        for name in ("cx", "cy"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"Camera.{name}: must be finite, got {getattr(self, name)}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if int(v) != v or v <= 0:
+                raise ValueError(f"Camera.{name}: must be a positive integer, got {v}")
+            object.__setattr__(self, name, int(v))
+        object.__setattr__(self, "T_cw", check_rigid(self.T_cw, "Camera.T_cw").copy())
+        for name in ("fx", "fy", "cx", "cy"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @classmethod
+    def from_c2w(cls, fx, fy, cx, cy, width, height, c2w) -> "Camera":
+        """Build from a camera-to-world pose (4,4)."""
+        return cls(fx, fy, cx, cy, width, height, invert_pose(check_rigid(c2w, "c2w")))
+
+    @property
+    def c2w(self) -> np.ndarray:
+        return invert_pose(self.T_cw)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def fov_limits(self) -> tuple[float, float]:
+        """Clamp limits (lim_x, lim_y) on |x/z| and |y/z| for the EWA Jacobian: 1.3x the half-FOV tangent,
+        lim_x = 1.3 · 0.5·W/fx, lim_y = 1.3 · 0.5·H/fy (as 3DGS)."""
+        return 1.3 * 0.5 * self.width / self.fx, 1.3 * 0.5 * self.height / self.fy
+
+    def __eq__(self, other):  # ndarray field: compare by value
+        return (isinstance(other, Camera) and (self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+                == (other.fx, other.fy, other.cx, other.cy, other.width, other.height)
+                and np.array_equal(self.T_cw, other.T_cw))
+
+    __hash__ = None

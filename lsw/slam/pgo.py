@@ -1,0 +1,396 @@
+"""Pose graph optimisation: Levenberg–Marquardt on SE(3) with a sparse direct solve, robust loop edges.
+
+Model (all float64):
+- Node i has pose ``T_i = [R_i | t_i]``; edge (i, j, Z, Ω) measures ``Z ≈ T_i⁻¹ T_j``.
+- Residual ("θ" convention, translation first): with ``ΔT = Z⁻¹ T_i⁻¹ T_j = [ΔR | Δt]``,
+  ``e = (Δt, Log(ΔR))`` — the translation part is ΔT's translation (NOT V⁻¹·t of the SE(3) log),
+  the rotation part the rotation vector of ΔR. Evaluated on the reference solutions in
+  ../shared/data/g2o/reference this definition reproduces SOURCES.md's θ column to all printed digits
+  (e.g. sphere2500 GTSAM 1351.36), whereas the SE(3)-log translation gives 1351.40.
+- Objective ``χ² = Σ_e w_e · eᵀ Ω e`` (no ½); ``w_e = 1`` except for the robust solver's loop edges.
+  :func:`pose_graph_objective` also evaluates g2o's convention (rotation residual = quaternion vector
+  part of ΔR, w ≥ 0) for comparison; the solver minimises the θ objective.
+- Update (right perturbation, node frame): ``δ_i = (ρ_i, φ_i)``, ``R_i ← R_i Exp(φ_i)``,
+  ``t_i ← t_i + R_i ρ_i``, i.e. ``T_i ← T_i · Exp(δ_i)`` to first order. The Jacobians below are exact
+  for this retraction (SO(3) right-Jacobian inverse for the rotation part).
+- Normal equations ``(H + λ diag(H)) δ = −g`` over all nodes but ``fixed_node`` are assembled as
+  scipy.sparse CSC from (E,6,6) blocks (vectorised, no Python loop over edges) and solved by SuperLU
+  (``splu``, symmetric mode with a minimum-degree ordering on AᵀA+A).
+
+Robust loop edges (line processes, Choi, Zhou & Koltun, CVPR 2015 — as Open3D's global_optimization):
+each loop edge has a weight ``l = (μ / (μ + r²))²`` with ``r² = eᵀ Ω e``; odometry edges keep weight 1.
+The weights are refreshed from the current residuals at every LM iteration (the joint objective
+``Σ l r² + μ(√l − 1)²`` minimised over l gives exactly that l, i.e. the Geman–McClure cost
+``Σ μ r²/(μ + r²)`` on loop edges). Then loop edges with ``l < edge_prune_threshold`` are removed and the
+graph is re-solved by plain least squares on the kept edges. ``μ`` (``line_process_weight``) defaults to
+Open3D's rule: ``preference_loop_closure · max_correspondence_distance² · mean_e Ω_e[2,2]`` — Ω[2,2]
+(translation z, translation-first) is Open3D's ``information(5,5)``, the correspondence count for
+point-to-point registration information matrices.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from lsw.slam.pose_graph import PoseGraph
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PGOResult:
+    """poses (N,4,4) optimised; iterations (LM iterations, all stages); objective: final θ-convention χ²
+    over the kept edges (weight 1 each); seconds: wall time; edge_weights (E,) line-process weights
+    (1 for odometry and for every edge when robust=False); kept (E,) bool, edges that survived pruning.
+    ``initial_objective`` is χ² at the start (after initialisation), ``converged`` whether a tolerance
+    (not max_iterations) stopped the last LM run."""
+
+    poses: np.ndarray
+    iterations: int
+    objective: float
+    seconds: float
+    edge_weights: np.ndarray
+    kept: np.ndarray
+    initial_objective: float = float("nan")
+    converged: bool = False
+
+
+# ----------------------------------------------------------------------------- batched SO(3)
+
+def skew_b(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1] = -v[..., 2]
+    S[..., 0, 2] = v[..., 1]
+    S[..., 1, 0] = v[..., 2]
+    S[..., 1, 2] = -v[..., 0]
+    S[..., 2, 0] = -v[..., 1]
+    S[..., 2, 1] = v[..., 0]
+    return S
+
+
+def so3_exp_b(phi: np.ndarray) -> np.ndarray:
+    """Rotation vectors (M,3) -> rotation matrices (M,3,3) (Rodrigues, Taylor near 0)."""
+    th2 = np.einsum("mi,mi->m", phi, phi)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
+    K = skew_b(phi)
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def so3_log_b(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (M,3,3) -> rotation vectors (M,3); robust near 0 and near π."""
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)
+    s = np.sqrt(np.einsum("mi,mi->m", w, w))                      # sin θ
+    th = np.arctan2(s, np.clip((tr - 1.0) * 0.5, -1.0, 1.0))      # accurate for all θ, unlike arccos
+    small = th < 1e-6
+    f = np.where(small, 1.0 + th**2 / 6.0, th / np.where(small, 1.0, s))
+    out = w * f[:, None]
+    near_pi = np.pi - th < 1e-4
+    if np.any(near_pi):  # axis from the symmetric part (sin θ ≈ 0 makes w useless)
+        for m in np.flatnonzero(near_pi):
+            B = 0.5 * (R[m] + np.eye(3))
+            k = int(np.argmax(np.diag(B)))
+            axis = B[:, k] / np.sqrt(max(B[k, k], 1e-12))
+            axis /= np.linalg.norm(axis)
+            if axis @ w[m] < 0:
+                axis = -axis
+            out[m] = axis * th[m]
+    return out
+
+
+def so3_right_jacobian_inv_b(phi: np.ndarray) -> np.ndarray:
+    """Jr⁻¹(φ) (M,3,3): Log(Exp(φ) Exp(δ)) ≈ φ + Jr⁻¹(φ) δ."""
+    th2 = np.einsum("mi,mi->m", phi, phi)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
+                 1.0 / ths**2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(np.minimum(ths, np.pi - 1e-9))))
+    K = skew_b(phi)
+    return np.eye(3) + 0.5 * K + c[:, None, None] * (K @ K)
+
+
+def _quat_vec_b(R: np.ndarray) -> np.ndarray:
+    """Vector part (x, y, z) of the unit quaternion (w >= 0) of each rotation (M,3,3)."""
+    from lsw.geometry import rotmat_to_quat
+    return rotmat_to_quat(R)[:, 1:]
+
+
+# ----------------------------------------------------------------------------- residuals
+
+class _Edges:
+    """Edge arrays of a graph: I, J (E,), ZRt = Z_Rᵀ (E,3,3), zt (E,3), Om (E,6,6), loop (E,)."""
+
+    def __init__(self, graph: PoseGraph, mask: np.ndarray | None = None):
+        I, J, Z, Om, loop = graph.edge_arrays()
+        if mask is not None:
+            I, J, Z, Om, loop = I[mask], J[mask], Z[mask], Om[mask], loop[mask]
+        self.I, self.J, self.Om, self.loop = I, J, Om, loop
+        self.ZRt = np.ascontiguousarray(Z[:, :3, :3].transpose(0, 2, 1))
+        self.zt = Z[:, :3, 3].copy()
+
+    def __len__(self):
+        return len(self.I)
+
+
+def _residuals(R, t, ed: _Edges, jacobians: bool = False):
+    """θ residuals e (E,6) and, if asked, Jacobians Ji, Jj (E,6,6) w.r.t. δ_i, δ_j."""
+    RiT = R[ed.I].transpose(0, 2, 1)
+    dR = RiT @ R[ed.J]                                            # R_iᵀ R_j
+    dt = np.einsum("eab,eb->ea", RiT, t[ed.J] - t[ed.I])          # R_iᵀ (t_j − t_i)
+    DR = ed.ZRt @ dR
+    e = np.empty((len(ed), 6))
+    e[:, :3] = np.einsum("eab,eb->ea", ed.ZRt, dt - ed.zt)
+    e[:, 3:] = so3_log_b(DR)
+    if not jacobians:
+        return e
+    Jr_inv = so3_right_jacobian_inv_b(e[:, 3:])
+    Ji = np.zeros((len(ed), 6, 6))
+    Jj = np.zeros((len(ed), 6, 6))
+    Ji[:, :3, :3] = -ed.ZRt
+    Ji[:, :3, 3:] = ed.ZRt @ skew_b(dt)
+    Ji[:, 3:, 3:] = -Jr_inv @ dR.transpose(0, 2, 1)
+    Jj[:, :3, :3] = DR
+    Jj[:, 3:, 3:] = Jr_inv
+    return e, Ji, Jj
+
+
+def _chi2_per_edge(e, Om):
+    return np.einsum("ei,eij,ej->e", e, Om, e)
+
+
+def pose_graph_objective(graph: PoseGraph, poses: np.ndarray | None = None, convention: str = "theta",
+                         mask: np.ndarray | None = None) -> float:
+    """χ² = Σ eᵀΩe (no ½) of ``poses`` (default graph.poses) over the edges (or ``mask``-selected ones).
+
+    convention "theta": e = (Δt, Log ΔR) as in the module docstring; "g2o": e = (Δt, qvec(ΔR), w ≥ 0).
+    """
+    P = graph.poses if poses is None else np.asarray(poses, dtype=np.float64)
+    ed = _Edges(graph, mask)
+    if len(ed) == 0:
+        return 0.0
+    e = _residuals(P[:, :3, :3], P[:, :3, 3], ed)
+    if convention == "g2o":
+        RiT = P[ed.I, :3, :3].transpose(0, 2, 1)
+        e[:, 3:] = _quat_vec_b(ed.ZRt @ RiT @ P[ed.J, :3, :3])
+    elif convention != "theta":
+        raise ValueError(f"pose_graph_objective: convention must be 'theta' or 'g2o', got {convention!r}")
+    return float(_chi2_per_edge(e, ed.Om).sum())
+
+
+# ----------------------------------------------------------------------------- sparse system
+
+class _SparsePattern:
+    """CSC structure of the reduced Hessian (fixed node removed) and the scatter map of edge blocks."""
+
+    def __init__(self, n_nodes: int, I: np.ndarray, J: np.ndarray, fixed: int):
+        var = np.arange(n_nodes) - (np.arange(n_nodes) > fixed)
+        var[fixed] = -1
+        self.var = var
+        self.n = 6 * (n_nodes - 1)
+        vi, vj = var[I], var[J]
+        r6 = np.arange(6)
+        rows, cols, self.sel = [], [], []
+        # block order: ii, ij, ji, jj ; entries (a, b) row-major inside each 6x6 block
+        for k, (va, vb) in enumerate(((vi, vi), (vi, vj), (vj, vi), (vj, vj))):
+            ok = (va >= 0) & (vb >= 0)
+            self.sel.append(ok)
+            rr = (6 * va[ok])[:, None, None] + r6[None, :, None] + 0 * r6[None, None, :]
+            cc = (6 * vb[ok])[:, None, None] + 0 * r6[None, :, None] + r6[None, None, :]
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+        diag = np.arange(self.n)
+        rows.append(diag)
+        cols.append(diag)
+        rows = np.concatenate(rows)
+        cols = np.concatenate(cols)
+        key = cols.astype(np.int64) * self.n + rows
+        ukey, self.inverse = np.unique(key, return_inverse=True)
+        self.indices = (ukey % self.n).astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukey // self.n, minlength=self.n))]).astype(np.int32)
+        self.nnz = len(ukey)
+        self.diag_pos = self.inverse[-self.n:]
+        self.vi, self.vj = vi, vj
+
+    def assemble(self, Hii, Hij, Hjj, gi, gj):
+        """Scatter blocks (E,6,6) and gradients (E,6) -> (csc H without damping, diag(H), g)."""
+        blocks = (Hii, Hij, Hij.transpose(0, 2, 1), Hjj)
+        vals = np.concatenate([b[s].ravel() for b, s in zip(blocks, self.sel)] + [np.zeros(self.n)])
+        data = np.bincount(self.inverse, weights=vals, minlength=self.nnz)
+        g = np.zeros(self.n)
+        for vv, gg in ((self.vi, gi), (self.vj, gj)):
+            ok = vv >= 0
+            idx = (6 * vv[ok])[:, None] + np.arange(6)
+            g += np.bincount(idx.ravel(), weights=gg[ok].ravel(), minlength=self.n)
+        return data, g
+
+
+def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    A = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
+    try:
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+    except RuntimeError:  # exactly singular
+        return None
+    x = lu.solve(rhs)
+    return x if np.all(np.isfinite(x)) else None
+
+
+def _apply_update(R, t, delta_full):
+    """R_i ← R_i Exp(φ_i), t_i ← t_i + R_i ρ_i for δ (N,6)."""
+    t_new = t + np.einsum("nab,nb->na", R, delta_full[:, :3])
+    R_new = R @ so3_exp_b(delta_full[:, 3:])
+    return R_new, t_new
+
+
+def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
+        rel_tol: float, step_tol: float, lambda_init: float):
+    """Levenberg–Marquardt; ``mu`` not None turns on line-process weights for loop edges.
+
+    Returns (R, t, iterations, converged, weights (E,)).
+    """
+    N = R.shape[0]
+    pattern = _SparsePattern(N, ed.I, ed.J, fixed)
+    var = pattern.var
+    free = var >= 0
+
+    def cost_and_weights(r2):
+        w = np.ones_like(r2)
+        if mu is None:
+            return float(r2.sum()), w
+        loop = ed.loop
+        w[loop] = (mu / (mu + r2[loop])) ** 2
+        c = r2.copy()
+        c[loop] = mu * r2[loop] / (mu + r2[loop])  # Geman–McClure = min_l l r² + μ(√l − 1)²
+        return float(c.sum()), w
+
+    e, Ji, Jj = _residuals(R, t, ed, jacobians=True)
+    F, w = cost_and_weights(_chi2_per_edge(e, ed.Om))
+    lam, nu = 0.0, 2.0  # try Gauss–Newton first; λ = lambda_init·ν^k after a rejected step
+    iterations, converged = 0, False
+    while iterations < max_iterations:
+        iterations += 1
+        W = w[:, None, None] * ed.Om
+        JiTW = Ji.transpose(0, 2, 1) @ W
+        JjTW = Jj.transpose(0, 2, 1) @ W
+        data, g = pattern.assemble(JiTW @ Ji, JiTW @ Jj, JjTW @ Jj,
+                                   np.einsum("eab,eb->ea", JiTW, e), np.einsum("eab,eb->ea", JjTW, e))
+        D = np.maximum(data[pattern.diag_pos], 1e-12)
+        if np.abs(g).max() < 1e-12:
+            converged = True
+            break
+        accepted = False
+        for _ in range(12):
+            damped = data.copy()
+            damped[pattern.diag_pos] += lam * D
+            step = _solve(pattern, damped, -g)
+            if step is None:
+                lam, nu = max(lam * nu, lambda_init), nu * 2.0
+                continue
+            pred = float(-g @ step + lam * (step * D) @ step)
+            delta = np.zeros((N, 6))
+            delta[free] = step.reshape(-1, 6)
+            R_new, t_new = _apply_update(R, t, delta)
+            e_new = _residuals(R_new, t_new, ed)
+            F_new, w_new = cost_and_weights(_chi2_per_edge(e_new, ed.Om))
+            rho = (F - F_new) / pred if pred > 0 else -1.0
+            if rho > 0 and np.isfinite(F_new):
+                accepted = True
+                break
+            lam, nu = max(lam * nu, lambda_init), nu * 2.0
+        if not accepted:
+            converged = True  # no decrease possible at this λ: at a (local) minimum to precision
+            break
+        lam *= max(0.1, 1.0 - (2.0 * rho - 1.0) ** 3)
+        if lam < 1e-3 * lambda_init:
+            lam = 0.0  # plain Gauss–Newton while it keeps working
+        nu = 2.0
+        small_step = np.linalg.norm(step) < step_tol * (np.linalg.norm(t) + step_tol)
+        small_decrease = (F - F_new) < rel_tol * F
+        R, t, F, w = R_new, t_new, F_new, w_new
+        log.debug("LM it %d: cost %.9g lambda %.3g", iterations, F, lam)
+        if small_step or small_decrease:
+            converged = True
+            break
+        e, Ji, Jj = _residuals(R, t, ed, jacobians=True)
+    return R, t, iterations, converged, w
+
+
+def line_process_weight(graph: PoseGraph, max_correspondence_distance: float = 0.03,
+                        preference_loop_closure: float = 1.0) -> float:
+    """Open3D's μ: preference · d_max² · mean over all edges of Ω[2,2] (translation z, translation-first)."""
+    if not graph.edges:
+        return 0.0
+    mean_n = float(np.mean([e.information[2, 2] for e in graph.edges]))
+    return preference_loop_closure * max_correspondence_distance**2 * mean_n
+
+
+def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int = 0, max_iterations: int = 100,
+                        init: str = "file", *, mu: float | None = None, max_correspondence_distance: float = 0.03,
+                        preference_loop_closure: float = 1.0, edge_prune_threshold: float = 0.25,
+                        rel_tol: float = 1e-6, step_tol: float = 1e-10, lambda_init: float = 1e-5,
+                        validate: bool = True) -> PGOResult:
+    """Optimise the node poses of ``graph`` (not modified) and return a :class:`PGOResult`.
+
+    robust: line processes on loop edges (``is_loop``), then prune ``l < edge_prune_threshold`` and re-solve
+    the kept edges by plain least squares; ``mu`` overrides :func:`line_process_weight`.
+    fixed_node: its pose stays as given (gauge). init: "file" (graph.poses), "chordal" (chordal rotation
+    relaxation + linear translations, :func:`lsw.slam.pgo_init.chordal_initialization`) or "tree"
+    (compose measurements along a spanning tree that prefers odometry edges).
+    Termination: relative cost decrease < rel_tol, |δ| < step_tol·(|t| + step_tol), or max_iterations.
+    """
+    t0 = time.perf_counter()
+    if validate:
+        graph.validate()
+    N = graph.num_nodes
+    if not (0 <= fixed_node < N):
+        raise ValueError(f"optimize_pose_graph: fixed_node {fixed_node} not in 0..{N - 1}")
+    if max_iterations < 0:
+        raise ValueError(f"optimize_pose_graph: max_iterations must be >= 0, got {max_iterations}")
+    E = len(graph.edges)
+    from lsw.slam import pgo_init
+    if init == "file":
+        P = graph.poses.copy()
+    elif init == "chordal":
+        P = pgo_init.chordal_initialization(graph, fixed_node)
+    elif init in ("tree", "spanning_tree"):
+        P = pgo_init.spanning_tree_initialization(graph, fixed_node)
+    else:
+        raise ValueError(f"optimize_pose_graph: init must be 'file', 'chordal' or 'tree', got {init!r}")
+    R, t = P[:, :3, :3].copy(), P[:, :3, 3].copy()
+    weights = np.ones(E)
+    kept = np.ones(E, dtype=bool)
+    ed_all = _Edges(graph)
+    initial = float(_chi2_per_edge(_residuals(R, t, ed_all), ed_all.Om).sum()) if E else 0.0
+    iterations, converged = 0, True
+    if E and max_iterations > 0:
+        if robust and ed_all.loop.any():
+            mu_used = line_process_weight(graph, max_correspondence_distance, preference_loop_closure) \
+                if mu is None else float(mu)
+            if mu_used <= 0:
+                raise ValueError(f"optimize_pose_graph: line-process weight mu must be > 0, got {mu_used}")
+            R, t, it1, converged, weights = _lm(R, t, ed_all, fixed_node, max_iterations, mu_used,
+                                                 rel_tol, step_tol, lambda_init)
+            iterations += it1
+            kept = ~ed_all.loop | (weights >= edge_prune_threshold)
+            log.info("line processes (mu=%.4g): kept %d of %d loop edges", mu_used,
+                     int((kept & ed_all.loop).sum()), int(ed_all.loop.sum()))
+        ed = ed_all if kept.all() else _Edges(graph, kept)
+        R, t, it2, converged, _ = _lm(R, t, ed, fixed_node, max(max_iterations - iterations, 1), None,
+                                       rel_tol, step_tol, lambda_init)
+        iterations += it2
+    P = np.tile(np.eye(4), (N, 1, 1))
+    P[:, :3, :3] = R
+    P[:, :3, 3] = t
+    objective = pose_graph_objective(graph, P, "theta", kept) if E else 0.0
+    return PGOResult(P, iterations, objective, time.perf_counter() - t0, weights, kept, initial, converged)

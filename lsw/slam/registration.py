@@ -1,0 +1,500 @@
+"""3DGS registration as keyframe localisation (LoopSplat §3.2, supplementary "3DGS Registration").
+
+For a loop between submaps P and Q (each in its own submap-local frame, see lsw.slam.submap):
+
+1. ``select_keyframe_pairs``: the top-k (k = 2) keyframe pairs by descriptor cosine similarity
+   (distinct keyframes first; nearest poses when a submap has no descriptors).
+2. ``localize_keyframes``: each selected keyframe of P is localised in Q — Q's Gaussians, fixed, are
+   rendered at the keyframe's pose through ``pose_delta`` (T_cw' = se3_exp(δ)·T_cw) and δ plus a
+   per-view exposure (out = exp(a)⊙colour + b, lsw.kernels.exposure) are optimised with Adam on
+   L1 colour + L1 depth — and each selected keyframe of Q is localised in P. All views run in
+   lock step, on the device, with no host round trip inside the loop (the best iterate is kept by a
+   device kernel; the loss is read only at ``check_every`` intervals, or once at the end).
+3. ``fuse_estimates``: T_P→Q from each view (T_i^q · T_i⁻¹, or the inverse for a Q→P view), rotation
+   by weighted chordal L2 averaging (weights 1/ε), translation by the weighted mean.
+4. ``information_matrix``: Σ GᵀG over Gaussian-centre correspondences (Open3D's
+   get_information_matrix_from_point_clouds in translation-first order).
+
+Frames: ``T_PQ`` maps P-local coordinates to Q-local coordinates (x_Q = T_PQ x_P). With submap
+corrections as PGO nodes (world ← local), a consistent correction pair satisfies T_c^Q T_PQ = T_c^P,
+so the pose-graph loop edge is ``Edge(i=Q.id, j=P.id, T_ij=T_PQ, information=result.information)``
+(lsw.slam.pgo: Z ≈ T_i⁻¹ T_j, residual a right perturbation of Z in node j's frame, so the
+information is computed with P's points in P's frame, ``frame="P"``).
+"""
+from __future__ import annotations
+
+import logging
+import time
+import types
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lsw.geometry import invert_pose, project_to_so3, rotation_angle_deg, se3_exp, skew
+
+log = logging.getLogger(__name__)
+
+# Learning rates of the loop-closure table of the LoopSplat supplementary.
+LR_PRESETS = {
+    "synthetic": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.1),   # Replica
+    "replica": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.1),
+    "real": dict(lr_rotation=0.015, lr_translation=0.005, lr_exposure=0.1),        # TUM, ScanNet(++)
+}
+
+
+@dataclass
+class RegistrationConfig:
+    """3DGS registration settings. Learning-rate defaults are the paper's real-data values (TUM-RGBD,
+    ScanNet, ScanNet++); Replica/synthetic use lr_rotation 0.003, lr_translation 0.001
+    (``RegistrationConfig.preset("synthetic")``)."""
+    top_k: int = 2                     # keyframe pairs per loop (k)
+    iterations: int = 100              # Adam iterations per keyframe localisation
+    lr_rotation: float = 0.015         # pose_delta rotation part (rad)
+    lr_translation: float = 0.005      # pose_delta translation part (m, camera frame)
+    lr_exposure: float = 0.1           # exposure a (log gain) and b (offset), per channel
+    optimize_exposure: bool = True
+    lr_decay: float = 1.0              # learning rates decay geometrically to lr·lr_decay at the end
+    color_weight: float = 1.0          # L = color_weight·L1(colour) + depth_weight·L1(depth)
+    depth_weight: float = 1.0
+    alpha_power: float = 3.0           # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
+    min_alpha: float = 0.0             # pixels with α ≤ min_alpha get weight 0
+    image_downscale: int = 1           # integer downscale of the keyframe images before localising
+    check_every: int = 0               # read the loss every N iterations for early stopping (0 = never)
+    early_stop_rel: float = 0.0        # stop a view when its best loss improved < this fraction in N its
+    max_residual: float = 0.5          # success: fused residual ε below this (mean loss per valid pixel)
+    correspondence_distance: float = 0.05   # information matrix: max distance of a correspondence (m)
+    information_max_points: int = 20000     # subsample P's centres for the information matrix (0 = all)
+    min_correspondences: int = 100     # success: at least this many centre correspondences
+    max_spread_deg: float = 5.0        # success: every used estimate within this of the fused rotation
+    max_spread_m: float = 0.10         # ... and within this of the fused translation
+    pose_rotation_weight: float = 0.5  # pair selection without descriptors: m per rad of view angle
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "RegistrationConfig":
+        """Config with the paper's learning rates for ``name`` ('synthetic', 'replica', 'real')."""
+        if name not in LR_PRESETS:
+            raise ValueError(f"RegistrationConfig.preset: unknown preset {name!r} "
+                             f"(known: {', '.join(sorted(LR_PRESETS))})")
+        return cls(**{**LR_PRESETS[name], **overrides})
+
+
+@dataclass
+class RegistrationResult:
+    """T_PQ (4,4) float64: P-local → Q-local; information (6,6) translation-first, for
+    Edge(i=Q, j=P, T_PQ) (P's centres in P's frame); residual: harmonic mean of the used views' ε
+    (= the 1/ε-weighted mean); success: finite, residual ≤ max_residual, enough correspondences,
+    estimates consistent; n_correspondences: centre correspondences within correspondence_distance
+    (of the subsample when subsampled); pairs: [(keyframe index in P, keyframe index in Q, score)];
+    estimates: per view dict(direction 'PQ'|'QP', keyframe, T_PQ, residual, iterations);
+    spread_deg / spread_m: largest deviation of a used estimate from the fused one."""
+    T_PQ: np.ndarray
+    information: np.ndarray
+    residual: float
+    success: bool
+    n_correspondences: int
+    pairs: list
+    estimates: list = field(default_factory=list)
+    spread_deg: float = float("nan")
+    spread_m: float = float("nan")
+    seconds: float = 0.0
+    message: str = ""
+
+
+# ------------------------------------------------------------------------------ pure NumPy parts
+def fuse_estimates(Ts, residuals, directions) -> np.ndarray:
+    """Fuse 2k relative-pose estimates into one T_P→Q (4,4) float64.
+
+    Ts (n,4,4): estimates; directions (n,): +1 / 'PQ' for a P→Q estimate, −1 / 'QP' for a Q→P one
+    (inverted here); residuals (n,): ε > 0, weights 1/ε (non-finite or non-positive ε: weight 0).
+    Rotation: argmin_R Σ wᵢ‖R − Rᵢ‖²_F = SO(3) projection of Σ wᵢRᵢ; translation: Σ wᵢtᵢ / Σ wᵢ of
+    the P→Q translations. Raises ValueError if no estimate has a positive weight."""
+    Ts = np.asarray(Ts, dtype=np.float64)
+    eps = np.asarray(residuals, dtype=np.float64).reshape(-1)
+    if Ts.ndim != 3 or Ts.shape[1:] != (4, 4):
+        raise ValueError(f"fuse_estimates: Ts must have shape (n,4,4), got {Ts.shape}")
+    if len(eps) != len(Ts) or len(directions) != len(Ts):
+        raise ValueError(f"fuse_estimates: {len(Ts)} estimates, {len(eps)} residuals, "
+                         f"{len(directions)} directions")
+    Tpq = np.empty_like(Ts)
+    for n, (T, d) in enumerate(zip(Ts, directions)):
+        Tpq[n] = T if _is_pq(d) else (invert_pose(T) if np.all(np.isfinite(T)) else T)
+    ok = np.isfinite(eps) & (eps > 0) & np.all(np.isfinite(Tpq.reshape(len(Tpq), -1)), axis=1)
+    w = np.zeros(len(Ts))
+    w[ok] = 1.0 / np.maximum(eps[ok], 1e-12)
+    if w.sum() <= 0:
+        raise ValueError("fuse_estimates: no estimate with a finite positive residual")
+    w /= w.sum()
+    M = np.einsum("n,nij->ij", w, np.where(ok[:, None, None], Tpq[:, :3, :3], 0.0))
+    T = np.eye(4)
+    T[:3, :3] = project_to_so3(M)
+    T[:3, 3] = np.einsum("n,ni->i", w, np.where(ok[:, None], Tpq[:, :3, 3], 0.0))
+    return T
+
+
+def _is_pq(d) -> bool:
+    if isinstance(d, str) and d.upper() in ("PQ", "QP"):
+        return d.upper() == "PQ"
+    if not isinstance(d, str):
+        try:
+            v = float(d)
+        except (TypeError, ValueError):
+            v = 0.0
+        if v in (1.0, -1.0):
+            return v > 0
+    raise ValueError(f"fuse_estimates: direction {d!r} must be +1/'PQ' (P→Q) or -1/'QP' (Q→P)")
+
+
+def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str = "P",
+                       max_points: int = 0, seed: int = 0) -> tuple[np.ndarray, int]:
+    """Information (6,6) float64, translation first, and the correspondence count.
+
+    points_P (N,3) in P's frame, points_Q (M,3) in Q's frame; each P point is moved by T_PQ and
+    paired with its nearest Q point if that lies within ``max_distance`` (m). I = Σ GᵀG with
+    G = [I₃ | −[x]×] (3×6), the linearisation of x ↦ Exp(δ)·x at δ = 0, δ = (ρ, φ). x is the P point
+    in P's frame (``frame="P"``: for Edge(i=Q, j=P, T_PQ), whose residual perturbs T_PQ on the right)
+    or the matched Q point in Q's frame (``frame="Q"``, Open3D's choice: for Edge(i=P, j=Q, T_PQ⁻¹)).
+    ``max_points`` > 0 subsamples P (fixed seed) and scales I by N / max_points (the count stays
+    that of the subsample)."""
+    from scipy.spatial import cKDTree  # noqa: PLC0415 (scipy is a core dependency; import on use)
+
+    P = np.asarray(points_P, dtype=np.float64).reshape(-1, 3)
+    Q = np.asarray(points_Q, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(T_PQ, dtype=np.float64)
+    if frame not in ("P", "Q"):
+        raise ValueError(f"information_matrix: frame must be 'P' or 'Q', got {frame!r}")
+    if not (max_distance > 0):
+        raise ValueError(f"information_matrix: max_distance must be > 0, got {max_distance}")
+    if len(P) == 0 or len(Q) == 0:
+        return np.zeros((6, 6)), 0
+    scale = 1.0
+    if max_points and len(P) > max_points:
+        idx = np.random.default_rng(seed).choice(len(P), size=int(max_points), replace=False)
+        scale = len(P) / float(max_points)
+        P = P[idx]
+    Pq = P @ T[:3, :3].T + T[:3, 3]
+    dist, nn = cKDTree(Q).query(Pq, k=1, distance_upper_bound=float(max_distance))
+    good = np.isfinite(dist)
+    n = int(good.sum())
+    if n == 0:
+        return np.zeros((6, 6)), 0
+    x = P[good] if frame == "P" else Q[nn[good]]
+    # Σ GᵀG with G = [I | −[x]×]: blocks [[n I, −Σ[x]×], [Σ[x]×, −Σ[x]×[x]×]]
+    sx = x.sum(axis=0)
+    xxT = x.T @ x
+    info = np.zeros((6, 6))
+    info[:3, :3] = n * np.eye(3)
+    info[:3, 3:] = -skew(sx)
+    info[3:, :3] = skew(sx)
+    info[3:, 3:] = np.trace(xxT) * np.eye(3) - xxT      # −Σ[x]×[x]× = Σ(|x|² I − x xᵀ)
+    return info * scale, n
+
+
+def select_keyframe_pairs(desc_P, desc_Q, c2w_P, c2w_Q, k: int = 2,
+                          rotation_weight: float = 0.5) -> list:
+    """Top-k keyframe pairs [(a in P, b in Q, score)], best first.
+
+    With descriptors (K,D) for both: score = cosine similarity. Otherwise: score = −(‖t_a − t_b‖ +
+    rotation_weight·angle(R_a, R_b)) of the poses c2w_P (Kp,4,4), c2w_Q (Kq,4,4) — give both in one
+    frame. Greedy: pairs whose keyframes are both unused first, then the best remaining pairs."""
+    c2w_P = np.asarray(c2w_P, dtype=np.float64).reshape(-1, 4, 4)
+    c2w_Q = np.asarray(c2w_Q, dtype=np.float64).reshape(-1, 4, 4)
+    nP, nQ = len(c2w_P), len(c2w_Q)
+    if nP == 0 or nQ == 0:
+        raise ValueError(f"select_keyframe_pairs: a submap has no keyframes (P {nP}, Q {nQ})")
+    if desc_P is not None and desc_Q is not None:
+        dP = np.asarray(desc_P, dtype=np.float64)
+        dQ = np.asarray(desc_Q, dtype=np.float64)
+        if dP.ndim != 2 or dQ.ndim != 2 or dP.shape[1] != dQ.shape[1] or len(dP) != nP or len(dQ) != nQ:
+            raise ValueError(f"select_keyframe_pairs: descriptors {dP.shape} / {dQ.shape} do not match "
+                             f"{nP} / {nQ} keyframes")
+        dP = dP / np.maximum(np.linalg.norm(dP, axis=1, keepdims=True), 1e-12)
+        dQ = dQ / np.maximum(np.linalg.norm(dQ, axis=1, keepdims=True), 1e-12)
+        S = dP @ dQ.T
+    else:
+        dt = np.linalg.norm(c2w_P[:, None, :3, 3] - c2w_Q[None, :, :3, 3], axis=-1)
+        Rrel = np.einsum("aji,bjk->abik", c2w_P[:, :3, :3], c2w_Q[:, :3, :3])
+        cos = np.clip((np.trace(Rrel, axis1=2, axis2=3) - 1.0) * 0.5, -1.0, 1.0)
+        S = -(dt + rotation_weight * np.arccos(cos))
+    S = np.where(np.isfinite(S), S, -np.inf)
+    order = np.argsort(-S, axis=None, kind="stable")
+    pairs, usedP, usedQ, taken = [], set(), set(), set()
+    for flat in order:
+        a, b = divmod(int(flat), nQ)
+        if a not in usedP and b not in usedQ:
+            pairs.append((a, b, float(S[a, b])))
+            usedP.add(a)
+            usedQ.add(b)
+            taken.add(int(flat))
+            if len(pairs) == k:
+                return pairs
+    for flat in order:  # fewer distinct keyframes than k: allow reuse
+        if len(pairs) == k:
+            break
+        if int(flat) not in taken:
+            a, b = divmod(int(flat), nQ)
+            pairs.append((a, b, float(S[a, b])))
+    return pairs
+
+
+def _scaled_intrinsics(intrinsics, height: int, width: int):
+    """(fx, fy, cx, cy) for an image of (height, width) box-filtered from intrinsics' size
+    (pixel centres at integer coordinates: c' = (c + 0.5)·s − 0.5)."""
+    sx = width / float(intrinsics.width)
+    sy = height / float(intrinsics.height)
+    if abs(sx - sy) > 0.02 * max(sx, sy):
+        raise ValueError(f"registration: keyframe image {width}x{height} is not a uniform scaling of "
+                         f"the intrinsics' {intrinsics.width}x{intrinsics.height}")
+    return (intrinsics.fx * sx, intrinsics.fy * sy, (intrinsics.cx + 0.5) * sx - 0.5,
+            (intrinsics.cy + 0.5) * sy - 0.5)
+
+
+# ------------------------------------------------------------------------------ localisation
+@dataclass
+class LocalizationView:
+    """One keyframe to localise: gaussians (lsw.kernels.Gaussians, fixed, on the device), pinhole
+    (fx, fy, cx, cy) for its image, rgb (H,W,3) float32, depth (H,W) float32 m, c2w_init (4,4) in the
+    Gaussians' frame."""
+    gaussians: object
+    pinhole: tuple
+    rgb: np.ndarray
+    depth: np.ndarray
+    c2w_init: np.ndarray
+
+
+class _ViewState:
+    """Device buffers of one view, allocated once and reused over the iterations."""
+
+    def __init__(self, view: LocalizationView, cfg: RegistrationConfig, device):
+        import warp as wp  # noqa: PLC0415
+
+        Adam, Camera, Renderer = _kernel("Adam"), _kernel("Camera"), _kernel("Renderer")
+
+        rgb = np.ascontiguousarray(view.rgb, dtype=np.float32)
+        depth = np.ascontiguousarray(view.depth, dtype=np.float32)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
+            raise ValueError(f"registration: keyframe rgb {rgb.shape} / depth {depth.shape} do not match")
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        h, w = depth.shape
+        fx, fy, cx, cy = view.pinhole
+        self.T_cw_init = invert_pose(view.c2w_init)
+        self.camera = Camera(fx, fy, cx, cy, w, h, self.T_cw_init)
+        self.gaussians = view.gaussians
+        self.n_valid = int((depth > 0).sum())
+        self.rgb = wp.array(rgb, dtype=wp.vec3, device=device)
+        self.depth = wp.array(depth, dtype=float, device=device)
+        self.weight = wp.zeros((h, w), dtype=float, device=device)
+        self.exposed = wp.zeros((h, w), dtype=wp.vec3, device=device, requires_grad=True)
+        self.pose_delta = wp.zeros(6, dtype=float, device=device, requires_grad=True)
+        self.exposure = wp.zeros(6, dtype=float, device=device, requires_grad=True)
+        self.loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+        self.best_loss = wp.array([np.finfo(np.float32).max], dtype=float, device=device)
+        self.best_pose_delta = wp.zeros(6, dtype=float, device=device)
+        self.best_exposure = wp.zeros(6, dtype=float, device=device)
+        lt, lr = cfg.lr_translation, cfg.lr_rotation
+        self.lrs = (np.array([lt, lt, lt, lr, lr, lr]), cfg.lr_exposure)
+        self.optimizer = Adam([(self.pose_delta, list(self.lrs[0])), (self.exposure, self.lrs[1])])
+        self.tape = wp.Tape()
+        self.renderer = Renderer(device, check_inputs=False)
+        self.active = self.n_valid > 0
+        self.iterations = 0
+        self.last_check = np.inf
+
+
+def _kernel(name: str):
+    """lsw.kernels.<name> (a function/class; robust to a submodule of the same name shadowing it)."""
+    import lsw.kernels as K  # noqa: PLC0415
+
+    obj = getattr(K, name)
+    return getattr(obj, name) if isinstance(obj, types.ModuleType) else obj
+
+
+def _iterate(st: _ViewState, cfg: RegistrationConfig, l1_rgb, l1_depth) -> None:
+    """One optimisation step of one view (forward, keep-best, backward, Adam), all on the device."""
+    from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best  # noqa: PLC0415
+
+    tape = st.tape
+    st.loss.zero_()
+    with tape:
+        out = st.renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
+    alpha_weight(out.alpha, st.depth, st.weight, power=cfg.alpha_power, min_alpha=cfg.min_alpha)
+    inv_n = 1.0 / st.n_valid
+    with tape:
+        color = apply_exposure(out.color, st.exposure, st.exposed) if cfg.optimize_exposure else out.color
+        if cfg.color_weight > 0:
+            l1_rgb(color, st.rgb, st.loss, weight=st.weight, scale=cfg.color_weight * inv_n)
+        if cfg.depth_weight > 0:
+            l1_depth(out.depth, st.depth, st.loss, weight=st.weight, scale=cfg.depth_weight * inv_n)
+    keep_best(st.loss, st.pose_delta, st.exposure, st.best_loss, st.best_pose_delta, st.best_exposure)
+    tape.backward(st.loss)
+    st.optimizer.step()
+    tape.reset()
+    st.pose_delta.grad.zero_()
+    st.exposure.grad.zero_()
+    st.iterations += 1
+
+
+def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
+    """Localise several keyframes in lock step; returns [(c2w (4,4) float64, ε, iterations)] per view.
+
+    ε is the best (lowest) mean loss per valid-depth pixel, reached at the returned pose; a view with
+    no valid depth, or whose loss never became finite, returns (c2w_init, inf)."""
+    import warp as wp  # noqa: PLC0415
+
+    l1_rgb, l1_depth = _kernel("l1_rgb"), _kernel("l1_depth")
+    if cfg.iterations < 1:
+        raise ValueError(f"registration: iterations must be >= 1, got {cfg.iterations}")
+    device = wp.get_device(device)
+    states = [_ViewState(v, cfg, device) for v in views]
+    decay = float(cfg.lr_decay)
+    for it in range(cfg.iterations):
+        if decay != 1.0 and it > 0:
+            f = decay ** (it / max(cfg.iterations - 1, 1))
+            for st in states:
+                if st.active:
+                    st.optimizer.set_lr(0, list(st.lrs[0] * f))
+                    st.optimizer.set_lr(1, st.lrs[1] * f)
+        for st in states:
+            if st.active:
+                _iterate(st, cfg, l1_rgb, l1_depth)
+        if cfg.check_every > 0 and cfg.early_stop_rel > 0 and (it + 1) % cfg.check_every == 0:
+            for st in states:
+                if not st.active:
+                    continue
+                best = float(st.best_loss.numpy()[0])
+                if np.isfinite(st.last_check) and best > st.last_check * (1.0 - cfg.early_stop_rel):
+                    st.active = False
+                st.last_check = best
+        if not any(st.active for st in states):
+            break
+    results = []
+    for st in states:
+        best = float(st.best_loss.numpy()[0]) if st.n_valid > 0 else np.inf
+        if not np.isfinite(best) or best >= float(np.finfo(np.float32).max):
+            results.append((invert_pose(st.T_cw_init), float("inf"), st.iterations))
+            continue
+        delta = st.best_pose_delta.numpy().astype(np.float64)
+        T_cw = se3_exp(delta) @ st.T_cw_init
+        results.append((invert_pose(T_cw), best, st.iterations))
+    return results
+
+
+def localize_keyframe(gaussians, intrinsics, rgb, depth, c2w_init, cfg: RegistrationConfig,
+                      device=None) -> tuple[np.ndarray, float]:
+    """Localise one RGB-D keyframe in fixed Gaussians (lsw.kernels.Gaussians, or a host dict).
+
+    intrinsics: lsw.io.types.Intrinsics (scaled here to the image size); rgb (H,W,3) float32 in [0,1];
+    depth (H,W) float32 m (0 = invalid); c2w_init (4,4) in the Gaussians' frame.
+    Returns (c2w (4,4) float64, ε: best mean loss per valid pixel, inf on failure)."""
+    g = _to_device_gaussians(gaussians, device)
+    rgb, depth = _downscale(rgb, depth, cfg.image_downscale)
+    view = LocalizationView(g, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
+                            np.asarray(c2w_init, dtype=np.float64))
+    c2w, eps, _ = localize_keyframes([view], cfg, device=g.device)[0]
+    return c2w, eps
+
+
+def _to_device_gaussians(g, device):
+    Gaussians = _kernel("Gaussians")
+    if isinstance(g, dict):
+        import warp as wp  # noqa: PLC0415
+        d = wp.get_device(device)
+        return Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"],
+                                    g["colors"], device=d, requires_grad=False)
+    return g
+
+
+def _downscale(rgb, depth, factor: int):
+    rgb = np.asarray(rgb, dtype=np.float32)
+    depth = np.asarray(depth, dtype=np.float32)
+    factor = int(factor)
+    if factor < 1:
+        raise ValueError(f"registration: image_downscale must be >= 1, got {factor}")
+    if factor > 1:
+        from lsw.slam.submap import downscale_depth, downscale_rgb  # noqa: PLC0415
+        rgb, depth = downscale_rgb(rgb, factor), downscale_depth(depth, factor)
+    return rgb, depth
+
+
+# ------------------------------------------------------------------------------ submap registration
+def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, device=None,
+                     T_PQ_init=None) -> RegistrationResult:
+    """Register submap P to submap Q (lsw.slam.submap.Submap, finished or active).
+
+    intrinsics: the tracked camera's Intrinsics (scaled to the stored keyframe image size here).
+    T_PQ_init: initial P-local → Q-local transform; default T_correction_Q⁻¹ · T_correction_P
+    (identity while both submaps are uncorrected, i.e. in one drifted world frame).
+    Returns a RegistrationResult; see its docstring (and the module's for the frame conventions)."""
+    import warp as wp  # noqa: PLC0415
+
+    cfg = cfg or RegistrationConfig()
+    t0 = time.perf_counter()
+    dev = wp.get_device(device)
+    if T_PQ_init is None:
+        T_PQ_init = invert_pose(np.asarray(Q.T_correction)) @ np.asarray(P.T_correction)
+    T_PQ_init = np.asarray(T_PQ_init, dtype=np.float64)
+    kfP, kfQ = np.asarray(P.keyframe_c2w).reshape(-1, 4, 4), np.asarray(Q.keyframe_c2w).reshape(-1, 4, 4)
+    for S, kf, name in ((P, kfP, "P"), (Q, kfQ, "Q")):
+        if len(kf) == 0 or len(S.keyframe_rgb) != len(kf) or len(S.keyframe_depth) != len(kf):
+            raise ValueError(f"register_submaps: submap {name} (id {S.id}) has {len(kf)} keyframe poses, "
+                             f"{len(S.keyframe_rgb)} rgb, {len(S.keyframe_depth)} depth images")
+    kfP_in_Q = np.einsum("ij,njk->nik", T_PQ_init, kfP)
+    pairs = select_keyframe_pairs(P.descriptors, Q.descriptors, kfP_in_Q, kfQ, cfg.top_k,
+                                  cfg.pose_rotation_weight)
+    hostP, hostQ = P.host_gaussians(), Q.host_gaussians()
+    gP = _to_device_gaussians(P.gaussians if not isinstance(P.gaussians, dict) and
+                              P.gaussians.device == dev else hostP, dev)
+    gQ = _to_device_gaussians(Q.gaussians if not isinstance(Q.gaussians, dict) and
+                              Q.gaussians.device == dev else hostQ, dev)
+
+    views, meta = [], []
+    T_QP_init = invert_pose(T_PQ_init)
+    for a in sorted({p[0] for p in pairs}):     # P's keyframes localised in Q
+        rgb, depth = _downscale(P.keyframe_rgb[a], P.keyframe_depth[a], cfg.image_downscale)
+        views.append(LocalizationView(gQ, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
+                                      T_PQ_init @ kfP[a]))
+        meta.append(("PQ", a, kfP[a]))
+    for b in sorted({p[1] for p in pairs}):     # Q's keyframes localised in P
+        rgb, depth = _downscale(Q.keyframe_rgb[b], Q.keyframe_depth[b], cfg.image_downscale)
+        views.append(LocalizationView(gP, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
+                                      T_QP_init @ kfQ[b]))
+        meta.append(("QP", b, kfQ[b]))
+    located = localize_keyframes(views, cfg, device=dev)
+
+    estimates, Ts, eps, dirs = [], [], [], []
+    for (direction, kf, c2w_own), (c2w_loc, e, iters) in zip(meta, located):
+        T = c2w_loc @ invert_pose(c2w_own)       # T_PQ (direction PQ) or T_QP (direction QP)
+        T_pq = T if direction == "PQ" else invert_pose(T)
+        estimates.append(dict(direction=direction, keyframe=kf, T_PQ=T_pq, residual=e, iterations=iters))
+        Ts.append(T)
+        eps.append(e)
+        dirs.append(direction)
+    eps = np.asarray(eps)
+    used = np.isfinite(eps) & (eps > 0)
+    nan6 = np.full((6, 6), np.nan)
+    if not used.any():
+        return RegistrationResult(np.full((4, 4), np.nan), nan6, float("inf"), False, 0, pairs,
+                                  estimates, seconds=time.perf_counter() - t0,
+                                  message="no keyframe localisation converged")
+    T_PQ = fuse_estimates(np.stack(Ts), eps, dirs)
+    residual = float(used.sum() / np.sum(1.0 / eps[used]))
+    spread_deg = max(rotation_angle_deg(T_PQ[:3, :3].T @ est["T_PQ"][:3, :3])
+                     for est, u in zip(estimates, used) if u)
+    spread_m = max(float(np.linalg.norm(T_PQ[:3, 3] - est["T_PQ"][:3, 3]))
+                   for est, u in zip(estimates, used) if u)
+    info, n_corr = information_matrix(hostP["means"], hostQ["means"], T_PQ, cfg.correspondence_distance,
+                                      frame="P", max_points=cfg.information_max_points)
+    reasons = []
+    if not np.all(np.isfinite(T_PQ)):
+        reasons.append("non-finite transform")
+    if not residual <= cfg.max_residual:
+        reasons.append(f"residual {residual:.4f} > {cfg.max_residual}")
+    if n_corr < cfg.min_correspondences:
+        reasons.append(f"{n_corr} correspondences < {cfg.min_correspondences}")
+    if spread_deg > cfg.max_spread_deg or spread_m > cfg.max_spread_m:
+        reasons.append(f"estimates disagree ({spread_deg:.2f} deg, {spread_m:.3f} m)")
+    success = not reasons
+    seconds = time.perf_counter() - t0
+    log.debug("registration %s->%s: success=%s residual=%.4f corr=%d spread=%.2fdeg/%.3fm %.3fs %s",
+              P.id, Q.id, success, residual, n_corr, spread_deg, spread_m, seconds, "; ".join(reasons))
+    return RegistrationResult(T_PQ, info, residual, success, n_corr, pairs, estimates, spread_deg,
+                              spread_m, seconds, "; ".join(reasons))

@@ -1,0 +1,126 @@
+"""Submaps: a 3DGS point cloud plus the keyframes that built it, and the new-submap trigger.
+
+A submap lives in its own local frame (the frame the front end tracked in when it was built);
+``T_correction`` (4×4, identity until loop closure) maps that frame to the corrected world:
+``c2w_world = T_correction @ c2w_local``, means ← R μ + t, quats ← q_R ⊗ q.
+
+While active, ``gaussians`` is an ``lsw.kernels.Gaussians`` on the device; ``finish()`` moves it to the
+host (a dict of numpy arrays with the keys of ``Gaussians.numpy()``) and downsamples the stored
+keyframe images, so device memory stays bounded over long runs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lsw.geometry import invert_pose, rotation_angle_deg
+
+GAUSSIAN_KEYS = ("means", "log_scales", "quats", "opacity_logits", "colors")
+
+
+def empty_gaussians() -> dict:
+    """Host Gaussian dict with zero entries."""
+    return {"means": np.zeros((0, 3), np.float32), "log_scales": np.zeros((0, 3), np.float32),
+            "quats": np.zeros((0, 4), np.float32), "opacity_logits": np.zeros((0,), np.float32),
+            "colors": np.zeros((0, 3), np.float32)}
+
+
+@dataclass
+class Submap:
+    id: int
+    gaussians: object = None                 # lsw.kernels.Gaussians (active) or dict of numpy (finished)
+    keyframe_ids: list = field(default_factory=list)      # frame indices of the keyframes
+    keyframe_c2w: list = field(default_factory=list)      # (4,4) float64, submap-local c2w
+    keyframe_rgb: list = field(default_factory=list)      # (H,W,3) float32
+    keyframe_depth: list = field(default_factory=list)    # (H,W) float32 m
+    descriptors: np.ndarray | None = None                 # (K,D) float32, filled by loop detection
+    T_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
+    first_c2w: np.ndarray | None = None                   # c2w of the submap's first keyframe (trigger)
+    first_frame: int = 0                                  # frame index at which the submap started
+    keyframe_scale: float = 1.0                           # stored image size / tracked image size
+
+    @property
+    def finished(self) -> bool:
+        return isinstance(self.gaussians, dict) or self.gaussians is None
+
+    def __len__(self) -> int:
+        if self.gaussians is None:
+            return 0
+        if isinstance(self.gaussians, dict):
+            return int(self.gaussians["means"].shape[0])
+        return len(self.gaussians)
+
+    def host_gaussians(self) -> dict:
+        """Gaussian parameters as a dict of numpy arrays (either state), in the submap-local frame."""
+        if self.gaussians is None:
+            return empty_gaussians()
+        if isinstance(self.gaussians, dict):
+            return self.gaussians
+        return self.gaussians.numpy()
+
+    def add_keyframe(self, frame_id: int, c2w: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> None:
+        if self.first_c2w is None:
+            self.first_c2w = np.array(c2w, dtype=np.float64)
+        self.keyframe_ids.append(int(frame_id))
+        self.keyframe_c2w.append(np.array(c2w, dtype=np.float64))
+        self.keyframe_rgb.append(rgb)
+        self.keyframe_depth.append(depth)
+
+    def finish(self, max_side: int = 640) -> None:
+        """Move the Gaussians to the host; downsample keyframe images whose long side > max_side
+        (integer factor: rgb box filter, depth nearest so that invalid zeros stay zeros)."""
+        self.gaussians = self.host_gaussians()
+        if not self.keyframe_rgb:
+            return
+        h, w = self.keyframe_rgb[0].shape[:2]
+        factor = int(np.ceil(max(h, w) / max_side)) if max_side > 0 else 1
+        if factor > 1:
+            self.keyframe_rgb = [downscale_rgb(im, factor) for im in self.keyframe_rgb]
+            self.keyframe_depth = [downscale_depth(d, factor) for d in self.keyframe_depth]
+            self.keyframe_scale /= factor
+
+    def world_keyframe_c2w(self) -> np.ndarray:
+        """(K,4,4) keyframe poses with the loop-closure correction applied."""
+        if not self.keyframe_c2w:
+            return np.zeros((0, 4, 4))
+        return np.einsum("ij,kjl->kil", self.T_correction, np.stack(self.keyframe_c2w))
+
+
+def downscale_rgb(rgb: np.ndarray, factor: int) -> np.ndarray:
+    """(H,W,3) → (H//f, W//f, 3) box average."""
+    if factor == 1:
+        return rgb
+    h, w = (rgb.shape[0] // factor) * factor, (rgb.shape[1] // factor) * factor
+    r = rgb[:h, :w].reshape(h // factor, factor, w // factor, factor, -1).mean(axis=(1, 3))
+    return np.ascontiguousarray(r, dtype=np.float32)
+
+
+def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
+    """(H,W) → (H//f, W//f), nearest (the sample at the block's top-left + f//2)."""
+    if factor == 1:
+        return depth
+    h, w = (depth.shape[0] // factor) * factor, (depth.shape[1] // factor) * factor
+    o = factor // 2
+    return np.ascontiguousarray(depth[o:h:factor, o:w:factor], dtype=np.float32)
+
+
+def motion_from_first(first_c2w: np.ndarray, c2w: np.ndarray) -> tuple[float, float]:
+    """(translation [m], rotation [deg]) of ``c2w`` relative to ``first_c2w``."""
+    rel = invert_pose(first_c2w) @ c2w
+    return float(np.linalg.norm(rel[:3, 3])), float(rotation_angle_deg(rel[:3, :3]))
+
+
+def should_start_new_submap(submap: Submap, c2w: np.ndarray, frame_index: int, cfg) -> bool:
+    """New-submap trigger (paper §3.1, supplementary "Submap Initialization").
+
+    ``cfg`` is a ``SubmapConfig``. ``trigger == "motion"``: the camera moved more than
+    ``translation_threshold`` m or turned more than ``rotation_threshold_deg`` from the submap's first
+    keyframe. ``trigger == "interval"``: ``interval`` frames have passed since the submap started.
+    """
+    if submap.first_c2w is None:
+        return False
+    if cfg.trigger == "interval":
+        return frame_index - submap.first_frame >= cfg.interval
+    dist, angle = motion_from_first(submap.first_c2w, c2w)
+    return dist > cfg.translation_threshold or angle > cfg.rotation_threshold_deg

@@ -1,0 +1,251 @@
+"""The SLAM pipeline, top-down: one class a newcomer reads first.
+
+    slam = SLAM(config, intrinsics, device="cpu")
+    for frame in dataset:                  # or: slam.run(dataset, progress=callback)
+        result = slam.step(frame)          # FrameResult: pose, flags, timings
+    timestamps, c2w = slam.trajectory()    # (N,), (N,4,4) world poses (loop corrections applied)
+    slam.submaps                           # list[Submap]; the last one is active (on the device)
+
+Per frame (``step``):
+ 1. first frame: pose = ground truth (if given and ``tracking.first_pose_from_gt``) or identity;
+    otherwise constant-motion init and frame-to-model tracking against the active submap;
+ 2. if the camera left the active submap (``should_start_new_submap``) and this is a keyframe:
+    finish it (Gaussians to the host), hand it to the loop closer, start a new one;
+ 3. every ``mapping.keyframe_every`` frames: expand + optimise the active submap with this keyframe.
+Poses are kept in the tracking (submap-local) frame; ``trajectory()`` applies each frame's submap
+``T_correction`` (identity until loop closure).
+"""
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lsw.slam.mapping import Mapper
+from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
+from lsw.slam.tracking import Tracker, constant_motion
+
+log = logging.getLogger(__name__)
+
+
+def downscaled_intrinsics(intr, f: int):
+    """Intrinsics of an image box-downscaled by the integer factor ``f`` (size floor(W/f) × floor(H/f);
+    new pixel u' covers old pixels f·u' … f·u'+f−1, centre f·u' + (f−1)/2)."""
+    from lsw.io.types import Intrinsics
+    return Intrinsics(intr.fx / f, intr.fy / f, (intr.cx - (f - 1) / 2) / f, (intr.cy - (f - 1) / 2) / f,
+                      intr.width // f, intr.height // f)
+
+
+@dataclass
+class FrameResult:
+    index: int                 # frame index as given by the dataset
+    timestamp: float
+    c2w: np.ndarray            # (4,4) estimated camera-to-world (world frame, corrections applied)
+    tracked: bool              # False: tracking failed, c2w is the constant-motion pose
+    reinitialised: bool        # tracking was re-initialised with RGB-D odometry
+    is_keyframe: bool
+    new_submap: bool           # a new submap started at this frame
+    submap_id: int
+    tracking_loss: float       # per valid pixel (nan for the first frame)
+    tracking_s: float
+    mapping_s: float
+    n_gaussians: int           # in the active submap after this frame
+    loop_report: object = None  # what LoopCloser.on_submap_finished returned, if it ran
+
+
+class SLAM:
+    """Gaussian-splatting RGB-D SLAM front end (LoopSplat/Gaussian-SLAM) with an optional loop closer."""
+
+    def __init__(self, config, intrinsics, device="cpu"):
+        self.cfg = config
+        self.input_intrinsics = intrinsics
+        f = int(config.run.downscale)
+        self.intrinsics = intrinsics if f == 1 else downscaled_intrinsics(intrinsics, f)
+        self.device = str(wp.get_device(device))
+        self.tracker = Tracker(config.tracking, self.intrinsics, self.device)
+        self.mapper = Mapper(config.mapping, self.intrinsics, self.device, seed=config.run.seed)
+        self.submaps: list[Submap] = []
+        self.results: list[FrameResult] = []
+        self._local_c2w: list[np.ndarray] = []    # per frame, submap-local
+        self._frame_submap: list[int] = []        # per frame, index into self.submaps
+        self._prev = None                          # (rgb, depth) of the previous frame
+        self._n_frames = 0
+        self.loop_closer = self._make_loop_closer()
+        self.loop_reports = []
+
+    # ------------------------------------------------------------------------- loop-closure hook
+    def _make_loop_closer(self):
+        if not self.cfg.loop.enabled:
+            return None
+        try:
+            mod = importlib.import_module("lsw.slam.loop_closure")
+        except ModuleNotFoundError as exc:
+            if exc.name != "lsw.slam.loop_closure":
+                raise
+            log.warning("loop.enabled but lsw.slam.loop_closure is not available; running the front end only")
+            return None
+        return mod.LoopCloser(self.cfg, self.intrinsics, self.device)
+
+    def _apply_corrections(self, report) -> None:
+        """Set ``T_correction`` of submaps from a loop-closure report: ``report.corrections`` (or a
+        dict key "corrections"), a mapping submap id → absolute (4,4) correction."""
+        corr = getattr(report, "corrections", None)
+        if corr is None and isinstance(report, dict):
+            corr = report.get("corrections")
+        if not corr:
+            return
+        by_id = {s.id: s for s in self.submaps}
+        for sid, T in dict(corr).items():
+            T = np.asarray(T, dtype=np.float64)
+            if sid in by_id and T.shape == (4, 4) and np.all(np.isfinite(T)):
+                by_id[sid].T_correction = T
+        # the active submap shares the frame of the last finished one until it is corrected itself
+        if len(self.submaps) >= 2 and self.submaps[-2].id in corr and self.submaps[-1].id not in corr:
+            self.submaps[-1].T_correction = np.array(self.submaps[-2].T_correction)
+
+    # ------------------------------------------------------------------------------- one frame
+    def preprocess(self, frame):
+        """(rgb, depth) of a Frame at the working resolution (``run.downscale``, ``run.max_depth``)."""
+        rgb = np.asarray(frame.rgb, np.float32)
+        depth = np.asarray(frame.depth, np.float32)
+        if rgb.shape[:2] != (self.input_intrinsics.height, self.input_intrinsics.width) or depth.shape != rgb.shape[:2]:
+            raise ValueError(f"frame {frame.index}: image size {rgb.shape[:2]}/{depth.shape} does not match the "
+                             f"intrinsics ({self.input_intrinsics.height}, {self.input_intrinsics.width})")
+        f = int(self.cfg.run.downscale)
+        if f > 1:
+            rgb, depth = downscale_rgb(rgb, f), downscale_depth(depth, f)
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        if self.cfg.run.max_depth > 0:
+            depth[depth > self.cfg.run.max_depth] = 0.0
+        return np.ascontiguousarray(rgb), depth
+
+    def step(self, frame) -> FrameResult:
+        """Track and (at keyframes) map one frame; returns its FrameResult."""
+        rgb, depth = self.preprocess(frame)
+        j = self._n_frames
+        t0 = time.perf_counter()
+        tracked, reinit, loss = True, False, float("nan")
+        if j == 0:
+            gt = getattr(frame, "c2w_gt", None)
+            use_gt = self.cfg.tracking.first_pose_from_gt and gt is not None and np.all(np.isfinite(gt))
+            c2w = np.array(gt, dtype=np.float64) if use_gt else np.eye(4)
+        else:
+            prev2 = self._local_c2w[-2] if j >= 2 else None
+            c2w_init = constant_motion(self._local_c2w[-1], prev2)
+            active = self.submaps[-1]
+            if len(active) == 0:
+                c2w, tracked = c2w_init, False
+                log.warning("frame %d: active submap is empty; using the constant-motion pose", frame.index)
+            else:
+                res = self.tracker.track(active.gaussians, rgb, depth, c2w_init,
+                                         prev_frame=self._prev, c2w_prev=self._local_c2w[-1])
+                c2w, tracked, reinit, loss = res.c2w, res.ok, res.reinitialised, res.loss
+                if not tracked:
+                    log.warning("frame %d: tracking failed; using the constant-motion pose", frame.index)
+        tracking_s = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        is_kf = j % self.cfg.mapping.keyframe_every == 0
+        new_submap = False
+        if j == 0:
+            self._start_submap(j, c2w)
+            new_submap = True
+        elif is_kf and should_start_new_submap(self.submaps[-1], c2w, j, self.cfg.submaps):
+            self._finish_active()
+            self._start_submap(j, c2w)
+            new_submap = True
+        if is_kf:
+            self.mapper.add_keyframe(self.submaps[-1], int(frame.index), rgb, depth, c2w)
+        mapping_s = time.perf_counter() - t1 if is_kf or new_submap else 0.0
+
+        self._local_c2w.append(c2w)
+        self._frame_submap.append(len(self.submaps) - 1)
+        self._prev = (rgb, depth)
+        self._n_frames += 1
+        active = self.submaps[-1]
+        result = FrameResult(index=int(frame.index), timestamp=float(frame.timestamp),
+                             c2w=active.T_correction @ c2w, tracked=tracked, reinitialised=reinit,
+                             is_keyframe=is_kf, new_submap=new_submap, submap_id=active.id,
+                             tracking_loss=loss, tracking_s=tracking_s, mapping_s=mapping_s,
+                             n_gaussians=len(active),
+                             loop_report=self.loop_reports[-1] if new_submap and self.loop_reports and j > 0 else None)
+        self.results.append(result)
+        return result
+
+    def _start_submap(self, j: int, c2w: np.ndarray) -> None:
+        T = np.array(self.submaps[-1].T_correction) if self.submaps else np.eye(4)
+        self.submaps.append(Submap(id=len(self.submaps), T_correction=T, first_frame=j))
+        self.mapper.reset_cache()
+
+    def _finish_active(self) -> None:
+        sm = self.submaps[-1]
+        sm.finish(self.cfg.submaps.max_keyframe_side)
+        self.mapper.reset_cache()
+        if self.loop_closer is not None:
+            report = self.loop_closer.on_submap_finished(sm)
+            self.loop_reports.append(report)
+            self._apply_corrections(report)
+
+    def finish(self) -> None:
+        """End of sequence: finish the active submap (Gaussians to the host, loop closer run)."""
+        if self.submaps and not self.submaps[-1].finished:
+            self._finish_active()
+
+    # ----------------------------------------------------------------------------- whole runs
+    def run(self, dataset, progress=None) -> list[FrameResult]:
+        """Step through ``dataset`` (an iterable of Frames); ``progress(result)`` is called after each
+        frame. Finishes the last submap at the end. Returns the FrameResults."""
+        for frame in dataset:
+            r = self.step(frame)
+            if progress is not None:
+                progress(r)
+        self.finish()
+        return self.results
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(timestamps (N,), c2w (N,4,4)) of all frames so far, loop corrections applied."""
+        ts = np.array([r.timestamp for r in self.results], dtype=np.float64)
+        if not self._local_c2w:
+            return ts, np.zeros((0, 4, 4))
+        c2w = np.stack([self.submaps[s].T_correction @ T for s, T in zip(self._frame_submap, self._local_c2w)])
+        return ts, c2w
+
+    @property
+    def timings(self) -> dict:
+        """Per-frame tracking seconds and per-keyframe mapping seconds."""
+        return {"tracking_s": [r.tracking_s for r in self.results if r.index != self.results[0].index],
+                "mapping_s": [r.mapping_s for r in self.results if r.is_keyframe]}
+
+    # ------------------------------------------------------------------------------ evaluation
+    def evaluate_keyframes(self) -> list[dict]:
+        """Render every stored keyframe from its submap; per keyframe: id, psnr, ssim, depth_l1 (m).
+        Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
+        from lsw.kernels import Camera, Gaussians, ssim_value
+        from lsw.kernels.render import render
+        from lsw.geometry import invert_pose
+        rows = []
+        for sm in self.submaps:
+            host = sm.host_gaussians()
+            if len(host["means"]) == 0 or not sm.keyframe_ids:
+                continue
+            g = Gaussians.from_numpy(host["means"], host["log_scales"], host["quats"], host["opacity_logits"],
+                                     host["colors"], device=self.device)
+            for kf, c2w, rgb, depth in zip(sm.keyframe_ids, sm.keyframe_c2w, sm.keyframe_rgb, sm.keyframe_depth):
+                h, w = rgb.shape[:2]
+                s = w / self.intrinsics.width
+                it = self.intrinsics
+                cam = Camera(it.fx * s, it.fy * s, it.cx * s, it.cy * s, w, h, invert_pose(c2w))
+                out = render(g, cam)
+                col = np.clip(out.color.numpy(), 0, 1)
+                dep = out.depth.numpy()
+                mse = float(np.mean((col - rgb) ** 2))
+                psnr = float(10 * np.log10(1.0 / max(mse, 1e-12)))
+                ssim = float(ssim_value(out.color, wp.array(rgb, dtype=wp.vec3, device=self.device)))
+                valid = depth > 0
+                dl1 = float(np.mean(np.abs(dep[valid] - depth[valid]))) if valid.any() else float("nan")
+                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": psnr, "ssim": ssim, "depth_l1": dl1})
+        return rows

@@ -1,0 +1,197 @@
+#!/usr/bin/env python
+"""Benchmark of the lsw rasterizer (forward, backward, forward+backward) on a fixed random scene; writes JSON.
+
+Scene (seed fixed, so other renderers can be run on the same input): N Gaussians, means uniform in the view
+frustum at depth 1–5 m, log_scales U(ln 0.005, ln 0.03), random unit rotations, opacity U(0.1, 0.9) (stored as
+its logit), colours U(0, 1); camera at the origin looking down +z, fx = fy = 0.8·W, principal point at the
+image centre. Backward is seeded with unit gradients on colour, depth and alpha.
+
+    python scripts/bench_kernels.py --device cpu --sizes 320x240 --n 20000 --out bench_cpu.json
+    python scripts/bench_kernels.py --device cuda:0 --sizes 640x480,1200x680 --n 20000,100000,300000,1000000 --graph
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import warp as wp
+
+
+def make_scene(n: int, width: int, height: int, seed: int = 0):
+    """Host arrays of the benchmark scene (see module doc) and the intrinsics (fx, fy, cx, cy)."""
+    rng = np.random.default_rng(seed)
+    fx = fy = 0.8 * width
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    z = rng.uniform(1.0, 5.0, n)
+    u = rng.uniform(0.0, width - 1.0, n)
+    v = rng.uniform(0.0, height - 1.0, n)
+    means = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    log_scales = rng.uniform(np.log(0.005), np.log(0.03), (n, 3))
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    opacity = rng.uniform(0.1, 0.9, n)
+    opacity_logits = np.log(opacity / (1.0 - opacity))
+    colors = rng.uniform(0.0, 1.0, (n, 3))
+    return dict(means=means, log_scales=log_scales, quats=q, opacity_logits=opacity_logits, colors=colors), \
+        (fx, fy, cx, cy)
+
+
+def _peak_reset(device):
+    if device.is_cuda:
+        wp.synchronize_device(device)
+        if hasattr(wp, "reset_mempool_used_mem_high"):
+            wp.reset_mempool_used_mem_high(device)
+        return wp.get_mempool_used_mem_current(device) if hasattr(wp, "get_mempool_used_mem_current") else 0
+    tracemalloc.start()
+    return 0
+
+
+def _peak_read(device, base):
+    if device.is_cuda:
+        wp.synchronize_device(device)
+        if hasattr(wp, "get_mempool_used_mem_high"):
+            return int(wp.get_mempool_used_mem_high(device))
+        return -1
+    _, peak = tracemalloc.get_traced_memory()   # CPU Warp allocations are not traced by Python: see note
+    tracemalloc.stop()
+    return int(peak)
+
+
+def bench_case(device, width, height, n, repeat, graph, seed=0):
+    from lsw.kernels import Camera, Gaussians, Renderer
+
+    host, (fx, fy, cx, cy) = make_scene(n, width, height, seed)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    mem_base = _peak_reset(device)
+    g = Gaussians.from_numpy(**host, device=device, requires_grad=True)
+    cam = Camera(fx, fy, cx, cy, width, height, np.eye(4))
+    renderer = Renderer(device)
+    ones3 = wp.array(np.ones((height, width, 3), np.float32), dtype=wp.vec3, device=device)
+    ones1 = wp.array(np.ones((height, width), np.float32), dtype=float, device=device)
+
+    def fwd_bwd():
+        tape = wp.Tape()
+        with tape:
+            out = renderer(g, cam)
+        wp.copy(out.color.grad, ones3)
+        wp.copy(out.depth.grad, ones1)
+        wp.copy(out.alpha.grad, ones1)
+        tape.backward()
+        return tape, out
+
+    # warm-up (first use compiles the module if it is not cached)
+    t0 = time.perf_counter()
+    tape, out = fwd_bwd()
+    wp.synchronize_device(device)
+    first_ms = (time.perf_counter() - t0) * 1e3
+    g.zero_grad()
+
+    fwd, bwd, both = [], [], []
+    for _ in range(repeat):
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        out = renderer(g, cam)
+        wp.synchronize_device(device)
+        fwd.append((time.perf_counter() - t0) * 1e3)
+
+        tape = wp.Tape()
+        with tape:
+            out = renderer(g, cam)
+        wp.copy(out.color.grad, ones3)
+        wp.copy(out.depth.grad, ones1)
+        wp.copy(out.alpha.grad, ones1)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        tape.backward()
+        wp.synchronize_device(device)
+        bwd.append((time.perf_counter() - t0) * 1e3)
+        tape.zero()
+
+        t0 = time.perf_counter()
+        tape, out = fwd_bwd()
+        wp.synchronize_device(device)
+        both.append((time.perf_counter() - t0) * 1e3)
+        tape.zero()
+
+    graph_bwd = None
+    if graph and device.is_cuda:
+        # the forward reads the intersection count on the host, so only the backward launch sequence is
+        # captured (replayed on the buffers of the last forward)
+        tape = wp.Tape()
+        with tape:
+            out = renderer(g, cam)
+        wp.copy(out.color.grad, ones3)
+        wp.copy(out.depth.grad, ones1)
+        wp.copy(out.alpha.grad, ones1)
+        with wp.ScopedCapture(device) as cap:
+            tape.backward()
+        times = []
+        for _ in range(repeat):
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            wp.capture_launch(cap.graph)
+            wp.synchronize_device(device)
+            times.append((time.perf_counter() - t0) * 1e3)
+        graph_bwd = float(np.median(times))
+
+    peak = _peak_read(device, mem_base)
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return dict(width=width, height=height, n=n, intersections=int(out.n_intersections),
+                forward_ms=float(np.median(fwd)), backward_ms=float(np.median(bwd)),
+                forward_backward_ms=float(np.median(both)), backward_graph_ms=graph_bwd,
+                first_use_ms=first_ms,
+                peak_device_mem_bytes=peak if device.is_cuda else None,
+                peak_rss_delta_bytes=None if device.is_cuda else int((rss1 - rss0) * 1024),
+                repeat=repeat)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--sizes", default="640x480,1200x680")
+    ap.add_argument("--n", default="20000,100000,300000,1000000")
+    ap.add_argument("--repeat", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--graph", action="store_true", help="also time a CUDA-graph replay of the backward")
+    ap.add_argument("--out", default="bench_kernels.json")
+    args = ap.parse_args(argv)
+
+    wp.config.quiet = True
+    t0 = time.perf_counter()
+    wp.init()
+    device = wp.get_device(args.device)
+    import lsw.kernels.render  # noqa: F401  (registers the rasterizer kernels)
+    t1 = time.perf_counter()
+    wp.load_module("lsw_raster", device=device)
+    compile_ms = (time.perf_counter() - t1) * 1e3
+    sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",") if s]
+    ns = [int(x) for x in args.n.split(",") if x]
+    results = []
+    for (w, h) in sizes:
+        for n in ns:
+            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed)
+            results.append(r)
+            print(f"{w}x{h} N={n:>8}: fwd {r['forward_ms']:8.2f} ms  bwd {r['backward_ms']:8.2f} ms  "
+                  f"fwd+bwd {r['forward_backward_ms']:8.2f} ms  isect {r['intersections']}", flush=True)
+    doc = dict(device=str(device), device_name=getattr(device, "name", str(device)), warp=wp.__version__,
+               python=sys.version.split()[0], platform=platform.platform(), cpu_count=os.cpu_count(),
+               module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,
+               note="median ms over --repeat; first_use_ms = first forward+backward of a case; module_load_ms "
+                    "= compile (or cache load) of the rasterizer module; CPU memory = max-RSS delta")
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=2)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,291 @@
+"""3DGS registration: fusion of relative-pose estimates, information matrix, exposure kernel, and
+end-to-end submap registration with the Warp renderer on a tiny textured scene (CPU)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
+from lsw.slam.registration import (RegistrationConfig, fuse_estimates, information_matrix,
+                                   select_keyframe_pairs)
+
+
+def _perturb(T, rng, rot_sigma, trans_sigma):
+    xi = np.concatenate([rng.normal(0, trans_sigma, 3), rng.normal(0, rot_sigma, 3)])
+    return se3_exp(xi) @ T
+
+
+# ------------------------------------------------------------------------------ fuse_estimates
+def test_fuse_estimates_exact_and_inverted(rng):
+    T = make_pose(so3_exp([0.02, -0.04, 0.03]), [0.04, -0.01, 0.03])
+    Ts = np.stack([T, T, invert_pose(T), invert_pose(T)])
+    out = fuse_estimates(Ts, [0.1, 0.2, 0.3, 0.4], [1, "PQ", -1, "QP"])
+    assert np.allclose(out, T, atol=1e-12)
+
+
+def test_fuse_estimates_weights_downweight_bad_estimate(rng):
+    T = make_pose(so3_exp([0.03, 0.01, -0.05]), [0.05, 0.02, -0.03])
+    good = [_perturb(T, rng, 1e-3, 1e-3) for _ in range(3)]
+    bad = _perturb(T, rng, 0.2, 0.3)            # ~10°, ~0.5 m off
+    Ts = np.stack([good[0], invert_pose(good[1]), good[2], invert_pose(bad)])
+    dirs = ["PQ", "QP", "PQ", "QP"]
+    fused = fuse_estimates(Ts, [0.01, 0.012, 0.011, 10.0], dirs)
+    assert rotation_angle_deg(fused[:3, :3].T @ T[:3, :3]) < 0.2
+    assert np.linalg.norm(fused[:3, 3] - T[:3, 3]) < 0.005
+    equal = fuse_estimates(Ts, [1.0, 1.0, 1.0, 1.0], dirs)      # the bad one now pulls it away
+    assert np.linalg.norm(equal[:3, 3] - T[:3, 3]) > 0.02
+    # a non-finite residual means weight 0
+    assert np.allclose(fuse_estimates(Ts, [0.01, 0.012, 0.011, np.inf], dirs), fused, atol=1e-3)
+
+
+def test_fuse_estimates_rotation_is_weighted_chordal_mean(rng):
+    T = make_pose(so3_exp([0.3, -0.2, 0.1]), [0.0, 0.0, 0.0])
+    Ts = np.stack([_perturb(T, rng, 0.05, 0.01) for _ in range(4)])
+    eps = np.array([0.1, 0.3, 0.2, 0.5])
+    R = fuse_estimates(Ts, eps, [1, 1, 1, 1])[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
+
+    def cost(Rc):
+        return sum((1.0 / e) * np.sum((Rc - Ti[:3, :3]) ** 2) for e, Ti in zip(eps, Ts))
+
+    c0 = cost(R)
+    for _ in range(20):
+        assert cost(so3_exp(rng.normal(0, 1e-3, 3)) @ R) >= c0 - 1e-12
+
+
+def test_fuse_estimates_rejects_bad_input():
+    with pytest.raises(ValueError):
+        fuse_estimates(np.eye(4)[None], [np.nan], [1])
+    with pytest.raises(ValueError):
+        fuse_estimates(np.eye(4)[None], [0.1], ["XY"])
+    with pytest.raises(ValueError):
+        fuse_estimates(np.eye(4)[None], [0.1, 0.2], [1])
+
+
+# ------------------------------------------------------------------------------ information_matrix
+def _numeric_hessian(f, h=1e-4):
+    H = np.zeros((6, 6))
+    for a in range(6):
+        for b in range(6):
+            ea, eb = np.eye(6)[a] * h, np.eye(6)[b] * h
+            H[a, b] = (f(ea + eb) - f(ea - eb) - f(-ea + eb) + f(-ea - eb)) / (4 * h * h)
+    return H
+
+
+@pytest.mark.parametrize("frame", ["P", "Q"])
+def test_information_matrix_is_gauss_newton_hessian(rng, frame):
+    T = make_pose(so3_exp([0.02, 0.01, -0.03]), [0.03, -0.02, 0.01])
+    Q = rng.uniform(-1, 1, (200, 3)) + np.array([0.0, 0.0, 2.0])
+    P = (Q - T[:3, 3]) @ T[:3, :3]               # P = T⁻¹ Q: exact correspondences
+    info, n = information_matrix(P, Q, T, max_distance=1e-3, frame=frame)
+    assert n == 200
+    assert np.allclose(info, info.T) and np.linalg.eigvalsh(info).min() > 0
+    if frame == "P":   # right perturbation of T_PQ: residual T·Exp(δ)·p − T·p (norm = Exp(δ)p − p)
+        def f(d):
+            return 0.5 * np.sum(((P @ se3_exp(d)[:3, :3].T + se3_exp(d)[:3, 3]) - P) ** 2)
+    else:              # left perturbation in Q's frame: Exp(δ)·q − q
+        def f(d):
+            return 0.5 * np.sum(((Q @ se3_exp(d)[:3, :3].T + se3_exp(d)[:3, 3]) - Q) ** 2)
+    assert np.allclose(_numeric_hessian(f), info, rtol=1e-4, atol=1e-3)
+
+
+def test_information_matrix_null_space_and_distance(rng):
+    c = np.array([0.3, -0.2, 1.5])
+    d = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    line = c + rng.uniform(-1, 1, (50, 1)) * d
+    info, n = information_matrix(line, line, np.eye(4), 1e-3)
+    w, V = np.linalg.eigh(info)
+    assert n == 50 and w[0] < 1e-9 * w[-1] and w[1] > 1e-6 * w[-1]          # rank 5
+    null = np.concatenate([np.cross(c, d), d])    # rotation about the line: (c × d, d)
+    assert np.linalg.norm(info @ null) < 1e-9 * np.linalg.norm(info)
+    one = np.tile(c, (5, 1))                      # one point: any rotation about it, rank 3
+    w = np.linalg.eigvalsh(information_matrix(one, one, np.eye(4), 1e-3)[0])
+    assert np.sum(w < 1e-9 * w[-1]) == 3
+    plane = np.c_[rng.uniform(-1, 1, (80, 2)), np.zeros(80)]    # point-to-point: a plane fixes all 6
+    w = np.linalg.eigvalsh(information_matrix(plane, plane, np.eye(4), 1e-3)[0])
+    assert w[0] > 1e-3 * w[-1]
+    # correspondences beyond max_distance are dropped; subsampling scales the matrix
+    far = plane + np.array([0.0, 0.0, 0.1])
+    assert information_matrix(far, plane, np.eye(4), 0.05) == (pytest.approx(np.zeros((6, 6))), 0)
+    full, nf = information_matrix(plane, plane, np.eye(4), 1e-3)
+    sub, ns = information_matrix(plane, plane, np.eye(4), 1e-3, max_points=40)
+    assert ns == 40 and sub[0, 0] == pytest.approx(full[0, 0])
+
+
+# ------------------------------------------------------------------------------ pair selection
+def test_select_keyframe_pairs_descriptors_and_poses(rng):
+    dP = rng.normal(size=(4, 16))
+    dQ = rng.normal(size=(5, 16))
+    dQ[3] = dP[1] + 0.01 * rng.normal(size=16)
+    dQ[0] = dP[2] + 0.05 * rng.normal(size=16)
+    dQ[4] = dP[1] + 0.02 * rng.normal(size=16)    # second match of P[1]: reused only if needed
+    poses = np.stack([np.eye(4)] * 5)
+    pairs = select_keyframe_pairs(dP, dQ, poses[:4], poses, k=2)
+    assert [(a, b) for a, b, _ in pairs] == [(1, 3), (2, 0)]
+    posesP = np.stack([make_pose(np.eye(3), [x, 0, 0]) for x in (0.0, 1.0, 2.0)])
+    posesQ = np.stack([make_pose(np.eye(3), [x, 0.05, 0]) for x in (2.0, 5.0, 0.1)])
+    pairs = select_keyframe_pairs(None, None, posesP, posesQ, k=2)
+    assert [(a, b) for a, b, _ in pairs] == [(2, 0), (0, 2)]
+    assert len(select_keyframe_pairs(None, None, posesP[:1], posesQ[:1], k=2)) == 1
+
+
+def test_registration_config_presets():
+    c = RegistrationConfig.preset("synthetic", iterations=7)
+    assert (c.lr_rotation, c.lr_translation, c.lr_exposure, c.iterations) == (0.003, 0.001, 0.1, 7)
+    assert RegistrationConfig().top_k == 2
+    with pytest.raises(ValueError):
+        RegistrationConfig.preset("nope")
+
+
+# ------------------------------------------------------------------------------ exposure kernel
+def test_apply_exposure_forward_and_adjoint_match_finite_differences(rng, device):
+    import warp as wp
+
+    from lsw.kernels.exposure import apply_exposure
+
+    H, W = 6, 9
+    c = rng.random((H, W, 3)).astype(np.float32)
+    p = (0.3 * rng.standard_normal(6)).astype(np.float32)
+    tgt = rng.random((H, W, 3))
+    wgt = rng.random((H, W, 3))
+
+    def f(cc, pp):  # float64 reference: a weighted squared error of the exposed image
+        return float(np.sum(wgt * (np.exp(pp[:3]) * cc + pp[3:] - tgt) ** 2))
+
+    col = wp.array(c, dtype=wp.vec3, device=device, requires_grad=True)
+    par = wp.array(p, dtype=float, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = apply_exposure(col, par)
+    o = out.numpy()
+    assert np.allclose(o, np.exp(p[:3]) * c + p[3:], atol=1e-6)
+    tape.backward(grads={out: wp.array((2 * wgt * (o - tgt)).astype(np.float32), dtype=wp.vec3,
+                                       device=device)})
+    h = 1e-3
+    num_p = np.array([(f(c, p + h * e) - f(c, p - h * e)) / (2 * h) for e in np.eye(6)])
+    assert np.allclose(par.grad.numpy(), num_p, rtol=1e-3, atol=1e-3)
+    num_c = np.zeros((H, W, 3))
+    for idx in np.ndindex(c.shape):
+        e = np.zeros_like(c, dtype=np.float64)
+        e[idx] = h
+        num_c[idx] = (f(c + e, p) - f(c - e, p)) / (2 * h)
+    assert np.allclose(col.grad.numpy(), num_c, rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError):
+        apply_exposure(col, wp.zeros(5, dtype=float, device=device))
+
+
+def test_alpha_weight_and_keep_best(device):
+    import warp as wp
+
+    from lsw.kernels.exposure import alpha_weight, keep_best
+
+    alpha = wp.array(np.array([[0.5, 1.0], [0.2, 0.0]], np.float32), dtype=float, device=device)
+    depth = wp.array(np.array([[1.0, 0.0], [2.0, 1.0]], np.float32), dtype=float, device=device)
+    out = wp.zeros((2, 2), dtype=float, device=device)
+    assert np.allclose(alpha_weight(alpha, depth, out, power=3.0).numpy(), [[0.125, 0.0], [0.008, 0.0]])
+    assert np.allclose(alpha_weight(alpha, depth, out, power=0.0, min_alpha=0.3).numpy(),
+                       [[1.0, 0.0], [0.0, 0.0]])
+    best_loss = wp.array([np.inf], dtype=float, device=device)
+    best_a, best_b = wp.zeros(6, dtype=float, device=device), wp.zeros(6, dtype=float, device=device)
+    for value, tag in ((2.0, 1.0), (1.0, 2.0), (np.nan, 3.0), (1.5, 4.0)):
+        loss = wp.array([value], dtype=float, device=device)
+        a = wp.full(6, tag, dtype=float, device=device)
+        keep_best(loss, a, a, best_loss, best_a, best_b)
+    assert best_loss.numpy()[0] == 1.0 and np.all(best_a.numpy() == 2.0) and np.all(best_b.numpy() == 2.0)
+
+
+# ------------------------------------------------------------------------------ end to end
+# A room corner (back wall z = 2.5, floor y = 1, left wall x = -1.6; OpenCV axes, y down) with a smooth
+# colour texture. Submaps are Gaussians on a grid over these planes; keyframes are exact ray casts.
+_PLANES = [  # (normal axis, offset, (axis u, range), (axis v, range))
+    (2, 2.5, (0, (-1.6, 1.6)), (1, (-1.2, 1.0))),
+    (1, 1.0, (0, (-1.6, 1.6)), (2, (0.6, 2.5))),
+    (0, -1.6, (2, (0.6, 2.5)), (1, (-1.2, 1.0))),
+]
+_FX, _W, _H = 44.0, 64, 48
+
+
+def _texture(x):
+    """Colour (…,3) in [0.1, 0.9] of world points x (…,3): low-frequency sinusoids."""
+    r = 0.5 + 0.2 * np.sin(2.1 * x[..., 0] + 1.3 * x[..., 1] + 0.5) + 0.15 * np.sin(3.7 * x[..., 2] - 1.1 * x[..., 0])
+    g = 0.5 + 0.2 * np.sin(1.7 * x[..., 1] - 2.9 * x[..., 2] + 1.0) + 0.15 * np.cos(4.1 * x[..., 0] + 0.3)
+    b = 0.5 + 0.25 * np.cos(2.5 * x[..., 0] + 2.2 * x[..., 2] - 0.7 * x[..., 1])
+    return np.clip(np.stack([r, g, b], axis=-1), 0.1, 0.9)
+
+
+def _scene_gaussians(spacing, offset):
+    from lsw.geometry import rotmat_to_quat
+
+    means, quats = [], []
+    for axis, off, (ua, (u0, u1)), (va, (v0, v1)) in _PLANES:
+        us = np.arange(u0 + offset * spacing, u1, spacing)
+        vs = np.arange(v0 + offset * spacing, v1, spacing)
+        U, V = np.meshgrid(us, vs, indexing="ij")
+        m = np.zeros((U.size, 3))
+        m[:, axis], m[:, ua], m[:, va] = off, U.ravel(), V.ravel()
+        R = np.zeros((3, 3))                      # local z → plane normal
+        R[ua, 0], R[va, 1], R[axis, 2] = 1.0, 1.0, 1.0
+        if np.linalg.det(R) < 0:
+            R[:, 0] *= -1
+        means.append(m)
+        quats.append(np.tile(rotmat_to_quat(R), (len(m), 1)))
+    means = np.concatenate(means)
+    n = len(means)
+    return {"means": means.astype(np.float32),
+            "log_scales": np.tile(np.log([0.6 * spacing, 0.6 * spacing, 0.004]), (n, 1)).astype(np.float32),
+            "quats": np.concatenate(quats).astype(np.float32),
+            "opacity_logits": np.full(n, 4.0, np.float32),
+            "colors": _texture(means).astype(np.float32)}
+
+
+def _raycast(c2w):
+    """Exact RGB-D image of the planes seen from c2w: rgb (H,W,3), depth (H,W) (z in the camera)."""
+    v, u = np.mgrid[0:_H, 0:_W].astype(np.float64)
+    d_cam = np.stack([(u - (_W - 1) / 2) / _FX, (v - (_H - 1) / 2) / _FX, np.ones_like(u)], -1)
+    d = d_cam @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    best = np.full((_H, _W), np.inf)
+    for axis, off, (ua, (u0, u1)), (va, (v0, v1)) in _PLANES:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (off - o[axis]) / d[..., axis]
+        x = o + t[..., None] * d
+        inside = (t > 0) & (x[..., ua] >= u0) & (x[..., ua] <= u1) & (x[..., va] >= v0) & (x[..., va] <= v1)
+        best = np.where(inside & (t < best), t, best)
+    hit = np.isfinite(best)
+    x = o + np.where(hit, best, 0.0)[..., None] * d
+    rgb = np.where(hit[..., None], _texture(x), 0.0).astype(np.float32)
+    return rgb, np.where(hit, best, 0.0).astype(np.float32)       # d_cam has z = 1: t is the depth
+
+
+def _look(position, yaw_deg, pitch_deg):
+    R = so3_exp([0.0, np.radians(yaw_deg), 0.0]) @ so3_exp([np.radians(pitch_deg), 0.0, 0.0])
+    return make_pose(R, position)
+
+
+def _render_keyframe(g, c2w, device):
+    """RGB-D keyframe as a perfectly fitted submap would reproduce it: the render of its own Gaussians
+    (depth = accumulated depth where alpha > 0.5, else invalid)."""
+    from lsw.kernels import Camera, Gaussians
+    from lsw.kernels.render import render
+
+    G = Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"],
+                             device=device)
+    out = render(G, Camera.from_c2w(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H, c2w))
+    alpha = out.alpha.numpy()
+    return out.color.numpy(), np.where(alpha > 0.5, out.depth.numpy(), 0.0).astype(np.float32)
+
+
+def _submap(sid, gaussians_true, kf_true, T_local_from_true, device):
+    """A Submap whose local frame is T_local_from_true · (true frame)."""
+    from lsw.geometry import quat_multiply, rotmat_to_quat
+    from lsw.slam.submap import Submap
+
+    R, t = T_local_from_true[:3, :3], T_local_from_true[:3, 3]
+    g = dict(gaussians_true)
+    g["means"] = (gaussians_true["means"] @ R.T + t).astype(np.float32)
+    g["quats"] = quat_multiply(rotmat_to_quat(R), gaussians_true["quats"]).astype(np.float32)
+    s = Submap(id=sid, gaussians=g)
+    for k, c2w in enumerate(kf_true):
+        rgb, depth = _render_keyframe(gaussians_true, c2w, device)
+        s.add_keyframe(k, T_local_from_true @ c2w, rgb, depth)
+    return s

@@ -1,0 +1,129 @@
+"""Submap trigger, expansion sampling, and a short end-to-end SLAM run with outputs."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from lsw.geometry import make_pose, so3_exp
+from lsw.io.config import load_config
+from lsw.slam.mapping import backproject, expansion_candidates, sample_new_gaussians
+from lsw.slam.submap import Submap, downscale_depth, should_start_new_submap
+
+
+class _Intr:
+    fx = fy = 50.0
+    cx, cy, width, height = 31.5, 23.5, 64, 48
+
+
+def test_motion_trigger_thresholds():
+    cfg = load_config("tum").submaps
+    sm = Submap(id=0)
+    assert not should_start_new_submap(sm, np.eye(4), 5, cfg)          # no keyframe yet
+    sm.add_keyframe(0, np.eye(4), np.zeros((2, 2, 3), np.float32), np.zeros((2, 2), np.float32))
+    assert not should_start_new_submap(sm, make_pose(np.eye(3), [0.3, 0.3, 0.0]), 10, cfg)   # 0.42 m
+    assert should_start_new_submap(sm, make_pose(np.eye(3), [0.4, 0.35, 0.0]), 10, cfg)      # 0.53 m
+    assert not should_start_new_submap(sm, make_pose(so3_exp([0, math.radians(45), 0]), [0, 0, 0]), 10, cfg)
+    assert should_start_new_submap(sm, make_pose(so3_exp([0, math.radians(55), 0]), [0, 0, 0]), 10, cfg)
+
+
+def test_interval_trigger():
+    cfg = load_config("scannet").submaps
+    sm = Submap(id=0, first_frame=10)
+    sm.add_keyframe(10, np.eye(4), np.zeros((2, 2, 3), np.float32), np.zeros((2, 2), np.float32))
+    far = make_pose(np.eye(3), [5.0, 0, 0])
+    assert not should_start_new_submap(sm, far, 59, cfg)     # motion is ignored
+    assert should_start_new_submap(sm, np.eye(4), 60, cfg)
+
+
+def test_finish_moves_to_host_and_downsamples():
+    sm = Submap(id=3, gaussians={"means": np.zeros((2, 3), np.float32), "log_scales": np.zeros((2, 3), np.float32),
+                                 "quats": np.zeros((2, 4), np.float32), "opacity_logits": np.zeros(2, np.float32),
+                                 "colors": np.zeros((2, 3), np.float32)})
+    d = np.arange(48 * 64, dtype=np.float32).reshape(48, 64)
+    sm.add_keyframe(0, np.eye(4), np.ones((48, 64, 3), np.float32), d)
+    sm.finish(max_side=32)
+    assert sm.finished and len(sm) == 2
+    assert sm.keyframe_rgb[0].shape == (24, 32, 3) and sm.keyframe_depth[0].shape == (24, 32)
+    np.testing.assert_array_equal(sm.keyframe_depth[0], downscale_depth(d, 2))
+    assert sm.keyframe_scale == 0.5
+
+
+def test_backproject_inverts_projection():
+    depth = np.full((48, 64), 2.0, np.float32)
+    c2w = make_pose(so3_exp([0.1, 0.2, 0.0]), [0.5, 0.0, 1.0])
+    pix = np.array([0, 63, 48 * 64 - 1, 24 * 64 + 31])
+    pts = backproject(depth, _Intr, c2w, pix)
+    cam = (pts - c2w[:3, 3]) @ c2w[:3, :3]
+    u = cam[:, 0] / cam[:, 2] * _Intr.fx + _Intr.cx
+    v = cam[:, 1] / cam[:, 2] * _Intr.fy + _Intr.cy
+    np.testing.assert_allclose(u, pix % 64, atol=1e-6)
+    np.testing.assert_allclose(v, pix // 64, atol=1e-6)
+    np.testing.assert_allclose(cam[:, 2], 2.0, atol=1e-6)
+
+
+def test_expansion_candidates():
+    depth = np.full((4, 4), 1.0, np.float32)
+    depth[0, 0] = 0.0
+    alpha = np.ones((4, 4), np.float32)
+    alpha[1, 1] = 0.5                      # low alpha
+    rdepth = depth + 0.001
+    rdepth[2, 2] = 3.0                     # gross depth error
+    c = expansion_candidates(depth, alpha, rdepth, 0.98, 40.0)
+    assert set(c.tolist()) == {5, 10}
+    assert set(expansion_candidates(depth, None, None, 0.98, 40.0).tolist()) == set(range(1, 16))
+
+
+def test_sampling_respects_rho_and_count(rng):
+    cfg = load_config("tum").mapping
+    h, w = 48, 64
+    depth = rng.uniform(1.0, 1.5, (h, w)).astype(np.float32)
+    rgb = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+    c2w = np.eye(4)
+    all_pts = backproject(depth, _Intr, c2w, np.arange(h * w))
+    existing = all_pts[::7].astype(np.float32) + 0.002   # existing means near every 7th pixel
+    cand = np.arange(h * w)
+    new = sample_new_gaussians(rgb, depth, _Intr, c2w, existing, cand, 500, cfg, rng)
+    n = len(new["means"])
+    assert 0 < n <= 500
+    d, _ = cKDTree(existing).query(new["means"])
+    assert np.all(d >= cfg.min_distance - 1e-6)
+    s = np.exp(new["log_scales"])
+    assert np.all((s >= cfg.min_scale - 1e-9) & (s <= cfg.max_scale + 1e-9))
+    np.testing.assert_allclose(1 / (1 + np.exp(-new["opacity_logits"])), 0.5, atol=1e-6)
+    np.testing.assert_array_equal(new["quats"], np.tile([1, 0, 0, 0], (n, 1)))
+    # colours are the pixel colours of the sampled points
+    idx = cKDTree(all_pts).query(new["means"])[1]
+    np.testing.assert_allclose(new["colors"], rgb.reshape(-1, 3)[idx], atol=1e-6)
+    # all candidates (−1) with no existing Gaussians
+    new_all = sample_new_gaussians(rgb, depth, _Intr, c2w, np.zeros((0, 3), np.float32), cand, -1, cfg, rng)
+    assert len(new_all["means"]) == h * w
+
+
+def test_short_slam_run_writes_outputs(tmp_path, device):
+    pytest.importorskip("lsw.kernels.render")
+    synth = pytest.importorskip("lsw.io.synthetic")
+    from lsw.cli import main
+    scene = synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0)
+    out = tmp_path / "run"
+    rc = main(["run", str(scene), "--config", "demo", "--device", device, "--out", str(out), "--no-progress",
+               "--max-frames", "8", "--set", "tracking.iterations=10", "--set", "mapping.iterations=8",
+               "--set", "mapping.new_submap_iterations=15", "--set", "mapping.keyframe_every=4"])
+    assert rc == 0
+    from lsw.io.trajectory import read_tum_trajectory
+    ts, c2w = read_tum_trajectory(out / "trajectory.txt")
+    assert c2w.shape == (8, 4, 4) and np.all(np.isfinite(c2w))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 8 and m["keyframes"] == 2 and m["ate"]["rmse"] < 0.05
+    assert m["keyframe_render"]["psnr"] > 15
+    plys = sorted((out / "submaps").glob("*.ply"))
+    assert plys
+    from lsw.io.ply import read_gaussians_ply
+    g = read_gaussians_ply(plys[0])
+    assert len(g["means"]) > 0 and np.all(np.isfinite(g["means"]))
+    assert (out / "trajectory.png").stat().st_size > 1000
+    # a non-empty --out is refused
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 1

@@ -1,0 +1,83 @@
+"""Tracking: constant-motion init, inlier mask, pose recovery on a tiny rendered scene."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
+from lsw.slam.tracking import constant_motion, inlier_mask
+
+
+def test_constant_motion_extrapolates_one_step():
+    T0 = make_pose(so3_exp(np.array([0.1, -0.2, 0.05])), np.array([0.3, 0.1, -0.2]))
+    step = se3_exp(np.array([0.02, -0.01, 0.03, 0.01, 0.02, -0.015]))
+    T1 = T0 @ step
+    T2 = constant_motion(T1, T0)
+    # T2 = T1 T0^-1 T1 : the world-frame motion T1 T0^-1 applied again
+    np.testing.assert_allclose(T2, T1 @ invert_pose(T0) @ T1, atol=1e-12)
+    # no second pose: stay
+    np.testing.assert_allclose(constant_motion(T1, None), T1)
+    # pure translation along x keeps going
+    A, B = make_pose(np.eye(3), [0, 0, 0]), make_pose(np.eye(3), [0.1, 0, 0])
+    np.testing.assert_allclose(constant_motion(B, A)[:3, 3], [0.2, 0, 0], atol=1e-12)
+
+
+def test_inlier_mask_drops_gross_errors_and_invalid_depth():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 2, (48, 64)).astype(np.float32)
+    depth[0, :10] = 0.0
+    rendered = depth + rng.normal(0, 0.001, depth.shape).astype(np.float32)
+    rendered[5, 5] = depth[5, 5] + 1.0   # gross outlier
+    m = inlier_mask(rendered, depth, 50.0)
+    assert m[5, 5] == 0 and m[0, :10].sum() == 0
+    assert m.sum() >= depth.size - 12
+    assert inlier_mask(rendered, np.zeros_like(depth), 50.0).sum() == 0
+
+
+def _scene(rng, n=2500):
+    """Textured back wall (z≈2), a box in front (z≈1.3), floor: enough structure for 6-DoF."""
+    wall = np.stack([rng.uniform(-1.6, 1.6, n), rng.uniform(-1.2, 1.2, n), 2.0 + 0.02 * rng.normal(size=n)], 1)
+    m = n // 3
+    box = np.stack([rng.uniform(-0.4, 0.2, m), rng.uniform(-0.3, 0.3, m), rng.uniform(1.2, 1.4, m)], 1)
+    floor = np.stack([rng.uniform(-1.5, 1.5, m), np.full(m, 0.8), rng.uniform(0.8, 2.0, m)], 1)
+    means = np.concatenate([wall, box, floor]).astype(np.float32)
+    k = len(means)
+    colors = rng.uniform(0, 1, (k, 3)).astype(np.float32)
+    colors[: n] = np.where((np.floor(wall[:, :1] * 4) + np.floor(wall[:, 1:2] * 4)) % 2 == 0, 0.9, 0.15) * \
+        np.array([1.0, 0.6, 0.3], np.float32)
+    return dict(means=means, log_scales=np.full((k, 3), np.log(0.05), np.float32),
+                quats=np.tile(np.array([1, 0, 0, 0], np.float32), (k, 1)),
+                opacity_logits=np.full(k, 2.0, np.float32), colors=colors)
+
+
+def test_tracking_recovers_small_perturbation(device, rng):
+    wp = pytest.importorskip("warp")
+    kernels = pytest.importorskip("lsw.kernels.render")
+    from lsw.io.config import load_config
+    from lsw.io.types import Intrinsics
+    from lsw.kernels import Gaussians
+    from lsw.slam.tracking import Tracker
+
+    params = _scene(rng)
+    g = Gaussians.from_numpy(**params, device=device)
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    c2w_true = make_pose(so3_exp(np.array([0.02, -0.03, 0.01])), np.array([0.05, -0.02, 0.1]))
+    from lsw.kernels import Camera
+    from lsw.kernels.render import render
+    out = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w_true)))
+    rgb = out.color.numpy().astype(np.float32)
+    alpha = out.alpha.numpy()
+    depth = np.where(alpha > 0.5, out.depth.numpy() / np.maximum(alpha, 1e-6), 0.0).astype(np.float32)
+    assert (depth > 0).mean() > 0.9
+    # perturb by ~2 cm and ~1.5 degrees
+    c2w_init = c2w_true @ se3_exp(np.array([0.015, -0.01, 0.01, 0.015, -0.01, 0.02]))
+    cfg = load_config("tum", overrides=["tracking.iterations=80", "tracking.lambda_color=0.6"]).tracking
+    res = Tracker(cfg, intr, device).track(g, rgb, depth, c2w_init)
+    err0 = invert_pose(c2w_true) @ c2w_init
+    err = invert_pose(c2w_true) @ res.c2w
+    t0, r0 = np.linalg.norm(err0[:3, 3]), rotation_angle_deg(err0[:3, :3])
+    t1, r1 = np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3])
+    print("tracking err", t0, t1, r0, r1, res.loss, res.init_loss)
+    assert res.ok and np.all(np.isfinite(res.c2w))
+    assert res.loss < res.init_loss
+    assert t1 < 0.3 * t0 and r1 < 0.3 * r0, (t0, t1, r0, r1)
