@@ -1,7 +1,7 @@
 """Evaluation metrics (NumPy / SciPy only; trimesh imported lazily for mesh sampling).
 
 - Trajectories: ``associate`` (timestamps), ``umeyama_alignment``, ``ate`` (RMSE of positions
-  after rigid or Sim(3) alignment, metres), ``rpe`` (relative pose error per frame delta).
+  after rigid or Sim(3) alignment, metres), ``ate_tum_files``, ``rpe`` (relative pose error per frame delta).
 - Images: ``psnr`` (dB, images in [0,1]), ``ssim`` (11x11 Gaussian window, sigma 1.5, C1=0.01²,
   C2=0.03², equal to scikit-image's ``structural_similarity(gaussian_weights=True, sigma=1.5,
   use_sample_covariance=False, data_range=1, channel_axis=-1)``), ``depth_l1`` (metres, over
@@ -98,6 +98,19 @@ def ate(est_c2w, gt_c2w, sim3: bool = False, align: bool = True) -> dict:
     err = np.linalg.norm(aligned - gt, axis=1)
     return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
             "max": float(err.max()), "n": int(len(err)), "T_align": T, "scale": float(s)}
+
+
+def ate_tum_files(est_path, gt_path, max_dt: float = 0.08, sim3: bool = False) -> dict:
+    """ATE between two TUM trajectory files, poses associated by timestamp (``associate`` with
+    max_dt [s]). Returns ``ate``'s dict; ValueError naming the files if no pose pairs up."""
+    from lsw.io.trajectory import read_tum_trajectory
+
+    t_est, est = read_tum_trajectory(est_path)
+    t_gt, gt = read_tum_trajectory(gt_path)
+    ia, ib = associate(t_est, t_gt, max_dt=max_dt)
+    if len(ia) == 0:
+        raise ValueError(f"{est_path} and {gt_path}: no timestamps within {max_dt} s of each other")
+    return ate(est[ia], gt[ib], sim3=sim3)
 
 
 def rpe(est_c2w, gt_c2w, delta: int = 1) -> dict:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from lsw.geometry import make_pose, quat_to_rotmat, rigid_error, se3_exp
+from lsw.geometry import rigid_error, se3_exp
 from lsw.io.datasets import BadFrameError, detect_kind, open_dataset
 from lsw.io.types import Frame, Intrinsics
 
@@ -44,7 +44,8 @@ def _quat_xyzw(R):
 def make_tum(root, rng, n=5, yaml=True, w=W, h=H, gt=True, name_yaml=None):
     """TUM folder with n frames: rgb at t=1+0.1k, depth at +0.005 s, poses at +0.01 s."""
     root.mkdir(parents=True, exist_ok=True)
-    rgb_lines, depth_lines, gt_lines = ["# colour images", "# file: x"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+    rgb_lines, depth_lines = ["# colour images", "# file: x"], ["# depth"]
+    gt_lines = ["# timestamp tx ty tz qx qy qz qw"]
     rgbs, depths, poses = [], [], _poses(n)
     for k in range(n):
         t = 1.0 + 0.1 * k
@@ -297,7 +298,8 @@ def test_scannet(tmp_path, rng, caplog):
         (root / "pose").mkdir(exist_ok=True)
         np.savetxt(root / "pose" / f"{k}.txt", P)
     (root / "intrinsic").mkdir()
-    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", [[60, 0, 31.5, 0], [0, 62, 23.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    K_color = [[60, 0, 31.5, 0], [0, 62, 23.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", K_color)
     assert detect_kind(root) == "scannet"
     with caplog.at_level(logging.WARNING, logger="lsw.io"):
         ds = open_dataset(root)
@@ -371,6 +373,8 @@ def test_shared_7scenes_frames(shared_dir):
     assert len(open_dataset(root)) == 50
     frames = list(ds)
     assert [f.index for f in frames] == [0, 1, 2, 3, 4]
+    pre = list(ds.iter_prefetch())
+    assert all(np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth) for a, b in zip(frames, pre))
     assert frames[0].timestamp == pytest.approx(150 / 30)
     for f in frames:
         assert f.rgb.shape == (480, 640, 3) and f.depth.shape == (480, 640)
@@ -499,6 +503,7 @@ def test_bad_frame_in_middle(tmp_path, rng, caplog, case, msg):
     with caplog.at_level(logging.WARNING, logger="lsw.io"):
         got = [f.index for f in ds]
     assert got == [0, 1, 3, 4]
+    assert [f.index for f in ds.iter_prefetch(workers=2, ahead=3)] == got
     assert any("skipping" in r.getMessage() and "frame-000002" in r.getMessage() for r in caplog.records)
 
 
@@ -528,6 +533,8 @@ def test_too_many_bad_frames_and_single_frame(tmp_path, rng):
         list(open_dataset(root))
     with pytest.raises(ValueError, match="3 bad frames in a row"):
         list(open_dataset(root, max_consecutive_bad=3))
+    with pytest.raises(ValueError, match="3 bad frames in a row"):
+        list(open_dataset(root, max_consecutive_bad=3).iter_prefetch())
     one = tmp_path / "one"
     make_7scenes(one, rng, n=1)
     ds = open_dataset(one)

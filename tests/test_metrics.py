@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lsw.geometry import make_pose, se3_exp, so3_exp
-from lsw.metrics import (associate, ate, depth_l1, psnr, reconstruction_metrics, rpe, sample_mesh_points, ssim,
+from lsw.metrics import (associate, ate, ate_tum_files, depth_l1, psnr, reconstruction_metrics, rpe, sample_mesh_points, ssim,
                          umeyama_alignment)
 
 
@@ -154,3 +154,18 @@ def test_sample_mesh_points():
     np.testing.assert_array_equal(p, sample_mesh_points((v, f), 2000, seed=3))
     r = reconstruction_metrics(p, sample_mesh_points((v, f), 2000, seed=4), threshold=0.05)
     assert r["f1"] > 0.95
+
+
+def test_ate_tum_files(tmp_path):
+    from lsw.io.trajectory import write_tum_trajectory
+
+    gt = _traj(12, 2)
+    t = 100.0 + np.arange(12) / 30.0
+    est = gt.copy()
+    est[:, 0, 3] += np.where(np.arange(12) % 2 == 0, 0.01, -0.01)  # +-1 cm along x
+    write_tum_trajectory(tmp_path / "gt.txt", t, gt)
+    write_tum_trajectory(tmp_path / "est.txt", t[::2] + 0.004, est[::2])  # every other frame, 4 ms late
+    r = ate_tum_files(tmp_path / "est.txt", tmp_path / "gt.txt")
+    assert r["n"] == 6 and r["rmse"] < 1e-9  # the even frames are all +1 cm: removed by the alignment
+    with pytest.raises(ValueError, match="no timestamps"):
+        ate_tum_files(tmp_path / "est.txt", tmp_path / "gt.txt", max_dt=0.001)

@@ -1,9 +1,10 @@
-# lsw's synthetic loop scene (lsw.io.synthetic, exact ground truth, clean RGB-D): Replica-like
-# weights (rendered data), keyframe every 5 frames, TUM-sized sample counts.
-inherit_from: replica.yaml
+# lsw's synthetic loop scene (lsw.io.synthetic: exact ground-truth poses, rendered RGB-D with
+# Kinect-like noise, ~3.7 cm and ~1.6° per frame): TUM tracking weights and learning rates (the
+# Replica rates, l_r 0.0002 / l_t 0.002, are tuned for Replica's much smaller per-frame motion and
+# cannot follow this trajectory within iter_t), keyframe every 5 frames, o_thre 0.1 (rendered data).
+inherit_from: base.yaml
 tracking:
-  iterations: 60
+  iterations: 100
 mapping:
   keyframe_every: 5
-  samples_per_keyframe: 30000
-  new_submap_samples: 100000
+  prune_opacity: 0.1

@@ -19,6 +19,7 @@ _LAZY = {
     "write_mesh_ply": "lsw.io.mesh",
     "atomic_write_bytes": "lsw.io.atomic",
     "atomic_open": "lsw.io.atomic",
+    "atomic_write_text": "lsw.io.atomic",
 }
 
 __all__ = sorted(_LAZY)

@@ -55,17 +55,19 @@ def read_color(path) -> np.ndarray:
         scale = 1.0 / 65535.0
     else:
         raise ValueError(f"{path}: colour image has dtype {img.dtype}, expected 8- or 16-bit")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
     if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     elif img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, 2::-1]
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     elif img.ndim == 3 and img.shape[2] == 3:
-        img = img[:, :, ::-1]
-    elif img.ndim == 3 and img.shape[2] == 1:
-        img = np.repeat(img, 3, axis=2)
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     else:
         raise ValueError(f"{path}: colour image has shape {img.shape}, expected (H,W[,1|3|4])")
-    return np.ascontiguousarray(img, dtype=np.float32) * np.float32(scale)
+    out = img.astype(np.float32)
+    out *= np.float32(scale)
+    return out
 
 
 def read_depth_raw(path) -> np.ndarray:

@@ -99,7 +99,7 @@ def _fbm(u: float, v: float, footprint: float, seed: int) -> float:
         total = total + amp * _fade(lam, footprint) * (_value_noise(x, y, seed + k * 101) - 0.5)
         norm = norm + amp
         lam = lam / 3.0
-        amp = amp * 0.85
+        amp = amp * 1.0
     return total / norm
 
 
@@ -122,7 +122,7 @@ def _albedo(p: wp.vec3, n: wp.vec3, footprint: float, color_a: wp.vec3, color_b:
     scale = params[1]
     contrast = params[2]
     seed = int(params[3])
-    m = wp.clamp(0.5 + 3.5 * contrast * _fbm(u, v, footprint, seed), 0.0, 1.0)
+    m = 0.5 + 0.5 * wp.tanh(7.0 * contrast * _fbm(u, v, footprint, seed))  # soft clamp keeps gradients
     if kind == _WOOD:  # wood: noise-warped stripes of period `scale` along u, plus grain noise
         warp_ = _value_noise(u * 2.0, v * 8.0, seed + 7) * 2.5
         stripe = 0.5 + 0.5 * wp.sin(6.2831853 * (u / scale + warp_))

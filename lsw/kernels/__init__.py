@@ -16,6 +16,8 @@ _LAZY = {
     "l1_rgb": "losses", "l1_depth": "losses", "tracking_loss": "losses", "isotropic_reg": "losses",
     "ssim_loss": "ssim", "ssim_value": "ssim",
     "Adam": "adam",
+    # tsdf.py
+    "TSDFVolume": "tsdf",
 }
 
 __all__ = sorted(_LAZY)

@@ -24,13 +24,13 @@ def float_bits(x: float) -> int:
     ...
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def finish_scan_kernel(ends: wp.array(dtype=int), n: int, status: wp.array(dtype=int)):
     """status[0] = total intersections = inclusive-scan[n-1] (so the count and flags come back in one copy)."""
     status[0] = ends[n - 1]
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def emit_keys_kernel(touched: wp.array(dtype=int), ends: wp.array(dtype=int), rect: wp.array(dtype=wp.vec4i),
                      pix: wp.array(dtype=wp.vec4), tiles_x: int,
                      keys: wp.array(dtype=wp.int64), values: wp.array(dtype=int)):
@@ -48,7 +48,7 @@ def emit_keys_kernel(touched: wp.array(dtype=int), ends: wp.array(dtype=int), re
             k += 1
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.array2d(dtype=int)):
     """ranges[tile] = [start, end) in the sorted intersection list (tiles without Gaussians keep [0, 0])."""
     i = wp.tid()

@@ -28,7 +28,7 @@ def pixel_of(tid: int, tiles_x: int):
     return tile, tx * TILE + local % TILE, ty * TILE + local / TILE
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
                      conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
                      width: int, height: int, tiles_x: int, background: wp.vec3,
@@ -76,7 +76,7 @@ def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pi
     last[v, u] = last_j
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
                              pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
                              colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
@@ -162,19 +162,20 @@ def tile_rows(P: wp.vec4, Q: wp.vec4, v0: int, v1: int):
 
 @wp.func
 def row_span(P: wp.vec4, Q: wp.vec4, k: float, dy: float, u0: int, u1: int):
-    """Columns [bx0, bx1] of row dy (relative to the mean) inside the k-ellipse (+1 px) and the box."""
+    """Columns [bx0, bx1] of row dy (relative to the mean) inside the k-ellipse and the box (rounded outwards;
+    the 0.1 margin on k keeps this conservative under float rounding)."""
     disc = Q[1] * Q[1] * dy * dy - Q[0] * (Q[2] * dy * dy - k)
     if disc < 0.0:
         return 1, 0
     sq = wp.sqrt(disc)
-    xa = wp.max((-Q[1] * dy - sq) / Q[0] - 1.0, -P[2])
-    xb = wp.min((-Q[1] * dy + sq) / Q[0] + 1.0, P[2])
+    xa = wp.max((-Q[1] * dy - sq) / Q[0], -P[2])
+    xb = wp.min((-Q[1] * dy + sq) / Q[0], P[2])
     bx0 = int(wp.max(float(u0), wp.floor(P[0] + xa)))
     bx1 = int(wp.min(float(u1), wp.ceil(P[0] + xb)))
     return bx0, bx1
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
                            conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
                            width: int, height: int, tiles_x: int, background: wp.vec3,
@@ -240,7 +241,7 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
             out_alpha[v, u] = 1.0 - T
 
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
                                    pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
                                    colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,

@@ -121,7 +121,7 @@ def ewa_jacobian(p: wp.vec3, fx: float, fy: float, lim_x: float, lim_y: float):
 
 # --------------------------------------------------------------------------------------- forward
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def project_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp.vec3),
                    quats: wp.array(dtype=wp.vec4), opacity_logits: wp.array(dtype=float),
                    colors: wp.array(dtype=wp.vec3), cam: wp.array(dtype=float),
@@ -189,7 +189,7 @@ def project_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp
 
 # --------------------------------------------------------------------------------------- adjoint
 
-@wp.kernel(module=RASTER_MODULE)
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def project_adjoint_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp.vec3),
                            quats: wp.array(dtype=wp.vec4), opacity_logits: wp.array(dtype=float),
                            cam: wp.array(dtype=float), fx: float, fy: float, lim_x: float, lim_y: float,

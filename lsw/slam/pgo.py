@@ -191,42 +191,54 @@ def pose_graph_objective(graph: PoseGraph, poses: np.ndarray | None = None, conv
 # ----------------------------------------------------------------------------- sparse system
 
 class _SparsePattern:
-    """CSC structure of the reduced Hessian (fixed node removed) and the scatter map of edge blocks."""
+    """CSC structure of the reduced Hessian (fixed node removed) and the scatter map of edge blocks.
+
+    Built at the 6×6-block level (np.unique over ~4E block keys), then expanded: entry (r, s) of the m-th
+    block of block-column b sits at ``36·first_block(b) + 6·n_blocks(b)·s + 6·m + r`` in CSC order.
+    """
 
     def __init__(self, n_nodes: int, I: np.ndarray, J: np.ndarray, fixed: int):
         var = np.arange(n_nodes) - (np.arange(n_nodes) > fixed)
         var[fixed] = -1
         self.var = var
-        self.n = 6 * (n_nodes - 1)
+        nb_tot = n_nodes - 1
+        self.n = 6 * nb_tot
         vi, vj = var[I], var[J]
-        r6 = np.arange(6)
-        rows, cols, self.sel = [], [], []
-        # block order: ii, ij, ji, jj ; entries (a, b) row-major inside each 6x6 block
-        for k, (va, vb) in enumerate(((vi, vi), (vi, vj), (vj, vi), (vj, vj))):
+        self.vi, self.vj = vi, vj
+        self.sel, br, bc = [], [], []
+        for va, vb in ((vi, vi), (vi, vj), (vj, vi), (vj, vj)):   # block order: ii, ij, ji, jj
             ok = (va >= 0) & (vb >= 0)
             self.sel.append(ok)
-            rr = (6 * va[ok])[:, None, None] + r6[None, :, None] + 0 * r6[None, None, :]
-            cc = (6 * vb[ok])[:, None, None] + 0 * r6[None, :, None] + r6[None, None, :]
-            rows.append(rr.ravel())
-            cols.append(cc.ravel())
-        diag = np.arange(self.n)
-        rows.append(diag)
-        cols.append(diag)
-        rows = np.concatenate(rows)
-        cols = np.concatenate(cols)
-        key = cols.astype(np.int64) * self.n + rows
-        ukey, self.inverse = np.unique(key, return_inverse=True)
-        self.indices = (ukey % self.n).astype(np.int32)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukey // self.n, minlength=self.n))]).astype(np.int32)
-        self.nnz = len(ukey)
-        self.diag_pos = self.inverse[-self.n:]
-        self.vi, self.vj = vi, vj
+            br.append(va[ok])
+            bc.append(vb[ok])
+        diag = np.arange(nb_tot)
+        br = np.concatenate(br + [diag]).astype(np.int64)
+        bc = np.concatenate(bc + [diag]).astype(np.int64)
+        ukey, inv = np.unique(bc * max(nb_tot, 1) + br, return_inverse=True)
+        ub_c, ub_r = ukey // max(nb_tot, 1), ukey % max(nb_tot, 1)
+        nb = np.bincount(ub_c, minlength=nb_tot)
+        bs = np.concatenate([[0], np.cumsum(nb)])
+        m = np.arange(len(ukey)) - bs[ub_c]
+        base = 36 * bs[ub_c] + 6 * m                      # (U,)
+        stride = 6 * nb[ub_c]                             # (U,)
+        r6 = np.arange(6)
+        pos = base[:, None, None] + stride[:, None, None] * r6[None, None, :] + r6[None, :, None]  # [k, r, s]
+        self.nnz = 36 * len(ukey)
+        indices = np.empty(self.nnz, dtype=np.int32)
+        indices[pos.ravel()] = np.broadcast_to(6 * ub_r[:, None, None] + r6[None, :, None], pos.shape).ravel()
+        self.indices = indices
+        col_start = 36 * bs[:-1][:, None] + 6 * nb[:, None] * r6[None, :]   # (nb_tot, 6)
+        self.indptr = np.concatenate([col_start.ravel(), [self.nnz]]).astype(np.int32)
+        n_edge_blocks = len(br) - nb_tot
+        self.scatter = pos[inv[:n_edge_blocks]].reshape(-1)   # (C*36,) entry index per block value
+        dk = inv[n_edge_blocks:]
+        self.diag_pos = (base[dk][:, None] + (stride[dk][:, None] + 1) * r6[None, :]).ravel()
 
     def assemble(self, Hii, Hij, Hjj, gi, gj):
-        """Scatter blocks (E,6,6) and gradients (E,6) -> (csc H without damping, diag(H), g)."""
+        """Scatter blocks (E,6,6) and gradients (E,6) -> (CSC data of H without damping, g)."""
         blocks = (Hii, Hij, Hij.transpose(0, 2, 1), Hjj)
-        vals = np.concatenate([b[s].ravel() for b, s in zip(blocks, self.sel)] + [np.zeros(self.n)])
-        data = np.bincount(self.inverse, weights=vals, minlength=self.nnz)
+        vals = np.concatenate([b[s].reshape(-1) for b, s in zip(blocks, self.sel)])
+        data = np.bincount(self.scatter, weights=vals, minlength=self.nnz)
         g = np.zeros(self.n)
         for vv, gg in ((self.vi, gi), (self.vj, gj)):
             ok = vv >= 0

@@ -11,7 +11,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lsw.geometry import rigid_error
+
+
+def _rigid_errors(T: np.ndarray) -> np.ndarray:
+    """Per-matrix rigidity error (M,) of (M,4,4) transforms (as lsw.geometry.rigid_error, batched); inf if not finite."""
+    R = T[:, :3, :3]
+    with np.errstate(invalid="ignore"):
+        orth = np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max(axis=(1, 2))
+        det = np.abs(np.linalg.det(R) - 1.0)
+        last = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+        err = np.maximum(np.maximum(orth, det), last)
+    err[~np.isfinite(T).all(axis=(1, 2))] = np.inf
+    return err
 
 
 @dataclass
@@ -75,24 +86,34 @@ class PoseGraph:
         if not np.all(np.isfinite(self.poses)):
             bad = int(np.flatnonzero(~np.isfinite(self.poses).reshape(n, -1).all(1))[0])
             raise ValueError(f"PoseGraph: pose of node {bad} is not finite")
-        R = self.poses[:, :3, :3]
-        orth = np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max(axis=(1, 2))
-        det = np.abs(np.linalg.det(R) - 1.0)
-        last = np.abs(self.poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-        bad_nodes = np.flatnonzero(np.maximum(np.maximum(orth, det), last) > tol)
+        bad_nodes = np.flatnonzero(_rigid_errors(self.poses) > tol)
         if bad_nodes.size:
             raise ValueError(f"PoseGraph: pose of node {int(bad_nodes[0])} is not a rigid transform")
+        E = len(self.edges)
+        if E == 0:
+            return
         for k, e in enumerate(self.edges):
-            if not (0 <= e.i < n and 0 <= e.j < n):
-                raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) names a node outside 0..{n - 1}")
-            if e.i == e.j:
-                raise ValueError(f"PoseGraph: edge {k} connects node {e.i} to itself")
-            if e.T_ij.shape != (4, 4) or rigid_error(e.T_ij) > tol:
-                raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) measurement is not a rigid 4x4 transform")
-            if e.information.shape != (6, 6) or not np.all(np.isfinite(e.information)):
-                raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) information is not a finite 6x6 matrix")
-            if np.abs(e.information - e.information.T).max() > 1e-9 * max(1.0, np.abs(e.information).max()):
-                raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) information is not symmetric")
+            if e.T_ij.shape != (4, 4) or e.information.shape != (6, 6):
+                raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) needs a 4x4 T_ij and a 6x6 information")
+        I, J, Z, Om, _ = self.edge_arrays()
+        bad = np.flatnonzero((I < 0) | (I >= n) | (J < 0) | (J >= n))
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"PoseGraph: edge {k} ({I[k]}->{J[k]}) names a node outside 0..{n - 1}")
+        bad = np.flatnonzero(I == J)
+        if bad.size:
+            raise ValueError(f"PoseGraph: edge {int(bad[0])} connects node {I[bad[0]]} to itself")
+        bad = np.flatnonzero(~(_rigid_errors(Z) <= tol))
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"PoseGraph: edge {k} ({I[k]}->{J[k]}) measurement is not a rigid 4x4 transform")
+        finite = np.isfinite(Om).all(axis=(1, 2))
+        scale = np.maximum(1.0, np.abs(np.where(np.isfinite(Om), Om, 0.0)).max(axis=(1, 2)))
+        asym = np.abs(Om - Om.transpose(0, 2, 1)).max(axis=(1, 2)) > 1e-9 * scale
+        bad = np.flatnonzero(~finite | asym)
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"PoseGraph: edge {k} ({I[k]}->{J[k]}) information is not a finite symmetric 6x6 matrix")
 
     def edge_arrays(self):
         """Edges as arrays: I (E,) int64, J (E,) int64, Z (E,4,4), Omega (E,6,6), is_loop (E,) bool."""

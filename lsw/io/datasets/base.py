@@ -6,7 +6,8 @@ decodes images only in ``ds[i]`` (lazy). Every loaded frame is checked:
 - colour and depth must have the same size, and that size must match the intrinsics;
 - depth becomes float32 metres, 0 = invalid (NaN / inf / negative and the dataset's invalid
   code, e.g. 65535 in 7-Scenes, become 0);
-- a ground-truth pose must be a finite rigid 4x4 transform (``lsw.geometry.rigid_error``).
+- a ground-truth pose must be a finite rigid 4x4 transform (``lsw.geometry.rigid_error`` <=
+  ``pose_tol`` = 1e-3: the 7-Scenes KinectFusion poses are printed with 8 digits and reach 2.2e-4).
 
 ``ds[i]`` raises :class:`BadFrameError` (a ValueError) naming the file; iterating skips such a
 frame with ``logging.warning`` naming the file, and raises ValueError after
@@ -109,15 +110,45 @@ class RGBDDataset:
             return self._load(int(i), rec)
         except BadFrameError:
             raise
-        except (ValueError, OSError) as e:
-            raise BadFrameError(f"{self.kind} frame {i}: {e}") from None
+        except Exception as e:  # ValueError/OSError from the readers, cv2.error from resize/remap
+            if isinstance(e, (ValueError, OSError)) or type(e).__module__.startswith("cv2"):
+                raise BadFrameError(f"{self.kind} frame {i}: {e}") from None
+            raise
 
     def __iter__(self):
+        return self._iterate(self.__getitem__)
+
+    def iter_prefetch(self, workers: int = 2, ahead: int = 4):
+        """Like ``iter(ds)`` (same frames, same skips and errors) but decodes up to ``ahead``
+        frames in ``workers`` background threads (OpenCV decoding releases the GIL)."""
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        workers = _check_count("workers", workers, 1)
+        ahead = _check_count("ahead", ahead, 1)
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lsw-load") as pool:
+            pending = deque()
+            nxt = 0
+
+            def get(i):
+                nonlocal nxt
+                while nxt < len(self) and len(pending) < ahead:
+                    pending.append(pool.submit(self.__getitem__, nxt))
+                    nxt += 1
+                return pending.popleft().result()
+
+            try:
+                yield from self._iterate(get)
+            finally:
+                for fut in pending:
+                    fut.cancel()
+
+    def _iterate(self, get):
         bad_run = 0
         yielded = 0
         for i in range(len(self)):
             try:
-                frame = self[i]
+                frame = get(i)
             except BadFrameError as e:
                 bad_run += 1
                 log.warning("skipping %s", e)
@@ -243,7 +274,8 @@ def first_image_size(paths, what="image") -> tuple[int, int]:
             return images.image_size(p)
         except (ValueError, OSError):
             continue
-    raise ValueError(f"none of the first {min(10, len(paths))} {what}s can be read (first: {paths[0] if paths else '-'})")
+    first = paths[0] if paths else "-"
+    raise ValueError(f"none of the first {min(10, len(paths))} {what}s can be read (first: {first})")
 
 
 def sorted_files(folder, patterns) -> list[Path]:

@@ -4,7 +4,8 @@
   name (then by name); paired by file stem when both folders have the same stems, else by
   position when they have the same count (else ValueError).
 - Intrinsics: options ``fx, fy, cx, cy, depth_scale`` (stored depth units per metre) — all
-  required — or an ``intrinsics.yaml`` in the folder (same keys as the TUM loader, with
+  required (a float32 TIFF/EXR depth is divided by depth_scale too: pass 1 for metres) —
+  or an ``intrinsics.yaml`` in the folder (same keys as the TUM loader, with
   depth_scale). Width and height come from the first colour image.
 - Poses (optional): ``poses=PATH`` or, if present, ``groundtruth.txt`` — a TUM trajectory
   ("t tx ty tz qx qy qz qw") with exactly one line per frame, in order (its timestamps are

@@ -1,0 +1,311 @@
+"""The global map: merge the loop-corrected submaps, refine the merged map, extract a TSDF mesh.
+
+- :func:`merge_submaps` concatenates the host Gaussians of every submap after applying its
+  ``T_correction`` (means ← R μ + t, quats ← q_R ⊗ q); with ``dedup_radius > 0`` a Gaussian of a
+  later submap whose mean lies within that radius of a Gaussian already kept (from an earlier
+  submap) is dropped (scipy cKDTree), which thins the double layer where submaps overlap. Off by
+  default: overlapping submaps were each optimised to explain their own keyframes, so dropping
+  Gaussians changes the rendering near borders; refinement (below) repairs that.
+- :func:`refine_global_map` optimises the merged map on the keyframes (estimated, corrected poses)
+  with the mapping loss of ``lsw.slam.mapping.Mapper.optimise``:
+  λc((1−λs)·mean L1 + λs·(1−SSIM)) + λd·mean L1_depth + λr·iso-reg, Adam with the mapping learning
+  rates, a keyframe drawn uniformly per iteration. Only keyframes are used (memory bounded: at most
+  ``max_cached_keyframes`` keyframe images stay on the device, the rest are uploaded when drawn).
+- :func:`extract_mesh` fuses, per submap, the depth and colour *rendered* from the submap's own
+  (corrected) Gaussians at its keyframes' corrected poses into one ``lsw.kernels.tsdf.TSDFVolume``.
+  The renderer returns accumulated depth Σ T_i α_i z_i and colour Σ T_i α_i c_i (black background);
+  both are divided by the accumulated alpha where alpha > ``alpha_min`` (default 0.5) and the depth is
+  set invalid (0) elsewhere, so half-transparent borders do not create surfaces.
+  Bounds: the 0.1 / 99.9 percentiles of the Gaussian means per axis plus a margin of trunc + 2 voxels.
+
+Frames: everything returned is in the corrected world frame (c2w_world = T_correction · c2w_local).
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from lsw.geometry import invert_pose, quat_multiply, rotmat_to_quat
+
+log = logging.getLogger(__name__)
+
+GAUSSIAN_KEYS = ("means", "log_scales", "quats", "opacity_logits", "colors")
+
+
+# ------------------------------------------------------------------------------------- merging
+def transform_gaussians(g: dict, T) -> dict:
+    """Host Gaussians under the rigid world transform ``T`` (4,4): means ← R μ + t, quats ← q_R ⊗ q;
+    scales, opacities and colours unchanged. Returns a new dict (float32)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = {k: np.asarray(g[k], np.float32).copy() for k in GAUSSIAN_KEYS}
+    if np.allclose(T, np.eye(4), atol=0.0, rtol=0.0) or len(out["means"]) == 0:
+        return out
+    R, t = T[:3, :3], T[:3, 3]
+    out["means"] = (out["means"].astype(np.float64) @ R.T + t).astype(np.float32)
+    out["quats"] = quat_multiply(rotmat_to_quat(R), out["quats"].astype(np.float64)).astype(np.float32)
+    return out
+
+
+def world_gaussians(submap) -> dict:
+    """A submap's host Gaussians in the corrected world frame."""
+    return transform_gaussians(submap.host_gaussians(), submap.T_correction)
+
+
+def _check_gaussians(g: dict, name: str = "gaussians") -> dict:
+    missing = [k for k in GAUSSIAN_KEYS if k not in g]
+    if missing:
+        raise ValueError(f"{name}: missing keys {missing}")
+    n = len(np.asarray(g["means"]))
+    for k in GAUSSIAN_KEYS:
+        if len(np.asarray(g[k])) != n:
+            raise ValueError(f"{name}: {k} has {len(np.asarray(g[k]))} rows, means has {n}")
+    return g
+
+
+def merge_submaps(submaps, dedup_radius: float = 0.0, return_owner: bool = False):
+    """One host Gaussian dict (keys of ``Gaussians.numpy()``) of all submaps in the corrected world
+    frame, submaps in list order. ``dedup_radius`` [m] > 0: drop Gaussians of a later submap within
+    that distance of a mean already kept from earlier submaps (see module doc); 0 = keep all.
+    ``return_owner``: also return (N,) int32, the list position of the submap each Gaussian came
+    from, as ``(dict, owner)``."""
+    if dedup_radius < 0 or not math.isfinite(dedup_radius):
+        raise ValueError(f"dedup_radius: must be a finite number >= 0, got {dedup_radius}")
+    parts, owners = [], []
+    kept_means = np.zeros((0, 3), np.float32)
+    n_dropped = 0
+    for idx, sm in enumerate(submaps):
+        g = world_gaussians(sm)
+        if len(g["means"]) == 0:
+            continue
+        if dedup_radius > 0 and len(kept_means) > 0:
+            from scipy.spatial import cKDTree
+            d, _ = cKDTree(kept_means).query(g["means"], k=1, distance_upper_bound=dedup_radius)
+            keep = ~(d < dedup_radius)
+            n_dropped += int((~keep).sum())
+            g = {k: v[keep] for k, v in g.items()}
+        parts.append(g)
+        owners.append(np.full(len(g["means"]), idx, np.int32))
+        kept_means = np.concatenate([kept_means, g["means"]])
+    if n_dropped:
+        log.info("merge_submaps: dropped %d near-duplicate Gaussians (radius %.3g m)", n_dropped, dedup_radius)
+    if not parts:
+        from lsw.slam.submap import empty_gaussians
+        out = empty_gaussians()
+        return (out, np.zeros(0, np.int32)) if return_owner else out
+    out = {k: np.ascontiguousarray(np.concatenate([p[k] for p in parts])) for k in GAUSSIAN_KEYS}
+    return (out, np.concatenate(owners)) if return_owner else out
+
+
+def world_keyframes(submaps) -> list:
+    """[(rgb (H,W,3), depth (H,W), c2w_world (4,4)), ...] of every stored keyframe of ``submaps``."""
+    kfs = []
+    for sm in submaps:
+        for rgb, depth, c2w in zip(sm.keyframe_rgb, sm.keyframe_depth, sm.world_keyframe_c2w()):
+            kfs.append((rgb, depth, c2w))
+    return kfs
+
+
+def write_global_map(path, gaussians: dict):
+    """Write a Gaussian dict as a standard 3DGS PLY (lsw.io.ply); returns the Path."""
+    from lsw.io.ply import write_gaussians_ply
+    g = _check_gaussians(gaussians)
+    return write_gaussians_ply(path, g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"])
+
+
+# ------------------------------------------------------------------------------------ rendering
+def camera_for_image(intrinsics, width: int, height: int, c2w):
+    """lsw.kernels.Camera for an image of size (width, height) of the camera ``intrinsics`` (scaled
+    by width / intrinsics.width, as finished submaps store downsampled keyframes)."""
+    from lsw.kernels import Camera
+    s = width / intrinsics.width
+    return Camera(intrinsics.fx * s, intrinsics.fy * s, intrinsics.cx * s, intrinsics.cy * s,
+                  int(width), int(height), invert_pose(np.asarray(c2w, np.float64)))
+
+
+def to_device(g: dict, device="cpu", requires_grad: bool = False):
+    from lsw.kernels import Gaussians
+    return Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"],
+                                device=device, requires_grad=requires_grad)
+
+
+def render_views(gaussians, intrinsics, c2w, width=None, height=None, alpha_min: float = 0.5):
+    """Render a device ``Gaussians`` at ``c2w``. Returns host (color (H,W,3) accumulated,
+    depth (H,W) = Σ T α z / Σ T α where alpha > alpha_min else 0, alpha (H,W))."""
+    from lsw.kernels.render import render
+    w = intrinsics.width if width is None else width
+    h = intrinsics.height if height is None else height
+    out = render(gaussians, camera_for_image(intrinsics, w, h, c2w))
+    alpha = out.alpha.numpy()
+    acc = out.depth.numpy()
+    ok = alpha > alpha_min
+    depth = np.where(ok, acc / np.maximum(alpha, 1e-6), 0.0).astype(np.float32)
+    return out.color.numpy(), depth, alpha
+
+
+# ----------------------------------------------------------------------------------- refinement
+def _mapping_cfg(cfg):
+    if cfg is not None:
+        return cfg
+    from lsw.io.config import MappingConfig
+    return MappingConfig()
+
+
+def map_loss(gaussians: dict, keyframes, intrinsics, device="cpu", mapping_cfg=None) -> float:
+    """Mean over ``keyframes`` of the mapping loss (without the iso-reg term's tape) — the quantity
+    :func:`refine_global_map` lowers. For tests and diagnostics."""
+    import warp as wp
+    from lsw.kernels import isotropic_reg, l1_depth, l1_rgb, ssim_loss
+    from lsw.kernels.render import render
+    cfg = _mapping_cfg(mapping_cfg)
+    g = to_device(_check_gaussians(gaussians), device)
+    total = 0.0
+    for rgb, depth, c2w in keyframes:
+        h, w = depth.shape
+        loss = wp.zeros(1, dtype=float, device=device)
+        out = render(g, camera_for_image(intrinsics, w, h, c2w))
+        _add_mapping_loss(out, *_upload(rgb, depth, device), g, loss, cfg, h, w,
+                          max(int((depth > 0).sum()), 1), l1_rgb, ssim_loss, l1_depth, isotropic_reg)
+        total += float(loss.numpy()[0])
+    return total / max(len(keyframes), 1)
+
+
+def _upload(rgb, depth, device):
+    import warp as wp
+    return (wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=device),
+            wp.array(np.ascontiguousarray(depth, np.float32), dtype=float, device=device))
+
+
+def _add_mapping_loss(out, rgb_wp, depth_wp, g, loss, cfg, h, w, n_valid, l1_rgb, ssim_loss, l1_depth,
+                      isotropic_reg):
+    c = cfg.lambda_color
+    l1_rgb(out.color, rgb_wp, loss, scale=c * (1.0 - cfg.lambda_ssim) / (3.0 * h * w))
+    if cfg.lambda_ssim > 0:
+        ssim_loss(out.color, rgb_wp, loss, scale=c * cfg.lambda_ssim)
+    l1_depth(out.depth, depth_wp, loss, scale=cfg.lambda_depth / n_valid)
+    if cfg.lambda_reg > 0:
+        isotropic_reg(g.log_scales, loss, scale=cfg.lambda_reg)
+
+
+def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 100, device="cpu",
+                      mapping_cfg=None, seed: int = 0, max_cached_keyframes: int = 64,
+                      prune_opacity: float | None = None, losses: list | None = None) -> dict:
+    """Optimise a merged Gaussian map on its keyframes; returns the refined host dict.
+
+    gaussians: host dict (world frame); keyframes: list of (rgb (H,W,3) float32, depth (H,W) m,
+    c2w (4,4) world) — images may be downsampled copies (intrinsics scaled by W / intrinsics.width);
+    iterations: Adam steps, one keyframe drawn uniformly (``seed``) per step; mapping_cfg: a
+    ``MappingConfig`` (loss weights and learning rates; default: its defaults); prune_opacity: drop
+    Gaussians with opacity below it afterwards (None = keep all); losses: if a list, the loss of
+    every iteration is appended (one host read per iteration).
+    """
+    import warp as wp
+    from lsw.kernels import Adam, isotropic_reg, l1_depth, l1_rgb, ssim_loss
+    from lsw.kernels.render import render
+    g_host = _check_gaussians(gaussians)
+    extra = {k: v for k, v in g_host.items() if k not in GAUSSIAN_KEYS}
+    if int(iterations) != iterations or iterations < 0:
+        raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
+    if len(g_host["means"]) == 0 or iterations == 0 or not keyframes:
+        return {k: np.asarray(v).copy() for k, v in g_host.items()}
+    for i, (rgb, depth, c2w) in enumerate(keyframes):
+        if np.shape(rgb)[:2] != np.shape(depth) or np.shape(c2w) != (4, 4):
+            raise ValueError(f"keyframes[{i}]: rgb {np.shape(rgb)}, depth {np.shape(depth)}, c2w {np.shape(c2w)} "
+                             "do not fit (expected (H,W,3), (H,W), (4,4))")
+    cfg = _mapping_cfg(mapping_cfg)
+    rng = np.random.default_rng(seed)
+    g = to_device(g_host, device, requires_grad=True)
+    opt = Adam([(g.means, cfg.lr_means), (g.log_scales, cfg.lr_log_scales), (g.quats, cfg.lr_quats),
+                (g.opacity_logits, cfg.lr_opacity), (g.colors, cfg.lr_colors)])
+    cache: dict = {}
+    loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+    for _ in range(int(iterations)):
+        k = int(rng.integers(len(keyframes)))
+        rgb, depth, c2w = keyframes[k]
+        if k in cache:
+            imgs = cache[k]
+        else:
+            imgs = _upload(rgb, depth, device)
+            if len(cache) < max_cached_keyframes:
+                cache[k] = imgs
+        h, w = np.shape(depth)
+        cam = camera_for_image(intrinsics, w, h, c2w)
+        loss.zero_()
+        g.zero_grad()
+        tape = wp.Tape()
+        with tape:
+            out = render(g, cam)
+            _add_mapping_loss(out, imgs[0], imgs[1], g, loss, cfg, h, w, max(int((np.asarray(depth) > 0).sum()), 1),
+                              l1_rgb, ssim_loss, l1_depth, isotropic_reg)
+        tape.backward(loss)
+        opt.step()
+        tape.zero()
+        if losses is not None:
+            losses.append(float(loss.numpy()[0]))
+    res = g.numpy()
+    res.update({k: np.asarray(v).copy() for k, v in extra.items()})
+    if prune_opacity is not None:
+        keep = 1.0 / (1.0 + np.exp(-res["opacity_logits"])) >= prune_opacity
+        res = {k: np.ascontiguousarray(v[keep]) for k, v in res.items()}
+    return res
+
+
+# ------------------------------------------------------------------------------------------ mesh
+def mesh_bounds(means: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) box: 0.1 / 99.9 percentiles of the means per axis ± margin (robust to stray means)."""
+    m = np.asarray(means, np.float64).reshape(-1, 3)
+    if len(m) == 0:
+        raise ValueError("extract_mesh: the submaps hold no Gaussians")
+    lo = np.percentile(m, 0.1, axis=0) - margin
+    hi = np.percentile(m, 99.9, axis=0) + margin
+    return lo, hi
+
+
+def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, trunc: float | None = None,
+                 depth_max: float | None = None, alpha_min: float = 0.5, keyframe_poses=None):
+    """TSDF mesh of the map: returns (vertices (V,3) float64 world m, faces (F,3) int64, colors (V,3)
+    float32 in [0,1]).
+
+    For every submap its corrected Gaussians are rendered at each of its keyframes (corrected pose
+    ``T_correction · keyframe_c2w``, or ``keyframe_poses[i]`` (list of (K_i,4,4) world poses per
+    submap) when given) at the full ``intrinsics`` resolution; depth and colour are normalised by
+    alpha where alpha > ``alpha_min`` (else invalid) and fused into one TSDFVolume (``voxel_size``
+    m, ``trunc`` m default 4 voxels, ``depth_max`` m or None). Empty arrays when nothing fused.
+    """
+    from lsw.kernels.tsdf import TSDFVolume
+    voxel_size = float(voxel_size)
+    if not (voxel_size > 0 and math.isfinite(voxel_size)):
+        raise ValueError(f"voxel_size: must be > 0, got {voxel_size}")
+    trunc = 4.0 * voxel_size if trunc is None else float(trunc)
+    if not (0.0 < alpha_min < 1.0):
+        raise ValueError(f"alpha_min: must be in (0, 1), got {alpha_min}")
+    submaps = list(submaps)
+    if keyframe_poses is not None and len(keyframe_poses) != len(submaps):
+        raise ValueError(f"keyframe_poses: {len(keyframe_poses)} entries for {len(submaps)} submaps")
+    worlds = [world_gaussians(sm) for sm in submaps]
+    all_means = np.concatenate([w["means"] for w in worlds]) if worlds else np.zeros((0, 3))
+    lo, hi = mesh_bounds(all_means, trunc + 2 * voxel_size)
+    vol = TSDFVolume(lo, hi, voxel_size, trunc, device=device)
+    for i, (sm, gw) in enumerate(zip(submaps, worlds)):
+        poses = sm.world_keyframe_c2w() if keyframe_poses is None else np.asarray(keyframe_poses[i], np.float64)
+        if len(gw["means"]) == 0 or len(poses) == 0:
+            continue
+        g = to_device(gw, device)
+        for c2w in poses:
+            color, depth, alpha = render_views(g, intrinsics, c2w, alpha_min=alpha_min)
+            if not (depth > 0).any():
+                continue
+            rgb = np.clip(color / np.maximum(alpha, 1e-6)[..., None], 0.0, 1.0).astype(np.float32)
+            vol.integrate(depth, rgb, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, c2w,
+                          depth_max=depth_max)
+    v, f, c = vol.extract_mesh()
+    log.info("extract_mesh: %d frames fused into %s nodes at %.3g m -> %d vertices, %d faces",
+             vol.num_integrated, "x".join(map(str, vol.shape)), voxel_size, len(v), len(f))
+    return v, f, c
+
+
+def write_mesh(path, vertices, faces, colors=None):
+    """Write the mesh with lsw.io.mesh.write_mesh_ply (trimesh, imported lazily); returns the Path."""
+    from lsw.io.mesh import write_mesh_ply
+    return write_mesh_ply(path, vertices, faces, vertex_colors=colors)
