@@ -18,7 +18,6 @@ import platform
 import resource
 import sys
 import time
-import tracemalloc
 
 import numpy as np
 import warp as wp
@@ -44,24 +43,19 @@ def make_scene(n: int, width: int, height: int, seed: int = 0):
 
 
 def _peak_reset(device):
+    """CUDA: Warp's mempool high-water mark has no reset in Warp 1.19, so it is read as a process-wide peak
+    (cases run in ascending size); CPU: the max-RSS delta of the case is used instead."""
     if device.is_cuda:
         wp.synchronize_device(device)
-        if hasattr(wp, "reset_mempool_used_mem_high"):
-            wp.reset_mempool_used_mem_high(device)
-        return wp.get_mempool_used_mem_current(device) if hasattr(wp, "get_mempool_used_mem_current") else 0
-    tracemalloc.start()
+        return int(wp.get_mempool_used_mem_current(device))
     return 0
 
 
 def _peak_read(device, base):
     if device.is_cuda:
         wp.synchronize_device(device)
-        if hasattr(wp, "get_mempool_used_mem_high"):
-            return int(wp.get_mempool_used_mem_high(device))
-        return -1
-    _, peak = tracemalloc.get_traced_memory()   # CPU Warp allocations are not traced by Python: see note
-    tracemalloc.stop()
-    return int(peak)
+        return int(wp.get_mempool_used_mem_high(device))
+    return None
 
 
 def bench_case(device, width, height, n, repeat, graph, seed=0):
@@ -93,7 +87,7 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
     first_ms = (time.perf_counter() - t0) * 1e3
     g.zero_grad()
 
-    fwd, bwd, both = [], [], []
+    fwd, bwd, both, both_cpu = [], [], [], []
     for _ in range(repeat):
         wp.synchronize_device(device)
         t0 = time.perf_counter()
@@ -115,9 +109,11 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
         tape.zero()
 
         t0 = time.perf_counter()
+        c0 = time.process_time()
         tape, out = fwd_bwd()
         wp.synchronize_device(device)
         both.append((time.perf_counter() - t0) * 1e3)
+        both_cpu.append((time.process_time() - c0) * 1e3)
         tape.zero()
 
     graph_bwd = None
@@ -146,8 +142,9 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
     return dict(width=width, height=height, n=n, intersections=int(out.n_intersections),
                 forward_ms=float(np.median(fwd)), backward_ms=float(np.median(bwd)),
                 forward_backward_ms=float(np.median(both)), backward_graph_ms=graph_bwd,
+                forward_backward_process_cpu_ms=float(np.median(both_cpu)),
                 first_use_ms=first_ms,
-                peak_device_mem_bytes=peak if device.is_cuda else None,
+                peak_device_mem_bytes=peak, device_mem_before_case_bytes=mem_base if device.is_cuda else None,
                 peak_rss_delta_bytes=None if device.is_cuda else int((rss1 - rss0) * 1024),
                 repeat=repeat)
 
@@ -168,8 +165,10 @@ def main(argv=None) -> int:
     wp.init()
     device = wp.get_device(args.device)
     import lsw.kernels.render  # noqa: F401  (registers the rasterizer kernels)
+    from lsw.kernels import project
+
     t1 = time.perf_counter()
-    wp.load_module("lsw_raster", device=device)
+    wp.load_module(project.project_kernel.module, device=device)
     compile_ms = (time.perf_counter() - t1) * 1e3
     sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",") if s]
     ns = [int(x) for x in args.n.split(",") if x]
@@ -183,8 +182,12 @@ def main(argv=None) -> int:
     doc = dict(device=str(device), device_name=getattr(device, "name", str(device)), warp=wp.__version__,
                python=sys.version.split()[0], platform=platform.platform(), cpu_count=os.cpu_count(),
                module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,
-               note="median ms over --repeat; first_use_ms = first forward+backward of a case; module_load_ms "
-                    "= compile (or cache load) of the rasterizer module; CPU memory = max-RSS delta")
+               load_average=os.getloadavg(),
+               note="median ms over --repeat (wall clock, wp.synchronize before stopping it); "
+                    "forward_backward_process_cpu_ms = CPU time of this process (meaningful on a shared CPU); "
+                    "first_use_ms = first forward+backward of a case; module_load_ms "
+                    "= compile (or cache load) of the rasterizer module; CUDA memory = mempool high-water mark since the "
+                    "process started (no reset in Warp 1.19); CPU memory = max-RSS delta of the case")
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(doc, f, indent=2)

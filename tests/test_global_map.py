@@ -113,3 +113,12 @@ def test_refine_global_map_lowers_the_loss(device, rng):
     # zero iterations returns an equal copy
     same = refine_global_map(start, kfs, INTR, iterations=0, device=device)
     np.testing.assert_array_equal(same["colors"], start["colors"])
+
+
+def test_extract_mesh_refuses_a_huge_grid():
+    sm = Submap(id=0, gaussians=_plane(z=2.0, half=1.6, step=0.4))
+    sm.add_keyframe(0, np.eye(4), np.zeros((48, 64, 3), np.float32), np.zeros((48, 64), np.float32))
+    with pytest.raises(ValueError, match="larger voxel size"):
+        extract_mesh([sm], INTR, voxel_size=0.001, max_nodes=10_000_000)
+    with pytest.raises(ValueError, match="no Gaussians"):
+        extract_mesh([Submap(id=0)], INTR)

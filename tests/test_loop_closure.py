@@ -194,7 +194,8 @@ def keyframe_errors(subs, gts):
 
 
 def _config(**kw):
-    base = dict(min_interval=2, overlap_tau=0.2, overlap_min=0.2, pgo_robust=True)
+    base = dict(min_interval=2, overlap_tau=0.2, overlap_min=0.2, pgo_robust=True,
+                orb_features=300, vocab_iterations=4)          # a cheaper vocabulary for the tests
     base.update(kw)
     return LoopClosureConfig(**base)
 

@@ -99,8 +99,10 @@ def test_thumbnail_is_brightness_invariant_and_checks_size():
     a = thumbnail_descriptor(im)
     b = thumbnail_descriptor(np.clip(im * 0.8 + 0.05, 0, 1))
     assert float(a @ b) > 0.99
-    with pytest.raises(ValueError, match="smaller than the thumbnail"):
-        thumbnail_descriptor(np.zeros((10, 10, 3), np.float32))
+    small = thumbnail_descriptor(cv2.resize(im, (20, 15), interpolation=cv2.INTER_AREA))  # < 32x24
+    assert small.shape == a.shape and float(small @ a) > 0.7
+    with pytest.raises(ValueError, match="empty shape"):
+        thumbnail_descriptor(np.zeros((0, 10, 3), np.float32))
 
 
 def test_self_and_cross_similarity_scores():

@@ -131,7 +131,7 @@ def test_select_keyframe_pairs_descriptors_and_poses(rng):
 
 def test_registration_config_presets():
     c = RegistrationConfig.preset("synthetic", iterations=7)
-    assert (c.lr_rotation, c.lr_translation, c.lr_exposure, c.iterations) == (0.003, 0.001, 0.1, 7)
+    assert (c.lr_rotation, c.lr_translation, c.lr_exposure, c.iterations) == (0.003, 0.001, 0.01, 7)
     assert RegistrationConfig().top_k == 2
     with pytest.raises(ValueError):
         RegistrationConfig.preset("nope")
@@ -213,7 +213,8 @@ def _texture(x):
     return np.clip(np.stack([r, g, b], axis=-1), 0.1, 0.9)
 
 
-def _scene_gaussians(spacing, offset):
+def _scene_gaussians(spacing, offset, x_max=np.inf):
+    """Gaussians on a grid (spacing, phase offset in spacings) over the planes, those with x ≤ x_max."""
     from lsw.geometry import rotmat_to_quat
 
     means, quats = [], []
@@ -229,11 +230,13 @@ def _scene_gaussians(spacing, offset):
             R[:, 0] *= -1
         means.append(m)
         quats.append(np.tile(rotmat_to_quat(R), (len(m), 1)))
-    means = np.concatenate(means)
+    means, quats = np.concatenate(means), np.concatenate(quats)
+    keep = means[:, 0] <= x_max
+    means, quats = means[keep], quats[keep]
     n = len(means)
     return {"means": means.astype(np.float32),
             "log_scales": np.tile(np.log([0.6 * spacing, 0.6 * spacing, 0.004]), (n, 1)).astype(np.float32),
-            "quats": np.concatenate(quats).astype(np.float32),
+            "quats": quats.astype(np.float32),
             "opacity_logits": np.full(n, 4.0, np.float32),
             "colors": _texture(means).astype(np.float32)}
 
@@ -289,3 +292,65 @@ def _submap(sid, gaussians_true, kf_true, T_local_from_true, device):
         rgb, depth = _render_keyframe(gaussians_true, c2w, device)
         s.add_keyframe(k, T_local_from_true @ c2w, rgb, depth)
     return s
+
+
+def _loop_pair(device, T_PQ):
+    """Submaps Q (local = true frame) and P (local = T_PQ⁻¹ · true), differently sampled Gaussians of
+    one scene, two keyframes each; Q lacks the scene at x > 0 (partial overlap: P's keyframes see
+    parts that Q does not have); P's keyframes, and so its Gaussians' colours, have another exposure
+    (gain, offset)."""
+    Q = _submap(1, _scene_gaussians(0.06, 0.0, x_max=0.0), [_look([0.0, -0.1, 0.0], -12, -10),
+                                                 _look([0.15, -0.1, 0.1], -20, -8)], np.eye(4), device)
+    P = _submap(0, _scene_gaussians(0.06, 0.5), [_look([0.05, -0.05, 0.05], -15, -12),
+                                                 _look([0.2, -0.1, 0.0], -25, -10)], invert_pose(T_PQ), device)
+    gain = np.array([1.1, 1.05, 0.95], np.float32)
+    P.keyframe_rgb = [np.clip(im * gain + 0.03, 0.0, 1.0).astype(np.float32) for im in P.keyframe_rgb]
+    P.gaussians["colors"] = np.clip(P.gaussians["colors"] * gain + 0.03, 0.0, 1.0).astype(np.float32)
+    return P, Q
+
+
+def test_register_submaps_recovers_known_transform(device):
+    from lsw.io.types import Intrinsics
+    from lsw.slam.registration import register_submaps
+
+    T_PQ = make_pose(so3_exp(np.radians([1.5, -2.0, 1.0])), [0.03, -0.02, 0.025])   # 4.4 cm, 2.7°
+    P, Q = _loop_pair(device, T_PQ)
+    intr = Intrinsics(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H)
+    cfg = RegistrationConfig.preset("synthetic", iterations=200)
+    res = register_submaps(P, Q, intr, cfg, device=device)
+    E = invert_pose(T_PQ) @ res.T_PQ
+    assert np.linalg.norm(E[:3, 3]) <= 0.01, (np.linalg.norm(E[:3, 3]), res.estimates)
+    assert rotation_angle_deg(E[:3, :3]) <= 0.5
+    assert res.success, res.message
+    assert len(res.pairs) == 2 and len(res.estimates) == 4
+    assert {e["direction"] for e in res.estimates} == {"PQ", "QP"}
+    assert 0 < res.residual < cfg.max_residual
+    assert res.n_correspondences >= cfg.min_correspondences
+    assert np.allclose(res.information, res.information.T) and np.linalg.eigvalsh(res.information).min() > 0
+    # the initial error was 4.4 cm / 2.7°: every single-view estimate improved on it substantially
+    for est in res.estimates:
+        Ee = invert_pose(T_PQ) @ est["T_PQ"]
+        assert np.linalg.norm(Ee[:3, 3]) < 0.02 and rotation_angle_deg(Ee[:3, :3]) < 1.0
+        # exposure: Q's render → P's keyframe needs gain (1.1, 1.05, 0.95); P's render → Q's its inverse
+        gain = np.exp(est["exposure"][:3])
+        want = np.array([1.1, 1.05, 0.95]) ** (1 if est["direction"] == "PQ" else -1)
+        offset = 0.03 if est["direction"] == "PQ" else -0.03 / np.array([1.1, 1.05, 0.95])
+        assert np.allclose(gain, want, atol=0.01), (est["direction"], gain)
+        assert np.allclose(est["exposure"][3:], offset, atol=0.01), (est["direction"], est["exposure"])
+
+
+def test_register_submaps_rejects_unrelated_keyframes(device, rng):
+    from lsw.io.types import Intrinsics
+    from lsw.slam.registration import localize_keyframe, register_submaps
+
+    P, Q = _loop_pair(device, np.eye(4))
+    P.keyframe_rgb = [rng.random(im.shape).astype(np.float32) for im in P.keyframe_rgb]   # another place
+    P.keyframe_depth = [rng.uniform(0.5, 4.0, d.shape).astype(np.float32) for d in P.keyframe_depth]
+    intr = Intrinsics(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H)
+    res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", iterations=10), device=device)
+    assert not res.success and "no fit of P" in res.message and "Q's keyframes" not in res.message
+    # a keyframe without valid depth cannot be localised: (init, inf)
+    c2w0 = Q.keyframe_c2w[0]
+    c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], np.zeros((_H, _W), np.float32),
+                                 c2w0, RegistrationConfig(iterations=2), device=device)
+    assert eps == np.inf and np.allclose(c2w, c2w0)

@@ -111,7 +111,8 @@ def test_short_slam_run_writes_outputs(tmp_path, device):
     out = tmp_path / "run"
     rc = main(["run", str(scene), "--config", "demo", "--device", device, "--out", str(out), "--no-progress",
                "--max-frames", "8", "--set", "tracking.iterations=10", "--set", "mapping.iterations=8",
-               "--set", "mapping.new_submap_iterations=15", "--set", "mapping.keyframe_every=4"])
+               "--set", "mapping.new_submap_iterations=15", "--set", "mapping.keyframe_every=4",
+               "--set", "run.downscale=1"])
     assert rc == 0
     from lsw.io.trajectory import read_tum_trajectory
     ts, c2w = read_tum_trajectory(out / "trajectory.txt")

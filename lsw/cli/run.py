@@ -246,7 +246,13 @@ def format_metrics(m: dict) -> str:
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 
 
+def _quiet_warp():
+    import warp as wp
+    wp.config.quiet = True
+
+
 def run(args) -> int:
+    _quiet_warp()
     from lsw.io.config import load_config
     from lsw.io.datasets import open_dataset
     if args.stride < 1:
@@ -265,6 +271,7 @@ def run(args) -> int:
 
 
 def run_demo(args) -> int:
+    _quiet_warp()
     from lsw.io.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence

@@ -5,6 +5,7 @@ tracking:
   lambda_color: 0.6        # λ_c
   lr_rotation: 0.002       # l_r
   lr_translation: 0.01     # l_t
+  lr_final_factor: 1.0     # constant learning rates (paper); < 1: exponential decay (lsw option)
   inlier_factor: 50.0      # M_in: drop depth errors > 50× median
   inlier_refresh_every: 0  # inlier mask from the initial render only
   soft_alpha: true         # M_a = α³

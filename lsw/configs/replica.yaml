@@ -13,3 +13,10 @@ mapping:
   prune_opacity: 0.1
 loop:
   enabled: true
+  closure:              # supplementary loop-closure table, Replica column
+    min_interval: 2
+    overlap_tau: 0.1
+    overlap_min: 0.1
+  registration:
+    lr_rotation: 0.003
+    lr_translation: 0.001

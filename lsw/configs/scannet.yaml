@@ -6,3 +6,5 @@ submaps:
   interval: 50
 loop:
   enabled: true
+  closure:
+    min_interval: 3     # interval_min, ScanNet

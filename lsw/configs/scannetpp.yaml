@@ -16,3 +16,6 @@ submaps:
   interval: 100
 loop:
   enabled: true
+  closure:
+    min_interval: 1     # interval_min, ScanNet++
+    self_similarity_percentile: 33.0

@@ -8,3 +8,12 @@ tracking:
 mapping:
   keyframe_every: 5
   prune_opacity: 0.1
+loop:
+  enabled: true
+  closure:              # rendered data: the Replica loop-closure values
+    min_interval: 2
+    overlap_tau: 0.1
+    overlap_min: 0.1
+  registration:
+    lr_rotation: 0.003
+    lr_translation: 0.001

@@ -29,6 +29,7 @@ class TrackingConfig:
     lambda_color: float = 0.6          # λ_c: colour vs depth weight in the tracking loss
     lr_rotation: float = 0.002         # l_r (Adam, rotation part of the se(3) delta)
     lr_translation: float = 0.01       # l_t (Adam, translation part)
+    lr_final_factor: float = 1.0       # exponential lr decay to this fraction at the last iteration (1: constant, as the paper)
     inlier_factor: float = 50.0        # drop pixels whose depth error > factor × median error
     inlier_refresh_every: int = 0      # recompute the inlier mask every N iterations (0: only at init)
     soft_alpha: bool = True            # weight pixels by α³ (always on in the loss kernel)

@@ -19,9 +19,6 @@ Nothing is allocated from declared sizes (g2o has none); arrays grow with the li
 from __future__ import annotations
 
 import logging
-import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -37,14 +34,21 @@ _UPPER = np.triu_indices(6)
 _MAX_ID = 2**62
 
 
-def _numbers(tokens, path, lineno, what):
+def _to_float_array(rows, linenos, path, what):
+    """rows: list of token lists -> (M,K) float64; names the first bad line on failure."""
     try:
-        vals = [float(t) for t in tokens]
+        arr = np.array(rows, dtype=np.float64)
     except ValueError:
-        raise ValueError(f"{path}:{lineno}: {what}: non-numeric field") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{path}:{lineno}: {what}: non-finite number")
-    return vals
+        for toks, ln in zip(rows, linenos):
+            try:
+                [float(t) for t in toks]
+            except ValueError:
+                raise ValueError(f"{path}:{ln}: {what}: non-numeric field") from None
+        raise
+    if arr.size and not np.isfinite(arr).all():
+        k = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise ValueError(f"{path}:{linenos[k]}: {what}: non-finite number")
+    return arr.reshape(len(rows), -1)
 
 
 def _vertex_id(tok, path, lineno):
@@ -57,31 +61,36 @@ def _vertex_id(tok, path, lineno):
     return v
 
 
-def _pose_from_xyzq(vals, path, lineno):
-    x, y, z, qx, qy, qz, qw = vals
-    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    if n < 1e-9:
-        raise ValueError(f"{path}:{lineno}: zero quaternion")
-    if abs(n - 1.0) > 1e-3:
-        log.debug("%s:%d: quaternion norm %.6g, normalised", path, lineno, n)
-    T = np.eye(4)
-    T[:3, :3] = quat_to_rotmat(np.array([qw, qx, qy, qz]))
-    T[:3, 3] = (x, y, z)
+def _poses_from_xyzq(vals, linenos, path):
+    """(M,7) x y z qx qy qz qw -> (M,4,4); zero quaternions are an error."""
+    q = vals[:, [6, 3, 4, 5]]  # w x y z
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(norm < 1e-9)
+    if bad.size:
+        raise ValueError(f"{path}:{linenos[int(bad[0])]}: zero quaternion")
+    T = np.tile(np.eye(4), (len(vals), 1, 1))
+    if len(vals):
+        T[:, :3, :3] = quat_to_rotmat(q)
+        T[:, :3, 3] = vals[:, :3]
     return T
 
 
-def read_g2o(path) -> PoseGraph:
+def read_g2o(path, max_bytes: int = 1 << 31) -> PoseGraph:
     """Read a 3D g2o file -> PoseGraph (poses (N,4,4), edges, node_ids = sorted original vertex ids).
 
     Raises FileNotFoundError, or ValueError naming ``path:line`` for malformed lines, unsupported tags,
-    duplicate vertices, self-loops and edges that name vertices not in the file.
+    duplicate vertices, self-loops and edges that name vertices not in the file; files larger than
+    ``max_bytes`` are refused before reading (the parsed tokens take several times the file size).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"g2o file not found: {path}")
-    vertices: dict[int, tuple[np.ndarray, int]] = {}
-    raw_edges = []  # (id_i, id_j, T, info, lineno)
-    n_indefinite = 0
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise ValueError(f"{path}: {size} bytes is larger than the {max_bytes}-byte limit (max_bytes)")
+    v_ids, v_rows, v_lines = [], [], []
+    first_line: dict[int, int] = {}
+    e_ids, e_rows, e_lines = [], [], []
     with open(path, "r", encoding="ascii", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             tokens = line.split()
@@ -92,11 +101,12 @@ def read_g2o(path) -> PoseGraph:
                 if len(tokens) != 9:
                     raise ValueError(f"{path}:{lineno}: {VERTEX_TAG} needs 8 fields, got {len(tokens) - 1}")
                 vid = _vertex_id(tokens[1], path, lineno)
-                if vid in vertices:
-                    raise ValueError(f"{path}:{lineno}: duplicate vertex id {vid} "
-                                     f"(first on line {vertices[vid][1]})")
-                vals = _numbers(tokens[2:], path, lineno, VERTEX_TAG)
-                vertices[vid] = (_pose_from_xyzq(vals, path, lineno), lineno)
+                if vid in first_line:
+                    raise ValueError(f"{path}:{lineno}: duplicate vertex id {vid} (first on line {first_line[vid]})")
+                first_line[vid] = lineno
+                v_ids.append(vid)
+                v_rows.append(tokens[2:])
+                v_lines.append(lineno)
             elif tag == EDGE_TAG:
                 if len(tokens) != 31:
                     raise ValueError(f"{path}:{lineno}: {EDGE_TAG} needs 30 fields, got {len(tokens) - 1}")
@@ -104,33 +114,38 @@ def read_g2o(path) -> PoseGraph:
                 b = _vertex_id(tokens[2], path, lineno)
                 if a == b:
                     raise ValueError(f"{path}:{lineno}: edge connects vertex {a} to itself")
-                vals = _numbers(tokens[3:], path, lineno, EDGE_TAG)
-                T = _pose_from_xyzq(vals[:7], path, lineno)
-                info = np.zeros((6, 6))
-                info[_UPPER] = vals[7:]
-                info = info + np.triu(info, 1).T
-                if np.linalg.eigvalsh(info)[0] < -1e-9 * max(1.0, np.abs(info).max()):
-                    n_indefinite += 1
-                raw_edges.append((a, b, T, info, lineno))
+                e_ids.append((a, b))
+                e_rows.append(tokens[3:])
+                e_lines.append(lineno)
             elif tag == "FIX":
                 continue  # the solver fixes one node itself (fixed_node argument)
             else:
-                raise ValueError(f"{path}:{lineno}: unsupported g2o tag {tag!r} "
-                                 f"(only {VERTEX_TAG}, {EDGE_TAG}, FIX)")
-    if not vertices:
+                raise ValueError(f"{path}:{lineno}: unsupported g2o tag {tag!r} (only {VERTEX_TAG}, {EDGE_TAG}, FIX)")
+    if not v_ids:
         raise ValueError(f"{path}: no {VERTEX_TAG} lines")
-    ids = sorted(vertices)
+    v_vals = _to_float_array(v_rows, v_lines, path, VERTEX_TAG)
+    v_poses = _poses_from_xyzq(v_vals, v_lines, path)
+    order = np.argsort(np.asarray(v_ids, dtype=np.int64), kind="stable")
+    ids = [v_ids[k] for k in order]
+    poses = v_poses[order]
     index = {vid: k for k, vid in enumerate(ids)}
-    poses = np.stack([vertices[vid][0] for vid in ids])
     edges = []
-    for a, b, T, info, lineno in raw_edges:
-        for v in (a, b):
-            if v not in index:
-                raise ValueError(f"{path}:{lineno}: edge names vertex {v}, which the file does not define")
-        i, j = index[a], index[b]
-        edges.append(Edge(i, j, T, info, is_loop=(b != a + 1)))
-    if n_indefinite:
-        log.warning("%s: %d of %d edge information matrices are indefinite", path, n_indefinite, len(edges))
+    if e_rows:
+        e_vals = _to_float_array(e_rows, e_lines, path, EDGE_TAG)
+        Z = _poses_from_xyzq(e_vals[:, :7], e_lines, path)
+        info = np.zeros((len(e_rows), 6, 6))
+        info[:, _UPPER[0], _UPPER[1]] = e_vals[:, 7:]
+        info = info + np.triu(info, 1).transpose(0, 2, 1)
+        scale = np.maximum(1.0, np.abs(info).max(axis=(1, 2)))
+        n_indefinite = int((np.linalg.eigvalsh(info)[:, 0] < -1e-9 * scale).sum())
+        if n_indefinite:
+            log.warning("%s: %d of %d edge information matrices are indefinite", path, n_indefinite, len(e_rows))
+        for k, ((a, b), ln) in enumerate(zip(e_ids, e_lines)):
+            i, j = index.get(a), index.get(b)
+            if i is None or j is None:
+                raise ValueError(f"{path}:{ln}: edge names vertex {a if i is None else b}, "
+                                 f"which the file does not define")
+            edges.append(Edge(i, j, Z[k], info[k], is_loop=(b != a + 1)))
     return PoseGraph(poses, edges, node_ids=ids)
 
 
@@ -161,29 +176,9 @@ def format_g2o(graph: PoseGraph, poses: np.ndarray | None = None, edges=None) ->
 
 
 def write_g2o(path, graph: PoseGraph, poses: np.ndarray | None = None, edges=None) -> Path:
-    """Write ``graph`` (optionally with other ``poses`` / ``edges``) as g2o, atomically. Returns the path."""
+    """Write ``graph`` (optionally with other ``poses`` / ``edges``) as g2o, atomically (temp + os.replace)."""
+    from lsw.io.atomic import atomic_write_bytes
+
     path = Path(path)
-    text = format_g2o(graph, poses, edges)
-    try:
-        from lsw.io.atomic import atomic_write_bytes
-    except ImportError:  # lsw.io.atomic not there yet: same behaviour, locally
-        atomic_write_bytes = _atomic_write_bytes
-    atomic_write_bytes(path, text.encode("ascii"))
+    atomic_write_bytes(path, format_g2o(graph, poses, edges).encode("ascii"))
     return path
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

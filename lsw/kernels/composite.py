@@ -204,19 +204,23 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
         P = pix[g]
         Q = conic_o[g]
         by0, by1, kq = tile_rows(P, Q, v0, v1)
+        pmin = -0.5 * kq   # below the (margined) level of α = 1/255
         for v in range(by0, by1 + 1):
             dy = float(v) - P[1]
             if wp.abs(dy) > P[2]:
                 continue
             bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            p0 = -0.5 * Q[2] * dy * dy   # power = p0 + dx·(p1 − ½A·dx), row terms hoisted
+            p1 = -Q[1] * dy
+            hA = 0.5 * Q[0]
             for u in range(bx0, bx1 + 1):
                 if done[v, u] != 0:
                     continue
                 dx = float(u) - P[0]
                 if wp.abs(dx) > P[2]:
                     continue
-                power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-                if power > 0.0:
+                power = p0 + dx * (p1 - hA * dx)
+                if power > 0.0 or power < pmin:   # power < pmin ⇒ α < 1/255: skip the exp
                     continue
                 alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
                 if alpha < ALPHA_MIN:
@@ -249,10 +253,12 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                                    last: wp.array2d(dtype=int),
                                    d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
                                    d_alpha: wp.array2d(dtype=float),
-                                   T_cur: wp.array2d(dtype=float), S_C: wp.array2d(dtype=wp.vec3),
-                                   S_D: wp.array2d(dtype=float),
+                                   state: wp.array2d(dtype=wp.vec4), S_D: wp.array2d(dtype=float),
+                                   grad_in: wp.array2d(dtype=wp.vec4), grad_a: wp.array2d(dtype=float),
                                    g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
                                    g_color: wp.array(dtype=wp.vec3)):
+    """Tile-major adjoint (CPU). Per-pixel scratch: state = (T, colour behind), S_D = depth behind,
+    grad_in = (dL/dcolor, dL/ddepth), grad_a = dL/dalpha · T_final."""
     tile = wp.tid()
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
@@ -265,9 +271,12 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
     for v in range(v0, v1 + 1):
         for u in range(u0, u1 + 1):
             Tf = T_final[v, u]
-            T_cur[v, u] = Tf
-            S_C[v, u] = Tf * background
+            bg = Tf * background
+            state[v, u] = wp.vec4(Tf, bg[0], bg[1], bg[2])
             S_D[v, u] = 0.0
+            gc = d_color[v, u]
+            grad_in[v, u] = wp.vec4(gc[0], gc[1], gc[2], d_depth[v, u])
+            grad_a[v, u] = d_alpha[v, u] * Tf
             stop = wp.max(stop, last[v, u])
     for k in range(stop - start):
         j = stop - 1 - k
@@ -280,39 +289,40 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
         acc_co = wp.vec4(0.0)
         acc_c = wp.vec3(0.0)
         by0, by1, kq = tile_rows(P, Q, v0, v1)
+        pmin = -0.5 * kq
         for v in range(by0, by1 + 1):
             dy = float(v) - P[1]
             if wp.abs(dy) > P[2]:
                 continue
             bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            p0 = -0.5 * Q[2] * dy * dy
+            p1 = -Q[1] * dy
+            hA = 0.5 * Q[0]
             for u in range(bx0, bx1 + 1):
                 if j >= last[v, u]:
                     continue
                 dx = float(u) - P[0]
                 if wp.abs(dx) > P[2]:
                     continue
-                power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-                if power > 0.0:
+                power = p0 + dx * (p1 - hA * dx)
+                if power > 0.0 or power < pmin:
                     continue
                 G = wp.exp(power)
                 a0 = Q[3] * G
                 alpha = wp.min(ALPHA_MAX, a0)
                 if alpha < ALPHA_MIN:
                     continue
-                gC = d_color[v, u]
-                gD = d_depth[v, u]
-                Tf = T_final[v, u]
-                one_m = 1.0 - alpha
-                T = T_cur[v, u] / one_m
+                st = state[v, u]
+                gi = grad_in[v, u]
+                inv = 1.0 / (1.0 - alpha)
+                T = st[0] * inv
                 w = alpha * T
-                sc = S_C[v, u]
                 sd = S_D[v, u]
-                dL_dalpha = (wp.dot(gC, c * T - sc / one_m) + gD * (z * T - sd / one_m)
-                             + d_alpha[v, u] * Tf / one_m)
-                S_C[v, u] = sc + w * c
+                dL_dalpha = (gi[0] * (c[0] * T - st[1] * inv) + gi[1] * (c[1] * T - st[2] * inv)
+                             + gi[2] * (c[2] * T - st[3] * inv) + gi[3] * (z * T - sd * inv) + grad_a[v, u] * inv)
+                state[v, u] = wp.vec4(T, st[1] + w * c[0], st[2] + w * c[1], st[3] + w * c[2])
                 S_D[v, u] = sd + w * z
-                T_cur[v, u] = T
-                acc_c += w * gC
+                acc_c += w * wp.vec3(gi[0], gi[1], gi[2])
                 gmx = float(0.0)
                 gmy = float(0.0)
                 if a0 <= ALPHA_MAX:
@@ -321,7 +331,7 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                     gmy = g_pow * (Q[1] * dx + Q[2] * dy)
                     acc_co += wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
                                       G * dL_dalpha)
-                acc_pix += wp.vec4(gmx, gmy, 0.0, w * gD)
+                acc_pix += wp.vec4(gmx, gmy, 0.0, w * gi[3])
         wp.atomic_add(g_pix, g, acc_pix)
         wp.atomic_add(g_conic_o, g, acc_co)
         wp.atomic_add(g_color, g, acc_c)

@@ -51,17 +51,16 @@ def se3_exp_left(rho: wp.vec3d, phi: wp.vec3d, R0: wp.mat33d, t0: wp.vec3d):
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=True)
-def pose_kernel(delta: wp.array(dtype=float), base: wp.array(dtype=wp.float64), cam: wp.array(dtype=float),
+def pose_kernel(delta: wp.array(dtype=float), R0: wp.mat33d, t0: wp.vec3d, cam: wp.array(dtype=float),
                 status: wp.array(dtype=int)):
-    """One thread: cam = se3_exp(delta) @ base (base: 12 float64, R row-major then t). Differentiated by
-    Warp (straight-line code) to map dL/dcam to dL/ddelta."""
+    """One thread: cam = se3_exp(delta) @ [R0 | t0] (cam: R row-major then t, float32). T_cw travels as a
+    kernel argument (no host->device copy). Differentiated by Warp (straight-line code) to map dL/dcam to
+    dL/ddelta."""
     rho = wp.vec3d(wp.float64(delta[0]), wp.float64(delta[1]), wp.float64(delta[2]))
     phi = wp.vec3d(wp.float64(delta[3]), wp.float64(delta[4]), wp.float64(delta[5]))
     s = delta[0] + delta[1] + delta[2] + delta[3] + delta[4] + delta[5]
     if not wp.isfinite(s):
         status[6] = 1
-    R0 = wp.mat33d(base[0], base[1], base[2], base[3], base[4], base[5], base[6], base[7], base[8])
-    t0 = wp.vec3d(base[9], base[10], base[11])
     R, t = se3_exp_left(rho, phi, R0, t0)
     for r in range(3):
         for c in range(3):
@@ -198,8 +197,9 @@ def project_adjoint_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(
                            g_color: wp.array(dtype=wp.vec3), flags: int,
                            means_grad: wp.array(dtype=wp.vec3), log_scales_grad: wp.array(dtype=wp.vec3),
                            quats_grad: wp.array(dtype=wp.vec4), opacity_grad: wp.array(dtype=float),
-                           colors_grad: wp.array(dtype=wp.vec3), cam_grad: wp.array(dtype=float)):
-    """Per Gaussian: dL/d(pix, conic_o, color) -> dL/d(params) (+=), and dL/dcam (atomics) if GRAD_POSE."""
+                           colors_grad: wp.array(dtype=wp.vec3), pose_partial: wp.array(dtype=float)):
+    """Per Gaussian: dL/d(pix, conic_o, color) -> dL/d(params) (+=), and if GRAD_POSE this Gaussian's dL/dcam
+    (12 floats) into pose_partial[12 i : 12 i + 12] (summed by pose_reduce_kernel)."""
     i = wp.tid()
     if touched[i] == 0:
         return
@@ -281,5 +281,25 @@ def project_adjoint_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(
         GW = wp.outer(dp, m) + 2.0 * (GSc @ R @ Sigma)
         for r in range(3):
             for c in range(3):
-                wp.atomic_add(cam_grad, 3 * r + c, GW[r, c])
-            wp.atomic_add(cam_grad, 9 + r, dp[r])
+                pose_partial[12 * i + 3 * r + c] = GW[r, c]
+            pose_partial[12 * i + 9 + r] = dp[r]
+
+
+POSE_CHUNK = 256   # Gaussians summed per thread of pose_reduce_kernel
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def pose_reduce_kernel(pose_partial: wp.array(dtype=float), touched: wp.array(dtype=int), n: int,
+                       cam_grad: wp.array(dtype=float)):
+    """cam_grad[k] += Σ_i pose_partial[12 i + k] over visible Gaussians: one thread per (chunk, k), so the
+    same-address atomics are n/POSE_CHUNK per component instead of n."""
+    t = wp.tid()
+    k = t % 12
+    chunk = t / 12
+    i0 = chunk * POSE_CHUNK
+    i1 = wp.min(i0 + POSE_CHUNK, n)
+    acc = float(0.0)
+    for i in range(i0, i1):
+        if touched[i] > 0:
+            acc += pose_partial[12 * i + k]
+    wp.atomic_add(cam_grad, k, acc)

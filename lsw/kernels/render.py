@@ -5,8 +5,8 @@ hand-written adjoint recorded on the active ``wp.Tape``.
     out.color (H,W) vec3, out.depth (H,W) float = Σ T_i α_i z_i (not normalised), out.alpha (H,W) = Σ T_i α_i
 
 ``Renderer`` keeps its buffers between calls (they grow to the largest N / intersection count seen, never
-shrink) and overwrites its outputs on every call: record at most one render per Renderer on a tape before
-``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several renders can share one tape.
+shrink) and overwrites its outputs (and zeroes their .grad) on every call: record at most one render per
+Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several renders can share one tape.
 Host synchronisation: one small copy per call (intersection count + non-finite flags).
 """
 from __future__ import annotations
@@ -27,13 +27,12 @@ _TILE = project.TILE
 
 @dataclass
 class RenderOutput:
-    """color (H,W) vec3; depth (H,W) float metres, accumulated Σ T_i α_i z_i; alpha (H,W) float;
-    n_visible: Gaussians that touch the image; n_intersections: (tile, Gaussian) pairs."""
+    """color (H,W) vec3; depth (H,W) float metres, accumulated Σ T_i α_i z_i; alpha (H,W) float = Σ T_i α_i;
+    n_intersections: number of (tile, Gaussian) pairs of this render."""
 
     color: wp.array
     depth: wp.array
     alpha: wp.array
-    n_visible: int = -1
     n_intersections: int = 0
 
 
@@ -74,8 +73,8 @@ class Renderer:
         self._status = wp.zeros(8, dtype=int, device=d)
         self._status_host = wp.zeros(8, dtype=int, device="cpu", pinned=d.is_cuda)
         self._cam = wp.zeros(12, dtype=float, device=d, requires_grad=True)
-        self._base = wp.zeros(12, dtype=wp.float64, device=d)
         self._zero_delta = wp.zeros(6, dtype=float, device=d)
+        self._pose_partial = None   # (12·N,) per-Gaussian dL/dcam, allocated when pose gradients are asked for
         self._grow_n(1)
         self._grow_m(1)
 
@@ -117,9 +116,10 @@ class Renderer:
         self._ranges = wp.zeros((self._tiles_x * self._tiles_y, 2), dtype=int, device=d)
         if self.tile_major:   # per-pixel scratch of the tile-major kernels
             self._done = wp.zeros((h, w), dtype=int, device=d)
-            self._T_cur = wp.zeros((h, w), dtype=float, device=d)
-            self._S_C = wp.zeros((h, w), dtype=wp.vec3, device=d)
+            self._state = wp.zeros((h, w), dtype=wp.vec4, device=d)
             self._S_D = wp.zeros((h, w), dtype=float, device=d)
+            self._grad_in = wp.zeros((h, w), dtype=wp.vec4, device=d)
+            self._grad_a = wp.zeros((h, w), dtype=float, device=d)
         self._hw = (h, w)
 
     # ------------------------------------------------------------------------------------ forward
@@ -147,13 +147,13 @@ class Renderer:
         lim_x, lim_y = camera.fov_limits()
         background = wp.vec3(*[float(x) for x in bg])
         T = camera.T_cw
-        self._base.assign(np.concatenate([T[:3, :3].reshape(-1), T[:3, 3]]).astype(np.float64))
+        R0 = wp.mat33d(*[float(x) for x in T[:3, :3].reshape(-1)])
+        t0 = wp.vec3d(*[float(x) for x in T[:3, 3]])
         self._status.zero_()
         delta = pose_delta if pose_delta is not None else self._zero_delta
-        wp.launch(project.pose_kernel, dim=1, inputs=[delta, self._base, self._cam, self._status], device=d,
+        wp.launch(project.pose_kernel, dim=1, inputs=[delta, R0, t0, self._cam, self._status], device=d,
                   record_tape=False)
         count = 0
-        n_visible = -1
         if n > 0:
             g = gaussians
             wp.launch(project.project_kernel, dim=n,
@@ -178,6 +178,8 @@ class Renderer:
             count = int(status[project.STATUS_COUNT]) if n > 0 else 0
 
         self._ranges.zero_()
+        for a in (self._color, self._depth, self._alpha):   # gradients of the previous call's outputs are stale
+            a.grad.zero_()
         if count > 0:
             self._grow_m(count)
             wp.launch(binning.emit_keys_kernel, dim=n,
@@ -197,7 +199,7 @@ class Renderer:
         else:
             wp.launch(composite.composite_kernel, dim=n_tiles * composite.TILE_PIXELS, inputs=args, device=d,
                       block_dim=composite.TILE_PIXELS if d.is_cuda else 256, record_tape=False)
-        out = RenderOutput(self._color, self._depth, self._alpha, n_visible, count)
+        out = RenderOutput(self._color, self._depth, self._alpha, count)
 
         tape = _active_tape()
         if tape is not None:
@@ -205,7 +207,7 @@ class Renderer:
             pose_grad = pose_delta is not None and pose_delta.requires_grad
             if wants or pose_grad:
                 ctx = dict(g=gaussians, camera=camera, n=n, count=count, background=background,
-                           delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y))
+                           delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y), R0=R0, t0=t0)
                 arrays = [self._color, self._depth, self._alpha] + wants + ([pose_delta] if pose_grad else [])
                 tape.record_func(backward=lambda: self._backward(ctx), arrays=arrays)
         return out
@@ -227,7 +229,7 @@ class Renderer:
             outs = [self._g_pix, self._g_conic_o, self._g_color]
             if self.tile_major:
                 wp.launch(composite.composite_tiles_adjoint_kernel, dim=n_tiles,
-                          inputs=args + [self._T_cur, self._S_C, self._S_D] + outs, device=d, record_tape=False)
+                          inputs=args + [self._state, self._S_D, self._grad_in, self._grad_a] + outs, device=d, record_tape=False)
             else:
                 wp.launch(composite.composite_adjoint_kernel, dim=n_tiles * composite.TILE_PIXELS,
                           inputs=args + outs, device=d, block_dim=composite.TILE_PIXELS if d.is_cuda else 256,
@@ -245,16 +247,22 @@ class Renderer:
             if ctx["pose_grad"]:
                 flags |= project.GRAD_POSE
                 self._cam.grad.zero_()
+                if self._pose_partial is None or self._pose_partial.shape[0] < 12 * n:
+                    self._pose_partial = wp.zeros(12 * self._cap_n, dtype=float, device=d)
             lim_x, lim_y = ctx["lims"]
             wp.launch(project.project_adjoint_kernel, dim=n,
                       inputs=[g.means, g.log_scales, g.quats, g.opacity_logits, self._cam, camera.fx, camera.fy,
                               lim_x, lim_y, self._touched, self._g_pix, self._g_conic_o, self._g_color, flags],
-                      outputs=grads + [self._cam.grad], device=d, record_tape=False)
+                      outputs=grads + [self._pose_partial if ctx["pose_grad"] else self._cam.grad], device=d,
+                      record_tape=False)
             if ctx["pose_grad"]:
+                n_chunks = (n + project.POSE_CHUNK - 1) // project.POSE_CHUNK
+                wp.launch(project.pose_reduce_kernel, dim=12 * n_chunks,
+                          inputs=[self._pose_partial, self._touched, n, self._cam.grad], device=d, record_tape=False)
                 delta = ctx["delta"]
-                wp.launch(project.pose_kernel, dim=1, inputs=[delta, self._base, self._cam, self._status],
-                          adj_inputs=[delta.grad, None, self._cam.grad, None], adjoint=True, device=d,
-                          record_tape=False)
+                wp.launch(project.pose_kernel, dim=1, inputs=[delta, ctx["R0"], ctx["t0"], self._cam, self._status],
+                          adj_inputs=[delta.grad, wp.mat33d(), wp.vec3d(), self._cam.grad, None], adjoint=True,
+                          device=d, record_tape=False)
 
 
 def render(gaussians: Gaussians, camera: Camera, background=(0.0, 0.0, 0.0), pose_delta: wp.array | None = None,

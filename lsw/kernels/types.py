@@ -12,7 +12,10 @@ import warp as wp
 from lsw.geometry import check_rigid, invert_pose
 
 RASTER_MODULE = "lsw_raster"
-"""Name of the single Warp module that holds every rasterizer kernel (project, binning, composite)."""
+"""Name of the single Warp module that holds every rasterizer kernel (project, binning, composite).
+Backward code generation is off module-wide (the adjoints are hand-written; only the one-thread pose kernel
+asks Warp for its adjoint); CPU code is built with -O3 (Warp's CPU default is -O2)."""
+wp.set_module_options({"enable_backward": False, "optimization_level": 3}, module=RASTER_MODULE)
 
 PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "colors")
 _PARAM_DIMS = {"means": 3, "log_scales": 3, "quats": 4, "opacity_logits": 1, "colors": 3}

@@ -193,8 +193,9 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
                       prune_opacity: float | None = None, losses: list | None = None) -> dict:
     """Optimise a merged Gaussian map on its keyframes; returns the refined host dict.
 
-    gaussians: host dict (world frame); keyframes: list of (rgb (H,W,3) float32, depth (H,W) m,
-    c2w (4,4) world) — images may be downsampled copies (intrinsics scaled by W / intrinsics.width);
+    gaussians: host dict (world frame); keyframes: a sequence (``len`` and indexing; may load
+    lazily) of (rgb (H,W,3) float32, depth (H,W) m, c2w (4,4) world) — images may be downsampled
+    copies (intrinsics scaled by W / intrinsics.width);
     iterations: Adam steps, one keyframe drawn uniformly (``seed``) per step; mapping_cfg: a
     ``MappingConfig`` (loss weights and learning rates; default: its defaults); prune_opacity: drop
     Gaussians with opacity below it afterwards (None = keep all); losses: if a list, the loss of
@@ -207,12 +208,8 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
     extra = {k: v for k, v in g_host.items() if k not in GAUSSIAN_KEYS}
     if int(iterations) != iterations or iterations < 0:
         raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
-    if len(g_host["means"]) == 0 or iterations == 0 or not keyframes:
+    if len(g_host["means"]) == 0 or iterations == 0 or len(keyframes) == 0:
         return {k: np.asarray(v).copy() for k, v in g_host.items()}
-    for i, (rgb, depth, c2w) in enumerate(keyframes):
-        if np.shape(rgb)[:2] != np.shape(depth) or np.shape(c2w) != (4, 4):
-            raise ValueError(f"keyframes[{i}]: rgb {np.shape(rgb)}, depth {np.shape(depth)}, c2w {np.shape(c2w)} "
-                             "do not fit (expected (H,W,3), (H,W), (4,4))")
     cfg = _mapping_cfg(mapping_cfg)
     rng = np.random.default_rng(seed)
     g = to_device(g_host, device, requires_grad=True)
@@ -222,13 +219,17 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
     loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
     for _ in range(int(iterations)):
         k = int(rng.integers(len(keyframes)))
-        rgb, depth, c2w = keyframes[k]
         if k in cache:
-            imgs = cache[k]
+            imgs, depth, c2w, n_valid = cache[k]
         else:
+            rgb, depth, c2w = keyframes[k]
+            if np.shape(rgb)[:2] != np.shape(depth) or np.shape(rgb)[2:] != (3,) or np.shape(c2w) != (4, 4):
+                raise ValueError(f"keyframes[{k}]: rgb {np.shape(rgb)}, depth {np.shape(depth)}, c2w "
+                                 f"{np.shape(c2w)} do not fit (expected (H,W,3), (H,W), (4,4))")
+            n_valid = max(int((np.asarray(depth) > 0).sum()), 1)
             imgs = _upload(rgb, depth, device)
             if len(cache) < max_cached_keyframes:
-                cache[k] = imgs
+                cache[k] = (imgs, depth, c2w, n_valid)
         h, w = np.shape(depth)
         cam = camera_for_image(intrinsics, w, h, c2w)
         loss.zero_()
@@ -236,8 +237,8 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
         tape = wp.Tape()
         with tape:
             out = render(g, cam)
-            _add_mapping_loss(out, imgs[0], imgs[1], g, loss, cfg, h, w, max(int((np.asarray(depth) > 0).sum()), 1),
-                              l1_rgb, ssim_loss, l1_depth, isotropic_reg)
+            _add_mapping_loss(out, imgs[0], imgs[1], g, loss, cfg, h, w, n_valid, l1_rgb, ssim_loss, l1_depth,
+                              isotropic_reg)
         tape.backward(loss)
         opt.step()
         tape.zero()
@@ -263,7 +264,8 @@ def mesh_bounds(means: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarra
 
 
 def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, trunc: float | None = None,
-                 depth_max: float | None = None, alpha_min: float = 0.5, keyframe_poses=None):
+                 depth_max: float | None = None, alpha_min: float = 0.5, keyframe_poses=None,
+                 max_nodes: int = 200_000_000):
     """TSDF mesh of the map: returns (vertices (V,3) float64 world m, faces (F,3) int64, colors (V,3)
     float32 in [0,1]).
 
@@ -272,6 +274,7 @@ def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, tr
     submap) when given) at the full ``intrinsics`` resolution; depth and colour are normalised by
     alpha where alpha > ``alpha_min`` (else invalid) and fused into one TSDFVolume (``voxel_size``
     m, ``trunc`` m default 4 voxels, ``depth_max`` m or None). Empty arrays when nothing fused.
+    ValueError when the box would need more than ``max_nodes`` grid nodes (20 bytes each).
     """
     from lsw.kernels.tsdf import TSDFVolume
     voxel_size = float(voxel_size)
@@ -286,6 +289,10 @@ def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, tr
     worlds = [world_gaussians(sm) for sm in submaps]
     all_means = np.concatenate([w["means"] for w in worlds]) if worlds else np.zeros((0, 3))
     lo, hi = mesh_bounds(all_means, trunc + 2 * voxel_size)
+    n_nodes = float(np.prod(np.floor((hi - lo) / voxel_size) + 1))
+    if n_nodes > max_nodes:
+        raise ValueError(f"voxel_size: {voxel_size} m over a {np.round(hi - lo, 2).tolist()} m box needs "
+                         f"{n_nodes:.3g} TSDF nodes (limit {max_nodes:.3g}); use a larger voxel size")
     vol = TSDFVolume(lo, hi, voxel_size, trunc, device=device)
     for i, (sm, gw) in enumerate(zip(submaps, worlds)):
         poses = sm.world_keyframe_c2w() if keyframe_poses is None else np.asarray(keyframe_poses[i], np.float64)

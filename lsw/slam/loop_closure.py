@@ -283,6 +283,13 @@ class LoopCloser:
             raise ValueError(f"LoopCloser: submap {submap.id} was already added")
         if len(submap.keyframe_rgb) == 0:
             log.warning("loop closure: submap %d has no keyframe images; it cannot be detected", submap.id)
+        if self.submaps:
+            prev = np.asarray(self.submaps[-1].T_correction, np.float64)
+            own = np.asarray(submap.T_correction, np.float64)
+            if np.allclose(own, np.eye(4)) and not np.allclose(prev, np.eye(4)):
+                # it was tracked in the shared local frame after its predecessor was corrected
+                log.info("loop closure: submap %d starts with its predecessor's correction", submap.id)
+                submap.T_correction = prev.copy()
         self.recognizer.add_submap(submap)
         self._node[int(submap.id)] = len(self.submaps)
         self.submaps.append(submap)

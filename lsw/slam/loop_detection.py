@@ -54,12 +54,17 @@ def _to_gray_u8(rgb: np.ndarray) -> np.ndarray:
 
 
 def thumbnail_descriptor(rgb: np.ndarray, width: int = 32, height: int = 24) -> np.ndarray:
-    """(H,W,3) image → (width·height,) float32 zero-mean unit-norm grey thumbnail (area average).
+    """(H,W,3) image → (width·height,) float32 zero-mean unit-norm grey thumbnail (area average;
+    an image smaller than the thumbnail is first enlarged by pixel repetition).
     A constant image gives the zero vector."""
     g = _to_gray_u8(rgb).astype(np.float64)
     H, W = g.shape
+    if H == 0 or W == 0:
+        raise ValueError(f"keyframe image has an empty shape {g.shape}")
     if H < height or W < width:
-        raise ValueError(f"keyframe image {W}x{H} is smaller than the thumbnail {width}x{height}")
+        rep = int(np.ceil(max(height / H, width / W)))
+        g = np.repeat(np.repeat(g, rep, axis=0), rep, axis=1)
+        H, W = g.shape
     rows = np.linspace(0, H, height + 1).astype(int)[:-1]
     cols = np.linspace(0, W, width + 1).astype(int)[:-1]
     s = np.add.reduceat(np.add.reduceat(g, rows, axis=0), cols, axis=1)
@@ -107,9 +112,11 @@ def build_vocabulary(desc: np.ndarray, k: int, iterations: int = 8, seed: int = 
     for _ in range(int(iterations)):
         assign = np.argmin(_hamming(bits, centers), axis=1)
         counts = np.bincount(assign, minlength=k).astype(np.float32)
-        onehot = np.zeros((n, k), np.float32)
-        onehot[np.arange(n), assign] = 1.0
-        sums = onehot.T @ bits
+        order = np.argsort(assign, kind="stable")
+        present = np.flatnonzero(counts)
+        sums = np.zeros((k, _BITS), np.float32)
+        starts = np.concatenate([[0], np.cumsum(counts[present])[:-1]]).astype(np.int64)
+        sums[present] = np.add.reduceat(bits[order], starts, axis=0)
         empty = counts == 0
         centers = (sums >= 0.5 * np.maximum(counts, 1)[:, None]).astype(np.float32)
         if empty.any():

@@ -14,8 +14,9 @@ Model (all float64):
   ``t_i ← t_i + R_i ρ_i``, i.e. ``T_i ← T_i · Exp(δ_i)`` to first order. The Jacobians below are exact
   for this retraction (SO(3) right-Jacobian inverse for the rotation part).
 - Normal equations ``(H + λ diag(H)) δ = −g`` over all nodes but ``fixed_node`` are assembled as
-  scipy.sparse CSC from (E,6,6) blocks (vectorised, no Python loop over edges) and solved by SuperLU
-  (``splu``, symmetric mode with a minimum-degree ordering on AᵀA+A).
+  scipy.sparse CSC from (E,6,6) blocks (vectorised, no Python loop over edges), with the node blocks
+  in a minimum-degree order computed once on the node graph, and solved by SuperLU (``splu``, symmetric
+  mode, no pivoting: a sparse LDLᵀ-like direct solve).
 
 Robust loop edges (line processes, Choi, Zhou & Koltun, CVPR 2015 — as Open3D's global_optimization):
 each loop edge has a weight ``l = (μ / (μ + r²))²`` with ``r² = eᵀ Ω e``; odometry edges keep weight 1.
@@ -114,8 +115,8 @@ def so3_right_jacobian_inv_b(phi: np.ndarray) -> np.ndarray:
     th = np.sqrt(th2)
     small = th < 1e-4
     ths = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
-                 1.0 / ths**2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(np.minimum(ths, np.pi - 1e-9))))
+    # 1/θ² − (1 + cos θ)/(2θ sin θ) = 1/θ² − 1/(2θ tan(θ/2)), finite up to θ = π
+    c = np.where(small, 1.0 / 12.0 + th2 / 720.0, 1.0 / ths**2 - 1.0 / (2.0 * ths * np.tan(0.5 * ths)))
     K = skew_b(phi)
     return np.eye(3) + 0.5 * K + c[:, None, None] * (K @ K)
 
@@ -200,8 +201,9 @@ class _SparsePattern:
     def __init__(self, n_nodes: int, I: np.ndarray, J: np.ndarray, fixed: int):
         var = np.arange(n_nodes) - (np.arange(n_nodes) > fixed)
         var[fixed] = -1
-        self.var = var
         nb_tot = n_nodes - 1
+        var[var >= 0] = _node_ordering(nb_tot, var[I], var[J])[var[var >= 0]]
+        self.var = var  # node -> block index in the fill-reducing order (−1: fixed)
         self.n = 6 * nb_tot
         vi, vj = var[I], var[J]
         self.vi, self.vj = vi, vj
@@ -247,10 +249,28 @@ class _SparsePattern:
         return data, g
 
 
+def _node_ordering(n: int, vi: np.ndarray, vj: np.ndarray) -> np.ndarray:
+    """Fill-reducing order of the n free nodes: new block index of each node (minimum degree on the node graph).
+
+    Computed once per pattern on the N×N node graph (SuperLU's MMD on AᵀA+A of a diagonally dominant
+    Laplacian), so the 6N×6N factorisations run with the natural order: ~25% faster than letting splu
+    order the scalar matrix each iteration, with the same fill.
+    """
+    ok = (vi >= 0) & (vj >= 0) & (vi != vj)
+    if n <= 1 or not ok.any():
+        return np.arange(n)
+    A = sp.csr_matrix((np.ones(int(ok.sum())), (vi[ok], vj[ok])), shape=(n, n))
+    A = ((A + A.T) > 0).astype(np.float64)
+    L = sp.diags(np.asarray(A.sum(axis=1)).ravel() + 1.0) - A
+    lu = spla.splu(sp.csc_matrix(L), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                   options={"SymmetricMode": True})
+    return np.asarray(lu.perm_c, dtype=np.int64)
+
+
 def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     A = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
     try:
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+        lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
     except RuntimeError:  # exactly singular
         return None
@@ -311,17 +331,24 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
                 continue
             pred = float(-g @ step + lam * (step * D) @ step)
             delta = np.zeros((N, 6))
-            delta[free] = step.reshape(-1, 6)
+            delta[free] = step.reshape(-1, 6)[var[free]]
             R_new, t_new = _apply_update(R, t, delta)
             e_new = _residuals(R_new, t_new, ed)
             F_new, w_new = cost_and_weights(_chi2_per_edge(e_new, ed.Om))
-            rho = (F - F_new) / pred if pred > 0 else -1.0
+            if pred < rel_tol * F:  # the local model predicts no meaningful decrease: converged
+                if np.isfinite(F_new) and F_new <= F:
+                    R, t, F, w = R_new, t_new, F_new, w_new
+                converged = True
+                break
+            rho = (F - F_new) / pred
             if rho > 0 and np.isfinite(F_new):
                 accepted = True
                 break
             lam, nu = max(lam * nu, lambda_init), nu * 2.0
+        if converged:
+            break
         if not accepted:
-            converged = True  # no decrease possible at this λ: at a (local) minimum to precision
+            converged = True  # no decrease found after repeated damping: a (local) minimum to precision
             break
         lam *= max(0.1, 1.0 - (2.0 * rho - 1.0) ** 3)
         if lam < 1e-3 * lambda_init:
@@ -336,6 +363,19 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
             break
         e, Ji, Jj = _residuals(R, t, ed, jacobians=True)
     return R, t, iterations, converged, w
+
+
+def _warn_if_disconnected(graph: PoseGraph, fixed_node: int) -> None:
+    """Nodes not connected to the fixed node have no gauge: LM damping keeps them near their start."""
+    from scipy.sparse.csgraph import connected_components
+    I, J = np.array([e.i for e in graph.edges]), np.array([e.j for e in graph.edges])
+    N = graph.num_nodes
+    A = sp.csr_matrix((np.ones(len(I)), (I, J)), shape=(N, N))
+    n_comp, labels = connected_components(A, directed=False)
+    if n_comp > 1:
+        n_off = int((labels != labels[fixed_node]).sum())
+        log.warning("pose graph has %d connected components: %d nodes are not connected to fixed node %d",
+                    n_comp, n_off, fixed_node)
 
 
 def line_process_weight(graph: PoseGraph, max_correspondence_distance: float = 0.03,
@@ -370,6 +410,8 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
     if max_iterations < 0:
         raise ValueError(f"optimize_pose_graph: max_iterations must be >= 0, got {max_iterations}")
     E = len(graph.edges)
+    if E:
+        _warn_if_disconnected(graph, fixed_node)
     from lsw.slam import pgo_init
     if init == "file":
         P = graph.poses.copy()

@@ -31,14 +31,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsw.geometry import invert_pose, project_to_so3, rotation_angle_deg, se3_exp, skew
+from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best
 
 log = logging.getLogger(__name__)
 
 # Learning rates of the loop-closure table of the LoopSplat supplementary.
+# lr_exposure: the paper gives 0.1; with our Adam on (a, b) that makes b jump by ~0.1 per step and the
+# exposure oscillation drags the pose (tests/test_registration.py scene: 1.2-1.6 cm per-view error and 3x
+# the residual at 200 iterations vs 0.03-0.1 cm with 0.01), so the default here is 0.01.
 LR_PRESETS = {
-    "synthetic": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.1),   # Replica
-    "replica": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.1),
-    "real": dict(lr_rotation=0.015, lr_translation=0.005, lr_exposure=0.1),        # TUM, ScanNet(++)
+    "synthetic": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.01),   # Replica
+    "replica": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.01),
+    "real": dict(lr_rotation=0.015, lr_translation=0.005, lr_exposure=0.01),        # TUM, ScanNet(++)
 }
 
 
@@ -48,20 +52,21 @@ class RegistrationConfig:
     ScanNet, ScanNet++); Replica/synthetic use lr_rotation 0.003, lr_translation 0.001
     (``RegistrationConfig.preset("synthetic")``)."""
     top_k: int = 2                     # keyframe pairs per loop (k)
-    iterations: int = 100              # Adam iterations per keyframe localisation
+    iterations: int = 150              # Adam iterations per keyframe localisation (at most)
     lr_rotation: float = 0.015         # pose_delta rotation part (rad)
     lr_translation: float = 0.005      # pose_delta translation part (m, camera frame)
-    lr_exposure: float = 0.1           # exposure a (log gain) and b (offset), per channel
+    lr_exposure: float = 0.01          # exposure a (log gain) and b (offset); paper 0.1, see LR_PRESETS
     optimize_exposure: bool = True
     lr_decay: float = 1.0              # learning rates decay geometrically to lr·lr_decay at the end
     color_weight: float = 1.0          # L = color_weight·L1(colour) + depth_weight·L1(depth)
     depth_weight: float = 1.0
     alpha_power: float = 3.0           # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
     min_alpha: float = 0.0             # pixels with α ≤ min_alpha get weight 0
+    min_coverage: float = 0.2          # a view fails if Σ weight < this × its valid-depth pixels
     image_downscale: int = 1           # integer downscale of the keyframe images before localising
-    check_every: int = 0               # read the loss every N iterations for early stopping (0 = never)
-    early_stop_rel: float = 0.0        # stop a view when its best loss improved < this fraction in N its
-    max_residual: float = 0.5          # success: fused residual ε below this (mean loss per valid pixel)
+    check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
+    early_stop_rel: float = 0.0005     # stop a view when its best loss improved < this fraction in N its
+    max_residual: float = 0.5          # a view fits if its ε (weight-normalised loss) is ≤ this
     correspondence_distance: float = 0.05   # information matrix: max distance of a correspondence (m)
     information_max_points: int = 20000     # subsample P's centres for the information matrix (0 = all)
     min_correspondences: int = 100     # success: at least this many centre correspondences
@@ -81,12 +86,14 @@ class RegistrationConfig:
 @dataclass
 class RegistrationResult:
     """T_PQ (4,4) float64: P-local → Q-local; information (6,6) translation-first, for
-    Edge(i=Q, j=P, T_PQ) (P's centres in P's frame); residual: harmonic mean of the used views' ε
-    (= the 1/ε-weighted mean); success: finite, residual ≤ max_residual, enough correspondences,
-    estimates consistent; n_correspondences: centre correspondences within correspondence_distance
-    (of the subsample when subsampled); pairs: [(keyframe index in P, keyframe index in Q, score)];
-    estimates: per view dict(direction 'PQ'|'QP', keyframe, T_PQ, residual, iterations);
-    spread_deg / spread_m: largest deviation of a used estimate from the fused one."""
+    Edge(i=Q, j=P, T_PQ) (P's centres in P's frame); residual: harmonic mean of the fused views' ε
+    (= the 1/ε-weighted mean). The fused views are those with ε ≤ max_residual when both directions
+    have one, else all finite ones. success: finite, a view with ε ≤ max_residual in each direction
+    (P→Q and Q→P), enough correspondences, fused views consistent (spread); n_correspondences:
+    centre correspondences within correspondence_distance (of the subsample when subsampled); pairs: [(keyframe index in P, keyframe index in Q, score)];
+    estimates: per view dict(direction 'PQ'|'QP', keyframe, T_PQ, residual, iterations, exposure);
+    spread_deg / spread_m: largest deviation of a fused estimate from the result; seconds: wall time;
+    message: why success is False ("" when it is True)."""
     T_PQ: np.ndarray
     information: np.ndarray
     residual: float
@@ -280,6 +287,7 @@ class _ViewState:
         self.camera = Camera(fx, fy, cx, cy, w, h, self.T_cw_init)
         self.gaussians = view.gaussians
         self.n_valid = int((depth > 0).sum())
+        self.rgb_host, self.depth_host = rgb, depth
         self.rgb = wp.array(rgb, dtype=wp.vec3, device=device)
         self.depth = wp.array(depth, dtype=float, device=device)
         self.weight = wp.zeros((h, w), dtype=float, device=device)
@@ -310,8 +318,6 @@ def _kernel(name: str):
 
 def _iterate(st: _ViewState, cfg: RegistrationConfig, l1_rgb, l1_depth) -> None:
     """One optimisation step of one view (forward, keep-best, backward, Adam), all on the device."""
-    from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best  # noqa: PLC0415
-
     tape = st.tape
     st.loss.zero_()
     with tape:
@@ -327,17 +333,17 @@ def _iterate(st: _ViewState, cfg: RegistrationConfig, l1_rgb, l1_depth) -> None:
     keep_best(st.loss, st.pose_delta, st.exposure, st.best_loss, st.best_pose_delta, st.best_exposure)
     tape.backward(st.loss)
     st.optimizer.step()
-    tape.reset()
-    st.pose_delta.grad.zero_()
-    st.exposure.grad.zero_()
+    tape.reset()  # zeroes every .grad the tape touched: render outputs, exposed image, pose_delta, exposure
     st.iterations += 1
 
 
 def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
-    """Localise several keyframes in lock step; returns [(c2w (4,4) float64, ε, iterations)] per view.
+    """Localise several keyframes in lock step; returns [(c2w (4,4) float64, ε, iterations,
+    exposure (6,) = (a_rgb, b_rgb): rendered colour exp(a)·c + b matches the keyframe)] per view.
 
-    ε is the best (lowest) mean loss per valid-depth pixel, reached at the returned pose; a view with
-    no valid depth, or whose loss never became finite, returns (c2w_init, inf)."""
+    The returned pose is the iterate with the lowest loss (mean per valid-depth pixel); ε is the
+    weight-normalised loss there (see ``_final_residual``). A view with no valid depth, too little
+    coverage, or whose loss never became finite, has ε = inf (and c2w_init if never finite)."""
     import warp as wp  # noqa: PLC0415
 
     l1_rgb, l1_depth = _kernel("l1_rgb"), _kernel("l1_depth")
@@ -370,12 +376,37 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     for st in states:
         best = float(st.best_loss.numpy()[0]) if st.n_valid > 0 else np.inf
         if not np.isfinite(best) or best >= float(np.finfo(np.float32).max):
-            results.append((invert_pose(st.T_cw_init), float("inf"), st.iterations))
+            results.append((invert_pose(st.T_cw_init), float("inf"), st.iterations, np.zeros(6)))
             continue
         delta = st.best_pose_delta.numpy().astype(np.float64)
         T_cw = se3_exp(delta) @ st.T_cw_init
-        results.append((invert_pose(T_cw), best, st.iterations))
+        eps = _final_residual(st, cfg)
+        results.append((invert_pose(T_cw), eps, st.iterations,
+                        st.best_exposure.numpy().astype(np.float64)))
     return results
+
+
+def _final_residual(st: _ViewState, cfg: RegistrationConfig) -> float:
+    """ε at the best iterate: Σ w·(c_w·Σ_c|Î−I| + d_w·|D̂−D|) / Σ w (w the pixel weight), so that a view
+    that drifted off the other submap does not look good; inf if the weight covers less than
+    ``min_coverage`` of the valid-depth pixels. One render, no tape, read on the host."""
+    import warp as wp  # noqa: PLC0415
+
+    wp.copy(st.pose_delta, st.best_pose_delta)
+    out = st.renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
+    color, depth, alpha = out.color.numpy(), out.depth.numpy(), out.alpha.numpy()
+    rgb, target = st.rgb_host, st.depth_host
+    valid = target > 0
+    a = np.clip(alpha, 0.0, 1.0)
+    w = np.where(valid & (a > cfg.min_alpha), a ** cfg.alpha_power if cfg.alpha_power > 0 else 1.0, 0.0)
+    if cfg.optimize_exposure:
+        ex = st.best_exposure.numpy().astype(np.float64)
+        color = np.exp(ex[:3]) * color + ex[3:]
+    err = cfg.color_weight * np.abs(color - rgb).sum(-1) + cfg.depth_weight * np.abs(depth - target)
+    wsum = float(w.sum())
+    if wsum <= 0 or wsum < cfg.min_coverage * st.n_valid:
+        return float("inf")
+    return float((w * err).sum() / wsum)
 
 
 def localize_keyframe(gaussians, intrinsics, rgb, depth, c2w_init, cfg: RegistrationConfig,
@@ -384,12 +415,12 @@ def localize_keyframe(gaussians, intrinsics, rgb, depth, c2w_init, cfg: Registra
 
     intrinsics: lsw.io.types.Intrinsics (scaled here to the image size); rgb (H,W,3) float32 in [0,1];
     depth (H,W) float32 m (0 = invalid); c2w_init (4,4) in the Gaussians' frame.
-    Returns (c2w (4,4) float64, ε: best mean loss per valid pixel, inf on failure)."""
+    Returns (c2w (4,4) float64, ε: weight-normalised loss at c2w, inf on failure)."""
     g = _to_device_gaussians(gaussians, device)
     rgb, depth = _downscale(rgb, depth, cfg.image_downscale)
     view = LocalizationView(g, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
                             np.asarray(c2w_init, dtype=np.float64))
-    c2w, eps, _ = localize_keyframes([view], cfg, device=g.device)[0]
+    c2w, eps, _, _ = localize_keyframes([view], cfg, device=g.device)[0]
     return c2w, eps
 
 
@@ -461,21 +492,35 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
     located = localize_keyframes(views, cfg, device=dev)
 
     estimates, Ts, eps, dirs = [], [], [], []
-    for (direction, kf, c2w_own), (c2w_loc, e, iters) in zip(meta, located):
+    for (direction, kf, c2w_own), (c2w_loc, e, iters, expo) in zip(meta, located):
         T = c2w_loc @ invert_pose(c2w_own)       # T_PQ (direction PQ) or T_QP (direction QP)
         T_pq = T if direction == "PQ" else invert_pose(T)
-        estimates.append(dict(direction=direction, keyframe=kf, T_PQ=T_pq, residual=e, iterations=iters))
+        estimates.append(dict(direction=direction, keyframe=kf, T_PQ=T_pq, residual=e, iterations=iters,
+                              exposure=expo))
         Ts.append(T)
         eps.append(e)
         dirs.append(direction)
     eps = np.asarray(eps)
-    used = np.isfinite(eps) & (eps > 0)
+    dirs_arr = np.asarray(dirs)
+    finite = np.isfinite(eps) & (eps > 0)
+    fits = finite & (eps <= cfg.max_residual)
+    reasons = []
+    both = all(np.any(fits & (dirs_arr == d)) for d in ("PQ", "QP"))
+    if both:
+        used = fits                    # fuse the views that fit, in both directions
+    else:
+        used = finite
+        for d, what in (("PQ", "P's keyframes in Q"), ("QP", "Q's keyframes in P")):
+            m = finite & (dirs_arr == d)
+            if not np.any(fits & (dirs_arr == d)):
+                best = f"{eps[m].min():.4f}" if m.any() else "inf"
+                reasons.append(f"no fit of {what} (best residual {best} > {cfg.max_residual})")
     nan6 = np.full((6, 6), np.nan)
     if not used.any():
         return RegistrationResult(np.full((4, 4), np.nan), nan6, float("inf"), False, 0, pairs,
                                   estimates, seconds=time.perf_counter() - t0,
                                   message="no keyframe localisation converged")
-    T_PQ = fuse_estimates(np.stack(Ts), eps, dirs)
+    T_PQ = fuse_estimates(np.stack(Ts), np.where(used, eps, np.inf), dirs)
     residual = float(used.sum() / np.sum(1.0 / eps[used]))
     spread_deg = max(rotation_angle_deg(T_PQ[:3, :3].T @ est["T_PQ"][:3, :3])
                      for est, u in zip(estimates, used) if u)
@@ -483,11 +528,8 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
                    for est, u in zip(estimates, used) if u)
     info, n_corr = information_matrix(hostP["means"], hostQ["means"], T_PQ, cfg.correspondence_distance,
                                       frame="P", max_points=cfg.information_max_points)
-    reasons = []
     if not np.all(np.isfinite(T_PQ)):
         reasons.append("non-finite transform")
-    if not residual <= cfg.max_residual:
-        reasons.append(f"residual {residual:.4f} > {cfg.max_residual}")
     if n_corr < cfg.min_correspondences:
         reasons.append(f"{n_corr} correspondences < {cfg.min_correspondences}")
     if spread_deg > cfg.max_spread_deg or spread_m > cfg.max_spread_m:

@@ -150,12 +150,12 @@ class SLAM:
 
         t1 = time.perf_counter()
         is_kf = j % self.cfg.mapping.keyframe_every == 0
-        new_submap = False
+        new_submap, report = False, None
         if j == 0:
             self._start_submap(j, c2w)
             new_submap = True
         elif is_kf and should_start_new_submap(self.submaps[-1], c2w, j, self.cfg.submaps):
-            self._finish_active()
+            report = self._finish_active()
             self._start_submap(j, c2w)
             new_submap = True
         if is_kf:
@@ -171,8 +171,7 @@ class SLAM:
                              c2w=active.T_correction @ c2w, tracked=tracked, reinitialised=reinit,
                              is_keyframe=is_kf, new_submap=new_submap, submap_id=active.id,
                              tracking_loss=loss, tracking_s=tracking_s, mapping_s=mapping_s,
-                             n_gaussians=len(active),
-                             loop_report=self.loop_reports[-1] if new_submap and self.loop_reports and j > 0 else None)
+                             n_gaussians=len(active), loop_report=report)
         self.results.append(result)
         return result
 
@@ -181,19 +180,28 @@ class SLAM:
         self.submaps.append(Submap(id=len(self.submaps), T_correction=T, first_frame=j))
         self.mapper.reset_cache()
 
-    def _finish_active(self) -> None:
+    def _finish_active(self):
+        """Finish the active submap (Gaussians to the host) and hand it to the loop closer;
+        returns the loop closer's report (None without one)."""
         sm = self.submaps[-1]
         sm.finish(self.cfg.submaps.max_keyframe_side)
         self.mapper.reset_cache()
-        if self.loop_closer is not None:
-            report = self.loop_closer.on_submap_finished(sm)
-            self.loop_reports.append(report)
-            self._apply_corrections(report)
+        if self.loop_closer is None:
+            return None
+        report = self.loop_closer.on_submap_finished(sm)
+        self.loop_reports.append(report)
+        self._apply_corrections(report)
+        return report
 
     def finish(self) -> None:
-        """End of sequence: finish the active submap (Gaussians to the host, loop closer run)."""
+        """End of sequence: finish the active submap (Gaussians to the host, loop closer run; an
+        offline loop closer runs its single pass here)."""
         if self.submaps and not self.submaps[-1].finished:
             self._finish_active()
+            if self.loop_closer is not None and hasattr(self.loop_closer, "finalize"):
+                report = self.loop_closer.finalize()
+                self.loop_reports.append(report)
+                self._apply_corrections(report)
 
     # ----------------------------------------------------------------------------- whole runs
     def run(self, dataset, progress=None) -> list[FrameResult]:
@@ -226,6 +234,7 @@ class SLAM:
         Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
         from lsw.kernels import Camera, Gaussians, ssim_value
         from lsw.kernels.render import render
+        from lsw import metrics
         from lsw.geometry import invert_pose
         rows = []
         for sm in self.submaps:
@@ -240,12 +249,12 @@ class SLAM:
                 it = self.intrinsics
                 cam = Camera(it.fx * s, it.fy * s, it.cx * s, it.cy * s, w, h, invert_pose(c2w))
                 out = render(g, cam)
-                col = np.clip(out.color.numpy(), 0, 1)
+                col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
                 dep = out.depth.numpy()
-                mse = float(np.mean((col - rgb) ** 2))
-                psnr = float(10 * np.log10(1.0 / max(mse, 1e-12)))
-                ssim = float(ssim_value(out.color, wp.array(rgb, dtype=wp.vec3, device=self.device)))
                 valid = depth > 0
-                dl1 = float(np.mean(np.abs(dep[valid] - depth[valid]))) if valid.any() else float("nan")
-                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": psnr, "ssim": ssim, "depth_l1": dl1})
+                rows_psnr = metrics.psnr(col, rgb)
+                rows_ssim = float(ssim_value(out.color, wp.array(rgb, dtype=wp.vec3, device=self.device)))
+                dl1 = metrics.depth_l1(dep, depth) if valid.any() else float("nan")
+                psnr, ssim = float(rows_psnr), rows_ssim
+                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": psnr, "ssim": ssim, "depth_l1": float(dl1)})
         return rows

@@ -7,7 +7,8 @@ Loss: Σ_px M_in · α³ · (λc |Î − I|₁ + (1 − λc) |D̂ − D|) over p
 initial pose (and refreshed every ``inlier_refresh_every`` iterations if that is > 0).
 
 The pose is optimised as a left se(3) delta on the world→camera transform (``render(pose_delta=δ)``,
-translation first) with Adam and per-element learning rates [l_t]*3 + [l_r]*3. Each iteration's loss
+translation first) with Adam and per-element learning rates [l_t]*3 + [l_r]*3 (optionally decayed exponentially to
+``lr_final_factor`` × their value over the iterations; 1 = constant, as in the paper). Each iteration's loss
 and δ are copied into device buffers; the best one is read once at the end (no per-iteration sync).
 """
 from __future__ import annotations
@@ -162,6 +163,9 @@ class Tracker:
                 tracking_loss(out, rgb_wp, depth_wp, mask_wp, cfg.lambda_color, loss)
             wp.copy(losses, loss, dest_offset=it, src_offset=0, count=1)
             tape.backward(loss)
+            if cfg.lr_final_factor != 1.0 and it > 0:
+                f = cfg.lr_final_factor ** (it / max(n - 1, 1))
+                opt.set_lr(0, [lt * f] * 3 + [lr * f] * 3)
             opt.step()
             tape.zero()
         losses_np = losses.numpy()

@@ -1,0 +1,128 @@
+"""Figures of the run report as PNG bytes (matplotlib, imported lazily with the Agg backend).
+
+Every function takes plain numpy data and returns the bytes of one PNG; none touches files.
+"""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _png(fig) -> bytes:
+    plt = _plt()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def top_view_axes(est_xyz: np.ndarray, gt_xyz: np.ndarray | None) -> tuple[int, int]:
+    """The two world axes of the top view: the pair with the largest spread of the trajectory
+    (ground truth if given), i.e. the plane the camera mostly moves in."""
+    P = gt_xyz if gt_xyz is not None and len(gt_xyz) else est_xyz
+    spread = np.ptp(P, axis=0) if len(P) else np.ones(3)
+    a, b = sorted(np.argsort(spread)[::-1][:2].tolist())
+    return int(a), int(b)
+
+
+def plot_trajectory_top(est_xyz: np.ndarray, gt_xyz: np.ndarray | None = None, keyframe_rows=None,
+                        loop_pairs=None) -> bytes:
+    """Top view of the estimated positions (N,3) (already aligned to the ground truth) and the
+    ground truth (N,3) or None; keyframe_rows marks keyframes; loop_pairs: [(row_a, row_b)] drawn
+    as lines between the two positions."""
+    plt = _plt()
+    est_xyz = np.asarray(est_xyz, np.float64).reshape(-1, 3)
+    a, b = top_view_axes(est_xyz, gt_xyz)
+    names = "xyz"
+    fig, ax = plt.subplots(figsize=(6, 5), dpi=100)
+    if gt_xyz is not None and len(gt_xyz):
+        ax.plot(gt_xyz[:, a], gt_xyz[:, b], "k--", lw=1.5, label="ground truth")
+    ax.plot(est_xyz[:, a], est_xyz[:, b], color="tab:red", lw=1.5, label="estimate")
+    if len(est_xyz):
+        ax.plot(est_xyz[0, a], est_xyz[0, b], "o", color="tab:green", label="start")
+    if keyframe_rows is not None and len(keyframe_rows):
+        kr = np.asarray(keyframe_rows, int)
+        kr = kr[(kr >= 0) & (kr < len(est_xyz))]
+        ax.plot(est_xyz[kr, a], est_xyz[kr, b], ".", color="tab:blue", ms=5, label="keyframes")
+    for k, (i, j) in enumerate(loop_pairs or []):
+        if 0 <= i < len(est_xyz) and 0 <= j < len(est_xyz):
+            ax.plot([est_xyz[i, a], est_xyz[j, a]], [est_xyz[i, b], est_xyz[j, b]], "-", color="tab:purple",
+                    lw=1.0, label="loop edges" if k == 0 else None)
+    ax.set_xlabel(f"{names[a]} [m]")
+    ax.set_ylabel(f"{names[b]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("trajectory (top view)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def plot_ate_over_time(t: np.ndarray, err_m: np.ndarray) -> bytes:
+    """Position error [cm] after alignment against time [s] (or frame number)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3), dpi=100)
+    err_cm = np.asarray(err_m, np.float64) * 100.0
+    ax.plot(t, err_cm, color="tab:red", lw=1.2)
+    if len(err_cm):
+        rmse = float(np.sqrt(np.mean(err_cm ** 2)))
+        ax.axhline(rmse, color="k", ls=":", lw=1, label=f"RMSE {rmse:.2f} cm")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position error [cm]")
+    ax.set_title("absolute trajectory error over time")
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def plot_timings(rows: np.ndarray, tracking_s: np.ndarray, mapping_s: np.ndarray) -> bytes:
+    """Per-frame tracking and mapping seconds (stacked areas, cheap for long runs) against the frame row."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3), dpi=100)
+    rows = np.asarray(rows)
+    ax.stackplot(rows, np.asarray(tracking_s, np.float64), np.asarray(mapping_s, np.float64), step="mid",
+                 colors=("tab:blue", "tab:orange"), labels=("tracking", "mapping"))
+    ax.set_xlabel("frame")
+    ax.set_ylabel("seconds")
+    ax.set_title("time per frame")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    return _png(fig)
+
+
+def plot_views(views: list) -> bytes:
+    """Grid: one row per view (dict with name, rgb, render, and optionally depth, render_depth):
+    input colour, rendered colour, input depth, rendered depth (depth panels share a colour scale)."""
+    plt = _plt()
+    n = len(views)
+    has_depth = any(v.get("depth") is not None for v in views)
+    cols = 4 if has_depth else 2
+    fig, axes = plt.subplots(n, cols, figsize=(2.6 * cols, 2.1 * n + 0.3), dpi=100, squeeze=False)
+    for r, v in enumerate(views):
+        panels = [("input", v["rgb"], None), ("rendered", v["render"], None)]
+        if has_depth:
+            d_in, d_r = v.get("depth"), v.get("render_depth")
+            vals = [d[d > 0] for d in (d_in, d_r) if d is not None and (d > 0).any()]
+            vmax = float(max(np.percentile(x, 99) for x in vals)) if vals else 1.0
+            panels += [("input depth", d_in, vmax), ("rendered depth", d_r, vmax)]
+        for c, (title, img, vmax) in enumerate(panels):
+            ax = axes[r, c]
+            ax.axis("off")
+            if img is None:
+                continue
+            if vmax is None:
+                ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
+            else:
+                ax.imshow(img, cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest")
+            ax.set_title(f"{v['name']}: {title}" if c == 0 else title, fontsize=8)
+        if v.get("psnr") is not None:
+            axes[r, 1].set_title(f"rendered ({v['psnr']:.1f} dB)", fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
