@@ -186,7 +186,8 @@ def main(argv=None) -> int:
                note="median ms over --repeat (wall clock, wp.synchronize before stopping it); "
                     "forward_backward_process_cpu_ms = CPU time of this process (meaningful on a shared CPU); "
                     "first_use_ms = first forward+backward of a case; module_load_ms "
-                    "= compile (or cache load) of the rasterizer module; CUDA memory = mempool high-water mark since the "
+                    "= compile (or cache load) of the rasterizer module; CUDA memory = mempool high-water mark "
+                    "since the "
                     "process started (no reset in Warp 1.19); CPU memory = max-RSS delta of the case")
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:

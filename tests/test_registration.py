@@ -207,7 +207,8 @@ _FX, _W, _H = 44.0, 64, 48
 
 def _texture(x):
     """Colour (…,3) in [0.1, 0.9] of world points x (…,3): low-frequency sinusoids."""
-    r = 0.5 + 0.2 * np.sin(2.1 * x[..., 0] + 1.3 * x[..., 1] + 0.5) + 0.15 * np.sin(3.7 * x[..., 2] - 1.1 * x[..., 0])
+    r = (0.5 + 0.2 * np.sin(2.1 * x[..., 0] + 1.3 * x[..., 1] + 0.5)
+         + 0.15 * np.sin(3.7 * x[..., 2] - 1.1 * x[..., 0]))
     g = 0.5 + 0.2 * np.sin(1.7 * x[..., 1] - 2.9 * x[..., 2] + 1.0) + 0.15 * np.cos(4.1 * x[..., 0] + 0.3)
     b = 0.5 + 0.25 * np.cos(2.5 * x[..., 0] + 2.2 * x[..., 2] - 0.7 * x[..., 1])
     return np.clip(np.stack([r, g, b], axis=-1), 0.1, 0.9)
@@ -339,7 +340,7 @@ def test_register_submaps_recovers_known_transform(device):
         assert np.allclose(est["exposure"][3:], offset, atol=0.01), (est["direction"], est["exposure"])
 
 
-def test_register_submaps_rejects_unrelated_keyframes(device, rng):
+def test_register_submaps_rejects_unrelated_keyframes(device, rng, caplog):
     from lsw.io.types import Intrinsics
     from lsw.slam.registration import localize_keyframe, register_submaps
 
@@ -354,3 +355,8 @@ def test_register_submaps_rejects_unrelated_keyframes(device, rng):
     c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], np.zeros((_H, _W), np.float32),
                                  c2w0, RegistrationConfig(iterations=2), device=device)
     assert eps == np.inf and np.allclose(c2w, c2w0)
+    # a diverging optimisation (infinite step) stops and keeps its best iterate, the initial pose
+    c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], Q.keyframe_depth[0], c2w0,
+                                 RegistrationConfig(iterations=5, lr_translation=1e38), device=device)
+    assert np.isfinite(eps) and np.allclose(c2w, c2w0, atol=1e-6)
+    assert "view stopped at iteration" in caplog.text

@@ -81,3 +81,59 @@ def test_tracking_recovers_small_perturbation(device, rng):
     assert res.ok and np.all(np.isfinite(res.c2w))
     assert res.loss < res.init_loss
     assert t1 < 0.3 * t0 and r1 < 0.3 * r0, (t0, t1, r0, r1)
+
+
+def test_rgbd_odometry_on_real_frames(shared_dir):
+    """The re-initialisation odometry (OpenCV 5 cv2.Odometry) on two real 7-Scenes frames 5 apart."""
+    pytest.importorskip("cv2")
+    from lsw.io.datasets import open_dataset
+    from lsw.slam.tracking import rgbd_odometry
+    root = shared_dir / "data" / "7scenes-redkitchen-150-199"
+    if not root.is_dir():
+        pytest.skip("7-Scenes frames not present")
+    ds = open_dataset(root)
+    a, b = ds[0], ds[5]
+    rel = rgbd_odometry(a.rgb, a.depth, b.rgb, b.depth, ds.intrinsics)
+    assert rel is not None and np.all(np.isfinite(rel))
+    gt = invert_pose(a.c2w_gt) @ b.c2w_gt
+    err = invert_pose(gt) @ rel
+    assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 1.5
+    # featureless input: no pose rather than a wrong one
+    flat = np.zeros_like(a.depth)
+    assert rgbd_odometry(a.rgb, flat, b.rgb, flat, ds.intrinsics) is None
+
+
+def test_bad_init_triggers_odometry_reinit(device, rng):
+    """An initial loss far above the running level re-initialises from RGB-D odometry; the pose
+    stays finite and ends nearer the truth than the bad initial guess."""
+    pytest.importorskip("cv2")
+    pytest.importorskip("lsw.kernels.render")
+    from lsw.io.config import load_config
+    from lsw.io.types import Intrinsics
+    from lsw.kernels import Camera, Gaussians
+    from lsw.kernels.render import render
+    from lsw.slam.tracking import Tracker
+
+    g = Gaussians.from_numpy(**_scene(rng), device=device)
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+
+    def view(c2w):
+        out = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w)))
+        a = out.alpha.numpy()
+        return (out.color.numpy().astype(np.float32),
+                np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32))
+
+    c2w_a = np.eye(4)
+    c2w_b = make_pose(so3_exp(np.array([0.0, 0.01, 0.0])), np.array([0.02, 0.0, 0.0]))
+    rgb_a, depth_a = view(c2w_a)
+    rgb_b, depth_b = view(c2w_b)
+    bad = make_pose(so3_exp(np.array([0.0, 0.12, 0.05])), np.array([0.3, -0.15, 0.1]))
+    cfg = load_config("tum", overrides=["tracking.iterations=20"]).tracking
+    tr = Tracker(cfg, intr, device)
+    tr.running_loss = 1e-4            # as if earlier frames tracked with a tiny loss
+    res = tr.track(g, rgb_b, depth_b, bad, prev_frame=(rgb_a, depth_a), c2w_prev=c2w_a)
+    assert np.all(np.isfinite(res.c2w))
+    assert res.reinitialised
+    e_bad = np.linalg.norm((invert_pose(c2w_b) @ bad)[:3, 3])
+    e = np.linalg.norm((invert_pose(c2w_b) @ res.c2w)[:3, 3])
+    assert e < 0.2 * e_bad, (e, e_bad)

@@ -15,6 +15,9 @@ def add_parser(subparsers):
     p.add_argument("output", type=Path, metavar="OUT.g2o")
     p.add_argument("--robust", action="store_true",
                    help="line processes on loop edges (non-consecutive ids), prune weight < 0.25, re-solve")
+    p.add_argument("--mu", type=float, default=None,
+                   help="line-process weight mu for --robust (default: Open3D's rule, "
+                        "0.03^2 * mean information[2,2])")
     p.add_argument("--init", choices=("file", "chordal", "tree"), default="file",
                    help="initial guess: the file's vertices, chordal relaxation, or spanning tree (default file)")
     p.add_argument("--max-iterations", type=int, default=100, metavar="N", help="LM iterations (default 100)")
@@ -30,6 +33,8 @@ def run(args) -> int:
 
     if args.max_iterations < 1:
         raise ValueError(f"--max-iterations must be >= 1, got {args.max_iterations}")
+    if args.mu is not None and not args.mu > 0:
+        raise ValueError(f"--mu must be > 0, got {args.mu}")
     if args.output.resolve() == args.input.resolve():
         raise ValueError(f"OUT.g2o must differ from IN.g2o ({args.input})")
     if not args.output.parent.is_dir():
@@ -46,7 +51,7 @@ def run(args) -> int:
     print(f"{args.input.name}: {graph.num_nodes} nodes, {len(graph.edges)} edges ({n_loop} loop), "
           f"read in {t_read:.2f} s")
     res = optimize_pose_graph(graph, robust=args.robust, fixed_node=fixed, max_iterations=args.max_iterations,
-                              init=args.init)
+                              init=args.init, mu=args.mu)
     g2o_obj = pose_graph_objective(graph, res.poses, "g2o", res.kept)
     print(f"  init {args.init}: objective {res.initial_objective:.6g} -> {res.objective:.6f} "
           f"(theta convention, sum e'Oe, no 1/2)")

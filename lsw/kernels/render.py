@@ -6,7 +6,8 @@ hand-written adjoint recorded on the active ``wp.Tape``.
 
 ``Renderer`` keeps its buffers between calls (they grow to the largest N / intersection count seen, never
 shrink) and overwrites its outputs (and zeroes their .grad) on every call: record at most one render per
-Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several renders can share one tape.
+Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several
+renders can share one tape.
 Host synchronisation: one small copy per call (intersection count + non-finite flags).
 """
 from __future__ import annotations
@@ -229,7 +230,8 @@ class Renderer:
             outs = [self._g_pix, self._g_conic_o, self._g_color]
             if self.tile_major:
                 wp.launch(composite.composite_tiles_adjoint_kernel, dim=n_tiles,
-                          inputs=args + [self._state, self._S_D, self._grad_in, self._grad_a] + outs, device=d, record_tape=False)
+                          inputs=args + [self._state, self._S_D, self._grad_in, self._grad_a] + outs, device=d,
+                          record_tape=False)
             else:
                 wp.launch(composite.composite_adjoint_kernel, dim=n_tiles * composite.TILE_PIXELS,
                           inputs=args + outs, device=d, block_dim=composite.TILE_PIXELS if d.is_cuda else 256,

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class PGOResult:
-    """poses (N,4,4) optimised; iterations (LM iterations, all stages); objective: final θ-convention χ²
+    """poses (N,4,4) optimised; iterations (LM iterations, both stages when robust); objective: final θ-convention χ²
     over the kept edges (weight 1 each); seconds: wall time; edge_weights (E,) line-process weights
     (1 for odometry and for every edge when robust=False); kept (E,) bool, edges that survived pruning.
     ``initial_objective`` is χ² at the start (after initialisation), ``converged`` whether a tolerance
@@ -267,7 +267,8 @@ def _node_ordering(n: int, vi: np.ndarray, vj: np.ndarray) -> np.ndarray:
     return np.asarray(lu.perm_c, dtype=np.int64)
 
 
-def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray):
+    """(x, factorisation) of the system with CSC ``data``, or None if it is singular/non-finite."""
     A = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
     try:
         lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0,
@@ -275,7 +276,7 @@ def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray) -> np.nda
     except RuntimeError:  # exactly singular
         return None
     x = lu.solve(rhs)
-    return x if np.all(np.isfinite(x)) else None
+    return (x, lu) if np.all(np.isfinite(x)) else None
 
 
 def _apply_update(R, t, delta_full):
@@ -306,8 +307,17 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
         c[loop] = mu * r2[loop] / (mu + r2[loop])  # Geman–McClure = min_l l r² + μ(√l − 1)²
         return float(c.sum()), w
 
+    def _trial(R, t, step):
+        delta = np.zeros((N, 6))
+        delta[free] = step.reshape(-1, 6)[var[free]]
+        R_new, t_new = _apply_update(R, t, delta)
+        F_new, w_new = cost_and_weights(_chi2_per_edge(_residuals(R_new, t_new, ed), ed.Om))
+        return R_new, t_new, F_new, w_new
+
     e, Ji, Jj = _residuals(R, t, ed, jacobians=True)
     F, w = cost_and_weights(_chi2_per_edge(e, ed.Om))
+    lu_prev, chord_run = None, 0  # last factorisation (of H + λD) and chord steps taken with it
+    last_rel_decrease = 1.0
     lam, nu = 0.0, 2.0  # try Gauss–Newton first; λ = lambda_init·ν^k after a rejected step
     iterations, converged = 0, False
     while iterations < max_iterations:
@@ -322,19 +332,28 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
             converged = True
             break
         accepted = False
-        for _ in range(12):
+        if lu_prev is not None and lam == 0.0 and chord_run < 3 and last_rel_decrease < 1e-2:
+            # chord step: near the optimum H changes little, so reuse the last factorisation; keep the step
+            # only if this iteration's quadratic model agrees (ρ > 0.5), else factorise afresh below
+            step = lu_prev.solve(-g)
+            H = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
+            pred = float(-2.0 * g @ step - step @ (H @ step))
+            R_new, t_new, F_new, w_new = _trial(R, t, step)
+            rho = (F - F_new) / pred if pred > 0 else -1.0
+            if rho > 0.5 and np.isfinite(F_new):
+                accepted = True
+                chord_run += 1
+        for _ in range(0 if accepted else 12):
             damped = data.copy()
             damped[pattern.diag_pos] += lam * D
-            step = _solve(pattern, damped, -g)
-            if step is None:
+            solved = _solve(pattern, damped, -g)
+            if solved is None:
                 lam, nu = max(lam * nu, lambda_init), nu * 2.0
                 continue
+            step, lu_prev = solved
+            chord_run = 0
             pred = float(-g @ step + lam * (step * D) @ step)
-            delta = np.zeros((N, 6))
-            delta[free] = step.reshape(-1, 6)[var[free]]
-            R_new, t_new = _apply_update(R, t, delta)
-            e_new = _residuals(R_new, t_new, ed)
-            F_new, w_new = cost_and_weights(_chi2_per_edge(e_new, ed.Om))
+            R_new, t_new, F_new, w_new = _trial(R, t, step)
             if pred < rel_tol * F:  # the local model predicts no meaningful decrease: converged
                 if np.isfinite(F_new) and F_new <= F:
                     R, t, F, w = R_new, t_new, F_new, w_new
@@ -356,6 +375,7 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
         nu = 2.0
         small_step = np.linalg.norm(step) < step_tol * (np.linalg.norm(t) + step_tol)
         small_decrease = (F - F_new) < rel_tol * F
+        last_rel_decrease = (F - F_new) / max(F, 1e-300)
         R, t, F, w = R_new, t_new, F_new, w_new
         log.debug("LM it %d: cost %.9g lambda %.3g", iterations, F, lam)
         if small_step or small_decrease:
@@ -399,7 +419,9 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
     fixed_node: its pose stays as given (gauge). init: "file" (graph.poses), "chordal" (chordal rotation
     relaxation + linear translations, :func:`lsw.slam.pgo_init.chordal_initialization`) or "tree"
     (compose measurements along a spanning tree that prefers odometry edges).
-    Termination: relative cost decrease < rel_tol, |δ| < step_tol·(|t| + step_tol), or max_iterations.
+    Termination of each LM run: relative cost decrease < rel_tol, predicted decrease < rel_tol·cost,
+    |δ| < step_tol·(|t| + step_tol), or max_iterations (robust=True: this budget applies to the
+    line-process run and to the re-solve each; ``iterations`` reports their sum).
     """
     t0 = time.perf_counter()
     if validate:
@@ -440,8 +462,7 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
             log.info("line processes (mu=%.4g): kept %d of %d loop edges", mu_used,
                      int((kept & ed_all.loop).sum()), int(ed_all.loop.sum()))
         ed = ed_all if kept.all() else _Edges(graph, kept)
-        R, t, it2, converged, _ = _lm(R, t, ed, fixed_node, max(max_iterations - iterations, 1), None,
-                                       rel_tol, step_tol, lambda_init)
+        R, t, it2, converged, _ = _lm(R, t, ed, fixed_node, max_iterations, None, rel_tol, step_tol, lambda_init)
         iterations += it2
     P = np.tile(np.eye(4), (N, 1, 1))
     P[:, :3, :3] = R

@@ -90,7 +90,8 @@ class RegistrationResult:
     (= the 1/ε-weighted mean). The fused views are those with ε ≤ max_residual when both directions
     have one, else all finite ones. success: finite, a view with ε ≤ max_residual in each direction
     (P→Q and Q→P), enough correspondences, fused views consistent (spread); n_correspondences:
-    centre correspondences within correspondence_distance (of the subsample when subsampled); pairs: [(keyframe index in P, keyframe index in Q, score)];
+    centre correspondences within correspondence_distance (of the subsample when subsampled);
+    pairs: [(keyframe index in P, keyframe index in Q, score)];
     estimates: per view dict(direction 'PQ'|'QP', keyframe, T_PQ, residual, iterations, exposure);
     spread_deg / spread_m: largest deviation of a fused estimate from the result; seconds: wall time;
     message: why success is False ("" when it is True)."""
@@ -271,10 +272,10 @@ class LocalizationView:
 class _ViewState:
     """Device buffers of one view, allocated once and reused over the iterations."""
 
-    def __init__(self, view: LocalizationView, cfg: RegistrationConfig, device):
+    def __init__(self, view: LocalizationView, cfg: RegistrationConfig, device, renderer):
         import warp as wp  # noqa: PLC0415
 
-        Adam, Camera, Renderer = _kernel("Adam"), _kernel("Camera"), _kernel("Renderer")
+        Adam, Camera = _kernel("Adam"), _kernel("Camera")
 
         rgb = np.ascontiguousarray(view.rgb, dtype=np.float32)
         depth = np.ascontiguousarray(view.depth, dtype=np.float32)
@@ -302,7 +303,7 @@ class _ViewState:
         self.lrs = (np.array([lt, lt, lt, lr, lr, lr]), cfg.lr_exposure)
         self.optimizer = Adam([(self.pose_delta, list(self.lrs[0])), (self.exposure, self.lrs[1])])
         self.tape = wp.Tape()
-        self.renderer = Renderer(device, check_inputs=False)
+        self.renderer = renderer   # shared by the views: each one's backward runs before the next render
         self.active = self.n_valid > 0
         self.iterations = 0
         self.last_check = np.inf
@@ -350,7 +351,8 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     if cfg.iterations < 1:
         raise ValueError(f"registration: iterations must be >= 1, got {cfg.iterations}")
     device = wp.get_device(device)
-    states = [_ViewState(v, cfg, device) for v in views]
+    renderer = _kernel("Renderer")(device, check_inputs=True)
+    states = [_ViewState(v, cfg, device, renderer) for v in views]
     decay = float(cfg.lr_decay)
     for it in range(cfg.iterations):
         if decay != 1.0 and it > 0:
@@ -361,7 +363,12 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
                     st.optimizer.set_lr(1, st.lrs[1] * f)
         for st in states:
             if st.active:
-                _iterate(st, cfg, l1_rgb, l1_depth)
+                try:
+                    _iterate(st, cfg, l1_rgb, l1_depth)
+                except ValueError as exc:   # the renderer found a non-finite pose_delta: diverged
+                    log.warning("registration: view stopped at iteration %d: %s", st.iterations, exc)
+                    st.tape.reset()
+                    st.active = False
         if cfg.check_every > 0 and cfg.early_stop_rel > 0 and (it + 1) % cfg.check_every == 0:
             for st in states:
                 if not st.active:

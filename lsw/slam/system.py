@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from lsw.geometry import project_to_so3
 from lsw.slam.mapping import Mapper
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
 from lsw.slam.tracking import Tracker, constant_motion
@@ -133,6 +134,8 @@ class SLAM:
             gt = getattr(frame, "c2w_gt", None)
             use_gt = self.cfg.tracking.first_pose_from_gt and gt is not None and np.all(np.isfinite(gt))
             c2w = np.array(gt, dtype=np.float64) if use_gt else np.eye(4)
+            c2w[:3, :3] = project_to_so3(c2w[:3, :3])   # e.g. 7-Scenes poses are rigid only to ~1e-4
+            c2w[3] = (0.0, 0.0, 0.0, 1.0)
         else:
             prev2 = self._local_c2w[-2] if j >= 2 else None
             c2w_init = constant_motion(self._local_c2w[-1], prev2)
@@ -230,11 +233,12 @@ class SLAM:
 
     # ------------------------------------------------------------------------------ evaluation
     def evaluate_keyframes(self) -> list[dict]:
-        """Render every stored keyframe from its submap; per keyframe: id, psnr, ssim, depth_l1 (m).
+        """Render every stored keyframe from its submap; per keyframe: id, psnr, ssim, depth_l1 (m)
+        (lsw.metrics; depth_l1 of the accumulated render depth Σ T_i α_i z_i against the input depth).
         Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
-        from lsw.kernels import Camera, Gaussians, ssim_value
-        from lsw.kernels.render import render
         from lsw import metrics
+        from lsw.kernels import Camera, Gaussians
+        from lsw.kernels.render import render
         from lsw.geometry import invert_pose
         rows = []
         for sm in self.submaps:
@@ -252,9 +256,7 @@ class SLAM:
                 col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
                 dep = out.depth.numpy()
                 valid = depth > 0
-                rows_psnr = metrics.psnr(col, rgb)
-                rows_ssim = float(ssim_value(out.color, wp.array(rgb, dtype=wp.vec3, device=self.device)))
-                dl1 = metrics.depth_l1(dep, depth) if valid.any() else float("nan")
-                psnr, ssim = float(rows_psnr), rows_ssim
-                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": psnr, "ssim": ssim, "depth_l1": float(dl1)})
+                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": metrics.psnr(col, rgb),
+                             "ssim": metrics.ssim(col, rgb) if min(h, w) >= 11 else float("nan"),
+                             "depth_l1": metrics.depth_l1(dep, depth) if valid.any() else float("nan")})
         return rows

@@ -78,10 +78,9 @@ class Tracker:
         out = render(gaussians, _camera(self.intr, T_cw))
         return out
 
-    def _loss_at(self, gaussians, T_cw, rgb_wp, depth_wp, mask_wp) -> float:
+    def _loss_of(self, out, rgb_wp, depth_wp, mask_wp) -> float:
+        """Tracking loss (one host read) of a render output."""
         from lsw.kernels import tracking_loss
-        from lsw.kernels.render import render
-        out = render(gaussians, _camera(self.intr, T_cw))
         loss = wp.zeros(1, dtype=float, device=self.device)
         tracking_loss(out, rgb_wp, depth_wp, mask_wp, self.cfg.lambda_color, loss)
         return float(loss.numpy()[0])
@@ -99,7 +98,7 @@ class Tracker:
         out0 = self._render_depth(gaussians, T_cw0)
         mask = inlier_mask(out0.depth.numpy(), depth, self.cfg.inlier_factor)
         mask_wp = wp.array(mask, dtype=float, device=self.device)
-        init_loss = self._loss_at(gaussians, T_cw0, rgb_wp, depth_wp, mask_wp) / n_valid
+        init_loss = self._loss_of(out0, rgb_wp, depth_wp, mask_wp) / n_valid
         reinit = False
         if (self.cfg.reinit_with_odometry and self.running_loss is not None and prev_frame is not None
                 and c2w_prev is not None and init_loss > self.cfg.reinit_loss_ratio * self.running_loss):
@@ -110,7 +109,7 @@ class Tracker:
                 out0 = self._render_depth(gaussians, T_cw_odo)
                 mask_o = inlier_mask(out0.depth.numpy(), depth, self.cfg.inlier_factor)
                 mask_o_wp = wp.array(mask_o, dtype=float, device=self.device)
-                loss_o = self._loss_at(gaussians, T_cw_odo, rgb_wp, depth_wp, mask_o_wp) / n_valid
+                loss_o = self._loss_of(out0, rgb_wp, depth_wp, mask_o_wp) / n_valid
                 log.info("tracking: init loss %.4g > %.0f× running %.4g; odometry re-init gives %.4g",
                          init_loss, self.cfg.reinit_loss_ratio, self.running_loss, loss_o)
                 if loss_o < init_loss:
