@@ -58,7 +58,7 @@ def _peak_read(device, base):
     return None
 
 
-def bench_case(device, width, height, n, repeat, graph, seed=0):
+def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False):
     from lsw.kernels import Camera, Gaussians, Renderer
 
     host, (fx, fy, cx, cy) = make_scene(n, width, height, seed)
@@ -116,6 +116,23 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
         both_cpu.append((time.process_time() - c0) * 1e3)
         tape.zero()
 
+    profile_ms = None
+    if profile and device.is_cuda:
+        # per-kernel device time of one eager forward+backward (CUDA events around every launch)
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        tape, out = fwd_bwd()
+        results = wp.timing_end()
+        profile_ms = {}
+        for r in results:
+            key = r.name.split("_cuda_kernel")[0]
+            profile_ms[key] = profile_ms.get(key, 0.0) + float(r.elapsed)
+        tape.zero()
+
+    graph_full = None
+    if graph and device.is_cuda:
+        graph_full = bench_graph(device, g, cam, ones3, ones1, out, int(out.n_intersections), repeat)
+
     graph_bwd = None
     if graph and device.is_cuda:
         # the forward reads the intersection count on the host, so only the backward launch sequence is
@@ -139,7 +156,7 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
 
     peak = _peak_read(device, mem_base)
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return dict(width=width, height=height, n=n, intersections=int(out.n_intersections),
+    res = dict(width=width, height=height, n=n, intersections=int(out.n_intersections),
                 forward_ms=float(np.median(fwd)), backward_ms=float(np.median(bwd)),
                 forward_backward_ms=float(np.median(both)), backward_graph_ms=graph_bwd,
                 forward_backward_process_cpu_ms=float(np.median(both_cpu)),
@@ -147,6 +164,74 @@ def bench_case(device, width, height, n, repeat, graph, seed=0):
                 peak_device_mem_bytes=peak, device_mem_before_case_bytes=mem_base if device.is_cuda else None,
                 peak_rss_delta_bytes=None if device.is_cuda else int((rss1 - rss0) * 1024),
                 repeat=repeat)
+    if graph_full is not None:
+        res.update(graph_full)
+    if profile_ms is not None:
+        res["profile_kernel_ms"] = profile_ms
+    return res
+
+
+def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat):
+    """Fixed-capacity renderer (capacity 1.25× this scene's count): capture the forward, and the whole
+    forward+backward, as CUDA graphs and time their replay; also check the replayed outputs and gradients
+    against an eager render of the default renderer."""
+    from lsw.kernels import Renderer
+
+    eager = [eager_out.color.numpy(), eager_out.depth.numpy(), eager_out.alpha.numpy()]
+    g.zero_grad()
+    ref_r = Renderer(device)
+    tape = wp.Tape()
+    with tape:
+        o = ref_r(g, cam)
+    wp.copy(o.color.grad, ones3)
+    wp.copy(o.depth.grad, ones1)
+    wp.copy(o.alpha.grad, ones1)
+    tape.backward()
+    ref_grads = [a.grad.numpy() for a in g.params()]
+    g.zero_grad()
+
+    r = Renderer(device, capacity=int(1.25 * count) + 1024, check_inputs=False)
+
+    def fwd_bwd():
+        tp = wp.Tape()
+        with tp:
+            out = r(g, cam)
+        wp.copy(out.color.grad, ones3)
+        wp.copy(out.depth.grad, ones1)
+        wp.copy(out.alpha.grad, ones1)
+        tp.backward()
+        return out
+
+    fwd_bwd()   # warm-up outside capture (allocations, sort scratch)
+    wp.synchronize_device(device)
+    with wp.ScopedCapture(device) as cap_fwd:
+        out = r(g, cam)
+    with wp.ScopedCapture(device) as cap_both:
+        out = fwd_bwd()
+
+    def timed(graph_exec):
+        times = []
+        for _ in range(repeat):
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            wp.capture_launch(graph_exec)
+            wp.synchronize_device(device)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return float(np.median(times))
+
+    fwd_ms = timed(cap_fwd.graph)
+    g.zero_grad()
+    wp.capture_launch(cap_both.graph)
+    wp.synchronize_device(device)
+    got = [out.color.numpy(), out.depth.numpy(), out.alpha.numpy()]
+    got_grads = [a.grad.numpy() for a in g.params()]
+    both_ms = timed(cap_both.graph)
+    g.zero_grad()
+    out_diff = max(float(np.abs(a - b).max()) for a, b in zip(eager, got))
+    grad_rel = max(float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-12)) for a, b in zip(ref_grads, got_grads))
+    return dict(graph_capacity=r.capacity, graph_status_count=r.read_status(), graph_forward_ms=fwd_ms,
+                graph_forward_backward_ms=both_ms, graph_output_max_abs_diff=out_diff,
+                graph_grad_max_rel_diff=grad_rel)
 
 
 def main(argv=None) -> int:
@@ -156,7 +241,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n", default="20000,100000,300000,1000000")
     ap.add_argument("--repeat", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--graph", action="store_true", help="also time a CUDA-graph replay of the backward")
+    ap.add_argument("--graph", action="store_true",
+                    help="also time CUDA-graph replays: the backward of the default renderer, and the forward "
+                         "and forward+backward of a fixed-capacity renderer (checked against eager)")
+    ap.add_argument("--profile", action="store_true", help="also record per-kernel device ms of one fwd+bwd")
     ap.add_argument("--out", default="bench_kernels.json")
     args = ap.parse_args(argv)
 
@@ -175,10 +263,19 @@ def main(argv=None) -> int:
     results = []
     for (w, h) in sizes:
         for n in ns:
-            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed)
+            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile)
             results.append(r)
             print(f"{w}x{h} N={n:>8}: fwd {r['forward_ms']:8.2f} ms  bwd {r['backward_ms']:8.2f} ms  "
                   f"fwd+bwd {r['forward_backward_ms']:8.2f} ms  isect {r['intersections']}", flush=True)
+            if "graph_forward_ms" in r:
+                print(f"    graph (capacity {r['graph_capacity']}): fwd {r['graph_forward_ms']:8.2f} ms  "
+                      f"fwd+bwd {r['graph_forward_backward_ms']:8.2f} ms  bwd-only graph "
+                      f"{r['backward_graph_ms']:8.2f} ms  out diff {r['graph_output_max_abs_diff']:.2e}  "
+                      f"grad rel diff {r['graph_grad_max_rel_diff']:.2e}", flush=True)
+            if "profile_kernel_ms" in r:
+                print("    kernels (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in
+                                                     sorted(r["profile_kernel_ms"].items(), key=lambda kv: -kv[1])),
+                      flush=True)
     doc = dict(device=str(device), device_name=getattr(device, "name", str(device)), warp=wp.__version__,
                python=sys.version.split()[0], platform=platform.platform(), cpu_count=os.cpu_count(),
                module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,

@@ -112,7 +112,7 @@ def test_short_slam_run_writes_outputs(tmp_path, device):
     rc = main(["run", str(scene), "--config", "demo", "--device", device, "--out", str(out), "--no-progress",
                "--max-frames", "8", "--set", "tracking.iterations=10", "--set", "mapping.iterations=8",
                "--set", "mapping.new_submap_iterations=15", "--set", "mapping.keyframe_every=4",
-               "--set", "run.downscale=1"])
+               "--set", "run.downscale=1", "--set", "loop.enabled=false"])
     assert rc == 0
     from lsw.io.trajectory import read_tum_trajectory
     ts, c2w = read_tum_trajectory(out / "trajectory.txt")
@@ -128,3 +128,39 @@ def test_short_slam_run_writes_outputs(tmp_path, device):
     assert (out / "trajectory.png").stat().st_size > 1000
     # a non-empty --out is refused
     assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 1
+
+
+class _FakeCloser:
+    """Stands in for lsw.slam.loop_closure.LoopCloser: corrects submap 0 by a fixed transform."""
+
+    def __init__(self, T):
+        self.T, self.seen = T, []
+
+    def on_submap_finished(self, submap):
+        self.seen.append((submap.id, submap.finished))
+        return {"corrections": {0: self.T}}
+
+
+def test_loop_closer_hook_applies_corrections(tmp_path, device):
+    pytest.importorskip("lsw.kernels.render")
+    synth = pytest.importorskip("lsw.io.synthetic")
+    from lsw.io.config import load_config
+    from lsw.io.datasets import open_dataset
+    from lsw.slam.system import SLAM
+    ds = open_dataset(synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0), max_frames=6)
+    cfg = load_config("demo", overrides=["run.downscale=1", "loop.enabled=false", "tracking.iterations=5",
+                                         "mapping.iterations=3", "mapping.new_submap_iterations=5",
+                                         "mapping.keyframe_every=2", "submaps.trigger=interval",
+                                         "submaps.interval=4"])
+    slam = SLAM(cfg, ds.intrinsics, device)
+    T = make_pose(so3_exp([0.0, 0.1, 0.0]), [0.2, 0.0, 0.0])
+    slam.loop_closer = closer = _FakeCloser(T)
+    results = slam.run(ds)
+    assert [r.submap_id for r in results] == [0, 0, 0, 0, 1, 1]
+    assert results[4].new_submap and results[4].loop_report is not None
+    assert closer.seen == [(0, True), (1, True)]          # handed over finished (host) submaps
+    assert all(s.finished for s in slam.submaps)
+    _, c2w = slam.trajectory()
+    local = slam._local_c2w
+    for i in range(6):   # submap 0 corrected by T; submap 1 inherited T when it started
+        np.testing.assert_allclose(c2w[i], T @ local[i], atol=1e-12)

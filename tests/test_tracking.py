@@ -77,7 +77,6 @@ def test_tracking_recovers_small_perturbation(device, rng):
     err = invert_pose(c2w_true) @ res.c2w
     t0, r0 = np.linalg.norm(err0[:3, 3]), rotation_angle_deg(err0[:3, :3])
     t1, r1 = np.linalg.norm(err[:3, 3]), rotation_angle_deg(err[:3, :3])
-    print("tracking err", t0, t1, r0, r1, res.loss, res.init_loss)
     assert res.ok and np.all(np.isfinite(res.c2w))
     assert res.loss < res.init_loss
     assert t1 < 0.3 * t0 and r1 < 0.3 * r0, (t0, t1, r0, r1)

@@ -111,12 +111,18 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None) -> tuple[objec
         bar.set_postfix(post, refresh=False)
         bar.update(1)
 
+    import contextlib
+    redirect = contextlib.nullcontext()
+    if bar is not None:  # log lines above the bar instead of through it
+        from tqdm.contrib.logging import logging_redirect_tqdm
+        redirect = logging_redirect_tqdm()
     t0 = time.perf_counter()
-    for frame in dataset:
-        r = slam.step(frame)
-        gts.append(frame.c2w_gt)
-        on_frame(r)
-    slam.finish()
+    with redirect:
+        for frame in dataset:
+            r = slam.step(frame)
+            gts.append(frame.c2w_gt)
+            on_frame(r)
+        slam.finish()
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
@@ -154,10 +160,13 @@ def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
     mp = [r.mapping_s for r in res if r.is_keyframe]
     m["timing"] = {"tracking_s_mean": float(np.mean(tr)) if tr else 0.0,
                    "mapping_s_mean": float(np.mean(mp)) if mp else 0.0,
+                   "loop_s_total": float(sum(r.loop_s for r in res)),
                    "per_frame": [{"index": r.index, "tracking_s": r.tracking_s, "mapping_s": r.mapping_s,
-                                  "keyframe": r.is_keyframe} for r in res]}
-    if slam.loop_reports:
-        m["loop_reports"] = len(slam.loop_reports)
+                                  "loop_s": r.loop_s, "keyframe": r.is_keyframe} for r in res]}
+    if slam.loop_closer is not None:
+        reps = slam.loop_reports
+        m["loop_closure"] = {"reports": len(reps), "pgo_runs": sum(bool(getattr(r, "pgo_ran", False)) for r in reps),
+                             "loop_edges": int(max([getattr(r, "num_loop_edges_kept", 0) or 0 for r in reps] or [0]))}
     return _nan_to_none(m)
 
 
@@ -198,24 +207,27 @@ def transform_gaussians(g: dict, T: np.ndarray) -> dict:
 
 
 def plot_trajectory(est: np.ndarray, gts) -> bytes:
-    """PNG bytes: top view (x–z plane, OpenCV y down) of the estimate vs ground truth (aligned)."""
+    """PNG bytes: top view of the estimate vs ground truth (SE(3)-aligned): the two world axes with
+    the largest spread of the reference trajectory (the vertical axis differs between datasets)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 5), dpi=100)
     have_gt = len(gts) == len(est) and len(gts) >= 2 and all(g is not None for g in gts)
+    ref = np.stack(gts) if have_gt else est
+    spread = np.ptp(ref[:, :3, 3], axis=0) if len(ref) else np.ones(3)
+    a, b = sorted(np.argsort(spread)[1:])
     if have_gt:
-        gt = np.stack(gts)
         try:
             from lsw.metrics import ate
-            T = ate(est, gt)["T_align"]
+            T = ate(est, ref)["T_align"]
             est = np.einsum("ij,njk->nik", T, est)
         except Exception as exc:
             log.debug("alignment for the plot failed: %s", exc)
-        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k--", lw=1.5, label="ground truth")
-    ax.plot(est[:, 0, 3], est[:, 2, 3], "tab:red", lw=1.5, label="estimate")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
+        ax.plot(ref[:, a, 3], ref[:, b, 3], "k--", lw=1.5, label="ground truth")
+    ax.plot(est[:, a, 3], est[:, b, 3], "tab:red", lw=1.5, label="estimate")
+    ax.set_xlabel(f"{'xyz'[a]} [m]")
+    ax.set_ylabel(f"{'xyz'[b]} [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title("trajectory (top view)")
     ax.legend()
@@ -241,6 +253,8 @@ def format_metrics(m: dict) -> str:
              ("tracking / frame", f"{m['timing']['tracking_s_mean']:.3f} s"),
              ("mapping / keyframe", f"{m['timing']['mapping_s_mean']:.3f} s"),
              ("tracking failures", str(len(m["tracking_failures"]))),
+             *([("loop closure", f"{m['loop_closure']['pgo_runs']} PGO runs, {m['loop_closure']['loop_edges']} loop edges kept")]
+               if "loop_closure" in m else []),
              ("wall time", f"{m['wall_s']:.1f} s ({m['device']})")]
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)

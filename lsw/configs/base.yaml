@@ -8,7 +8,7 @@ tracking:
   lr_final_factor: 1.0     # constant learning rates (paper); < 1: exponential decay (lsw option)
   inlier_factor: 50.0      # M_in: drop depth errors > 50× median
   inlier_refresh_every: 0  # inlier mask from the initial render only
-  soft_alpha: true         # M_a = α³
+  # M_a = α³ soft alpha mask: always applied by lsw.kernels.tracking_loss
   reinit_loss_ratio: 50.0  # re-initialise with RGB-D odometry when init loss > 50× running average
   reinit_with_odometry: true
   first_pose_from_gt: true

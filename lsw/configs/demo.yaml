@@ -1,12 +1,9 @@
 # `lsw demo`: the "small" synthetic loop scene (160×120, 60 frames) on a 2-core CPU in < 5 minutes:
 # images downscaled 2× (80×60), fewer iterations than the paper, learning rates decayed 10× over
-# each tracking run (lsw option) so that 40 iterations settle.
+# each tracking run (lsw option) so that 60 iterations settle; loop closure on.
 inherit_from: synthetic.yaml
 tracking:
-  iterations: 40
-  lr_rotation: 0.003
-  lr_translation: 0.005
-  lr_final_factor: 0.1
+  iterations: 60
 mapping:
   keyframe_every: 5
   iterations: 40
@@ -19,4 +16,4 @@ submaps:                 # the small loop stays within ~0.5 m / 45° of its star
 run:
   downscale: 2
 loop:
-  enabled: false
+  enabled: true            # detection / 3DGS registration / PGO over the 5 submaps (+~6 s)

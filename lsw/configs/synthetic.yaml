@@ -5,6 +5,9 @@
 inherit_from: base.yaml
 tracking:
   iterations: 100
+  lr_rotation: 0.003       # measured on the small scene (160×120): constant TUM rates jitter by
+  lr_translation: 0.005    # ~1–3 cm around the optimum; these with a 10× decay settle (1.4 cm vs 2.6 cm
+  lr_final_factor: 0.1     # after frame 1 at 160×120); lsw options, not paper values
 mapping:
   keyframe_every: 5
   prune_opacity: 0.1

@@ -32,7 +32,6 @@ class TrackingConfig:
     lr_final_factor: float = 1.0       # exponential lr decay to this fraction at the last iteration (1: constant, as the paper)
     inlier_factor: float = 50.0        # drop pixels whose depth error > factor × median error
     inlier_refresh_every: int = 0      # recompute the inlier mask every N iterations (0: only at init)
-    soft_alpha: bool = True            # weight pixels by α³ (always on in the loss kernel)
     reinit_loss_ratio: float = 50.0    # init loss > ratio × running average → RGB-D odometry re-init
     reinit_with_odometry: bool = True
     first_pose_from_gt: bool = True    # first frame takes its ground-truth pose when it has one

@@ -24,44 +24,139 @@ def float_bits(x: float) -> int:
     ...
 
 
+STATUS_OVERFLOW = 7   # status slot: 1 if the intersections did not fit the fixed capacity
+
+
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def finish_scan_kernel(ends: wp.array(dtype=int), n: int, status: wp.array(dtype=int)):
-    """status[0] = total intersections = inclusive-scan[n-1] (so the count and flags come back in one copy)."""
-    status[0] = ends[n - 1]
+def finish_scan_kernel(ends: wp.array(dtype=int), n: int, capacity: int, status: wp.array(dtype=int)):
+    """status[0] = total intersections = inclusive-scan[n-1] (so the count and flags come back in one copy);
+    status[7] = 1 if it exceeds ``capacity`` (fixed-capacity mode; pass a huge value otherwise)."""
+    total = ends[n - 1]
+    status[0] = total
+    if total > capacity:
+        status[STATUS_OVERFLOW] = 1
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def fill_sentinel_kernel(status: wp.array(dtype=int), sentinel: wp.int64, keys: wp.array(dtype=wp.int64),
+                         values: wp.array(dtype=int)):
+    """Fixed-capacity mode: slots [total, capacity) of the key list get the sentinel key (tile = n_tiles, so
+    they sort last and fall in no tile's range); launched over the capacity, total read on the device."""
+    i = wp.tid()
+    if i >= status[0]:
+        keys[i] = sentinel
+        values[i] = 0
+
+
+ALPHA_MIN = 1.0 / 255.0   # as composite.ALPHA_MIN (α below it is skipped)
+BOX_MARGIN = 0.01         # px; the square-box bounds of the tile test are widened by this against rounding
+
+
+@wp.func
+def alpha_level(o: float):
+    """Level k such that α = min(0.99, o·exp(−½ dᵀQd)) ≥ 1/255 implies dᵀQd ≤ k: 2·ln(255·o), plus a 0.1
+    margin so the test stays conservative under float rounding (call only for o ≥ 1/255)."""
+    return 2.0 * wp.log(o / ALPHA_MIN) + 0.1
+
+
+@wp.func
+def edge_min(A: float, B: float, C: float, a: float, lo: float, hi: float):
+    """min over t in [lo, hi] of A·a² + 2B·a·t + C·t² (C > 0)."""
+    t = wp.clamp(-B * a / C, lo, hi)
+    return A * a * a + 2.0 * B * a * t + C * t * t
+
+
+@wp.func
+def tile_hit(P: wp.vec4, Q: wp.vec4, kq: float, u0: float, u1: float, v0: float, v1: float):
+    """Can a pixel centre (u, v) in [u0, u1]×[v0, v1] pass the compositing tests of the Gaussian with
+    P = (mean_x, mean_y, r, z), Q = (A, B, C, o): |u − mean_x| ≤ r, |v − mean_y| ≤ r and dᵀQd ≤ kq?
+    Exact minimum of the (convex) quadratic form over the rectangle ∩ box, so the tile list drops only tiles
+    where no pixel can receive α ≥ 1/255 — per-pixel results are unchanged."""
+    x0 = wp.max(u0 - P[0], -P[2] - BOX_MARGIN)
+    x1 = wp.min(u1 - P[0], P[2] + BOX_MARGIN)
+    y0 = wp.max(v0 - P[1], -P[2] - BOX_MARGIN)
+    y1 = wp.min(v1 - P[1], P[2] + BOX_MARGIN)
+    if x0 > x1 or y0 > y1:
+        return False
+    if x0 <= 0.0 and x1 >= 0.0 and y0 <= 0.0 and y1 >= 0.0:
+        return True
+    A = Q[0]
+    B = Q[1]
+    C = Q[2]
+    m = wp.min(wp.min(edge_min(A, B, C, x0, y0, y1), edge_min(A, B, C, x1, y0, y1)),
+               wp.min(edge_min(C, B, A, y0, x0, x1), edge_min(C, B, A, y1, x0, x1)))
+    return m <= kq
+
+
+@wp.func
+def count_tiles(P: wp.vec4, Q: wp.vec4, r: wp.vec4i, tile: int):
+    """Number of tiles of the rect r = (tx0, ty0, tx1, ty1) that pass tile_hit."""
+    kq = alpha_level(Q[3])
+    n = int(0)
+    for ty in range(r[1], r[3] + 1):
+        for tx in range(r[0], r[2] + 1):
+            if tile_hit(P, Q, kq, float(tx * tile), float(tx * tile + tile - 1), float(ty * tile),
+                        float(ty * tile + tile - 1)):
+                n += 1
+    return n
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def emit_keys_kernel(touched: wp.array(dtype=int), ends: wp.array(dtype=int), rect: wp.array(dtype=wp.vec4i),
-                     pix: wp.array(dtype=wp.vec4), tiles_x: int,
-                     keys: wp.array(dtype=wp.int64), values: wp.array(dtype=int)):
+                     pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4), tiles_x: int, tile: int,
+                     sentinel: wp.int64, capacity: int, keys: wp.array(dtype=wp.int64), values: wp.array(dtype=int)):
+    """Keys of Gaussian i (one per tile of its rect passing tile_hit, as counted by the projection) go to slots
+    [ends[i] − touched[i], ends[i]); slots this kernel does not fill (a rounding difference between the two
+    kernels' tests) get the sentinel key (tile = n_tiles: sorts last, in no tile's range). Slots ≥ capacity
+    are dropped (fixed-capacity mode only, where the overflow is flagged in status)."""
     i = wp.tid()
     n = touched[i]
     if n == 0:
         return
     k = ends[i] - n
+    k_end = wp.min(ends[i], capacity)
+    if k >= k_end:
+        return
     r = rect[i]
-    zbits = wp.int64(float_bits(pix[i][3]))
+    P = pix[i]
+    Q = conic_o[i]
+    kq = alpha_level(Q[3])
+    zbits = wp.int64(float_bits(P[3]))
     for ty in range(r[1], r[3] + 1):
         for tx in range(r[0], r[2] + 1):
-            keys[k] = wp.lshift(wp.int64(ty * tiles_x + tx), wp.int64(32)) | zbits
-            values[k] = i
-            k += 1
+            if k < k_end:
+                if tile_hit(P, Q, kq, float(tx * tile), float(tx * tile + tile - 1), float(ty * tile),
+                            float(ty * tile + tile - 1)):
+                    keys[k] = wp.lshift(wp.int64(ty * tiles_x + tx), wp.int64(32)) | zbits
+                    values[k] = i
+                    k += 1
+    while k < k_end:
+        keys[k] = sentinel
+        values[k] = i
+        k += 1
+
+
+@wp.func
+def first_key_of_tile(keys: wp.array(dtype=wp.int64), count: int, tile: int):
+    """Smallest i in [0, count] with tile_of(keys[i]) >= tile (keys sorted ascending; binary search)."""
+    lo = int(0)
+    hi = count
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if int(wp.rshift(keys[mid], wp.int64(32))) < tile:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.array2d(dtype=int)):
-    """ranges[tile] = [start, end) in the sorted intersection list (tiles without Gaussians keep [0, 0])."""
-    i = wp.tid()
-    tile = int(wp.rshift(keys[i], wp.int64(32)))
-    if i == 0:
-        ranges[tile, 0] = 0
-    else:
-        prev = int(wp.rshift(keys[i - 1], wp.int64(32)))
-        if prev != tile:
-            ranges[tile, 0] = i
-            ranges[prev, 1] = i
-    if i == count - 1:
-        ranges[tile, 1] = count
+    """One thread per tile: ranges[tile] = [start, end) in the sorted intersection list (empty tiles get an
+    empty range), by binary search — so no zero-fill is needed and the launch size does not depend on count."""
+    tile = wp.tid()
+    ranges[tile, 0] = first_key_of_tile(keys, count, tile)
+    ranges[tile, 1] = first_key_of_tile(keys, count, tile + 1)
 
 
 def bits_for(n: int) -> int:

@@ -1,8 +1,10 @@
-"""Per-pixel front-to-back alpha compositing over each tile's depth-sorted Gaussians (forward + adjoint).
+"""Front-to-back alpha compositing over each tile's depth-sorted Gaussians: the rules, shared helpers, and the
+tile-major kernels (forward + adjoint; the default on CPU). The per-pixel kernels (default on CUDA) are in
+composite_pixel.py; both give the same per-pixel results.
 
-Threads are laid out tile-major (256 consecutive threads = one 16×16 tile) so a CUDA block of 256 shares one
-tile's list. Pixel (u, v) has its centre at image coordinates (u, v). A Gaussian contributes to a pixel only if
-|u − mean_x| ≤ r and |v − mean_y| ≤ r (r = its 3σ radius); α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is
+Per-pixel threads are laid out tile-major (256 consecutive threads = one 16×16 tile) so a CUDA block of 256
+shares one tile's list (``pixel_of``). Pixel (u, v) has its centre at image coordinates (u, v). A Gaussian
+contributes to a pixel only if |u − mean_x| ≤ r and |v − mean_y| ≤ r (r = its 3σ radius); α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is
 skipped; a Gaussian that would take the transmittance T below 1e-4 is not composited and ends the pixel.
 Outputs: color = Σ T_i α_i c_i + T_final·background, depth = Σ T_i α_i z_i, alpha = 1 − T_final (= Σ T_i α_i).
 """
@@ -28,121 +30,10 @@ def pixel_of(tid: int, tiles_x: int):
     return tile, tx * TILE + local % TILE, ty * TILE + local / TILE
 
 
-@wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
-                     conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
-                     width: int, height: int, tiles_x: int, background: wp.vec3,
-                     out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
-                     out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
-                     last: wp.array2d(dtype=int)):
-    tid = wp.tid()
-    tile, u, v = pixel_of(tid, tiles_x)
-    if u >= width or v >= height:
-        return
-    start = ranges[tile, 0]
-    end = ranges[tile, 1]
-    fu = float(u)
-    fv = float(v)
-    T = float(1.0)
-    C = wp.vec3(0.0)
-    D = float(0.0)
-    last_j = start
-    for j in range(start, end):
-        g = ids[j]
-        P = pix[g]
-        dx = fu - P[0]
-        dy = fv - P[1]
-        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
-            continue
-        Q = conic_o[g]
-        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-        if power > 0.0:
-            continue
-        alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
-        if alpha < ALPHA_MIN:
-            continue
-        T_next = T * (1.0 - alpha)
-        if T_next < T_MIN:
-            break
-        w = alpha * T
-        C += w * colors[g]
-        D += w * P[3]
-        T = T_next
-        last_j = j + 1
-    out_color[v, u] = C + T * background
-    out_depth[v, u] = D
-    out_alpha[v, u] = 1.0 - T
-    T_final[v, u] = T
-    last[v, u] = last_j
-
-
-@wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
-                             pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
-                             colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
-                             background: wp.vec3, T_final: wp.array2d(dtype=float), last: wp.array2d(dtype=int),
-                             d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
-                             d_alpha: wp.array2d(dtype=float),
-                             g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
-                             g_color: wp.array(dtype=wp.vec3)):
-    """Back to front from the saved T_final and last contributor: dL/d(mean2d, z) -> g_pix (x, y, -, z),
-    dL/d(conic, opacity) -> g_conic_o, dL/dcolor -> g_color (atomics)."""
-    tid = wp.tid()
-    tile, u, v = pixel_of(tid, tiles_x)
-    if u >= width or v >= height:
-        return
-    start = ranges[tile, 0]
-    stop = last[v, u]
-    gC = d_color[v, u]
-    gD = d_depth[v, u]
-    gA = d_alpha[v, u]
-    Tf = T_final[v, u]
-    fu = float(u)
-    fv = float(v)
-    T = Tf
-    S_C = Tf * background   # colour of everything behind the current Gaussian (incl. background)
-    S_D = float(0.0)
-    for k in range(stop - start):
-        j = stop - 1 - k
-        g = ids[j]
-        P = pix[g]
-        dx = fu - P[0]
-        dy = fv - P[1]
-        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
-            continue
-        Q = conic_o[g]
-        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-        if power > 0.0:
-            continue
-        G = wp.exp(power)
-        a0 = Q[3] * G
-        alpha = wp.min(ALPHA_MAX, a0)
-        if alpha < ALPHA_MIN:
-            continue
-        one_m = 1.0 - alpha
-        T = T / one_m
-        w = alpha * T
-        c = colors[g]
-        z = P[3]
-        dL_dalpha = (wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m)
-        S_C += w * c
-        S_D += w * z
-        wp.atomic_add(g_color, g, w * gC)
-        gmx = float(0.0)
-        gmy = float(0.0)
-        if a0 <= ALPHA_MAX:
-            g_pow = alpha * dL_dalpha
-            gmx = g_pow * (Q[0] * dx + Q[1] * dy)
-            gmy = g_pow * (Q[1] * dx + Q[2] * dy)
-            wp.atomic_add(g_conic_o, g, wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
-                                                G * dL_dalpha))
-        wp.atomic_add(g_pix, g, wp.vec4(gmx, gmy, 0.0, w * gD))
-
-
 # ------------------------------------------------------------------------------------------------------------
 # CPU variants: Warp runs a CPU kernel on one thread, so instead of every pixel scanning its whole tile list,
 # one thread per tile walks the list once and touches only the pixels inside each Gaussian's box. The
-# per-pixel order of operations is the same as above, so results are identical to the per-pixel kernels.
+# per-pixel order of operations is that of composite_pixel.py, so results are identical to the per-pixel kernels.
 
 @wp.func
 def tile_rows(P: wp.vec4, Q: wp.vec4, v0: int, v1: int):
@@ -181,7 +72,9 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
                            width: int, height: int, tiles_x: int, background: wp.vec3,
                            out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
                            out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
-                           last: wp.array2d(dtype=int), done: wp.array2d(dtype=int)):
+                           last: wp.array2d(dtype=int), grad_color: wp.array2d(dtype=wp.vec3),
+                           grad_depth: wp.array2d(dtype=float), grad_alpha: wp.array2d(dtype=float),
+                           done: wp.array2d(dtype=int)):
     tile = wp.tid()
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
@@ -198,6 +91,9 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
             T_final[v, u] = 1.0
             last[v, u] = start
             done[v, u] = 0
+            grad_color[v, u] = wp.vec3(0.0)
+            grad_depth[v, u] = 0.0
+            grad_alpha[v, u] = 0.0
     active = (u1 - u0 + 1) * (v1 - v0 + 1)
     for j in range(start, end):
         g = ids[j]

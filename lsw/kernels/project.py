@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import warp as wp
 
+from lsw.kernels import binning
 from lsw.kernels.types import RASTER_MODULE
 
 NEAR_Z = 0.01          # metres; Gaussians with camera-frame z below this are culled
 LOW_PASS = 0.3         # px², added to the diagonal of the 2D covariance
 TILE = 16              # tile side in pixels
-RECT_MARGIN = 0.5      # px; tile rect is widened by this so float rounding never drops a pixel
+RECT_MARGIN = 0.5      # px; tile rect is widened by this so float rounding never drops a pixel (the exact
+                       # per-tile test, binning.tile_hit, then drops the tiles the ellipse does not reach)
 
 # status slots (int32 array of 8) written by the kernels and read once per call with the intersection count
 STATUS_COUNT = 0
@@ -53,11 +55,14 @@ def se3_exp_left(rho: wp.vec3d, phi: wp.vec3d, R0: wp.mat33d, t0: wp.vec3d):
 @wp.kernel(module=RASTER_MODULE, enable_backward=True)
 def pose_kernel(delta: wp.array(dtype=float), R0: wp.mat33d, t0: wp.vec3d, cam: wp.array(dtype=float),
                 status: wp.array(dtype=int)):
-    """One thread: cam = se3_exp(delta) @ [R0 | t0] (cam: R row-major then t, float32). T_cw travels as a
+    """One thread: cam = se3_exp(delta) @ [R0 | t0] (cam: R row-major then t, float32); zeroes status first.
+    T_cw travels as a
     kernel argument (no host->device copy). Differentiated by Warp (straight-line code) to map dL/dcam to
     dL/ddelta."""
     rho = wp.vec3d(wp.float64(delta[0]), wp.float64(delta[1]), wp.float64(delta[2]))
     phi = wp.vec3d(wp.float64(delta[3]), wp.float64(delta[4]), wp.float64(delta[5]))
+    for k in range(8):   # fresh status for this call (saves a memset launch)
+        status[k] = 0
     s = delta[0] + delta[1] + delta[2] + delta[3] + delta[4] + delta[5]
     if not wp.isfinite(s):
         status[6] = 1
@@ -167,23 +172,29 @@ def project_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp
     mid = 0.5 * (a + cc)
     lam = mid + wp.sqrt(wp.max(0.1, mid * mid - det))
     r = wp.ceil(3.0 * wp.sqrt(lam))
+    o = 1.0 / (1.0 + wp.exp(-ol))
+    if o < binning.ALPHA_MIN:   # α ≤ o < 1/255 at every pixel: contributes nowhere
+        return
+    # rect of tiles: the square 3σ box (the per-pixel test) ∩ the bounding box of the ellipse where α ≥ 1/255
+    kq = binning.alpha_level(o)
+    ex = wp.min(r, wp.sqrt(kq * a))
+    ey = wp.min(r, wp.sqrt(kq * cc))
     mx = fx * p[0] / z + cx
     my = fy * p[1] / z + cy
-    x0 = wp.max(wp.ceil(mx - r - RECT_MARGIN), 0.0)
-    x1 = wp.min(wp.floor(mx + r + RECT_MARGIN), float(width - 1))
-    y0 = wp.max(wp.ceil(my - r - RECT_MARGIN), 0.0)
-    y1 = wp.min(wp.floor(my + r + RECT_MARGIN), float(height - 1))
+    x0 = wp.max(wp.ceil(mx - ex - RECT_MARGIN), 0.0)
+    x1 = wp.min(wp.floor(mx + ex + RECT_MARGIN), float(width - 1))
+    y0 = wp.max(wp.ceil(my - ey - RECT_MARGIN), 0.0)
+    y1 = wp.min(wp.floor(my + ey + RECT_MARGIN), float(height - 1))
     if not (r > 0.0 and x0 <= x1 and y0 <= y1):
         return
-    tx0 = int(x0) / TILE
-    tx1 = int(x1) / TILE
-    ty0 = int(y0) / TILE
-    ty1 = int(y1) / TILE
+    rc = wp.vec4i(int(x0) / TILE, int(y0) / TILE, int(x1) / TILE, int(y1) / TILE)
     inv = 1.0 / det
-    pix[i] = wp.vec4(mx, my, r, z)
-    conic_o[i] = wp.vec4(cc * inv, -b * inv, a * inv, 1.0 / (1.0 + wp.exp(-ol)))
-    rect[i] = wp.vec4i(tx0, ty0, tx1, ty1)
-    touched[i] = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
+    P = wp.vec4(mx, my, r, z)
+    Q = wp.vec4(cc * inv, -b * inv, a * inv, o)
+    pix[i] = P
+    conic_o[i] = Q
+    rect[i] = rc
+    touched[i] = binning.count_tiles(P, Q, rc, TILE)   # tiles of the rect the ellipse really reaches
 
 
 # --------------------------------------------------------------------------------------- adjoint
@@ -199,14 +210,20 @@ def project_adjoint_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(
                            quats_grad: wp.array(dtype=wp.vec4), opacity_grad: wp.array(dtype=float),
                            colors_grad: wp.array(dtype=wp.vec3), pose_partial: wp.array(dtype=float)):
     """Per Gaussian: dL/d(pix, conic_o, color) -> dL/d(params) (+=), and if GRAD_POSE this Gaussian's dL/dcam
-    (12 floats) into pose_partial[12 i : 12 i + 12] (summed by pose_reduce_kernel)."""
+    (12 floats) into pose_partial[12 i : 12 i + 12] (summed by pose_reduce_kernel). g_pix, g_conic_o and g_color
+    are consumed: reset to zero here, so they are zero for the next backward without a memset (entries of
+    Gaussians that touch no tile never receive atomics and stay zero)."""
     i = wp.tid()
     if touched[i] == 0:
         return
     gp = g_pix[i]      # (d mean_x, d mean_y, unused, d z)
     gq = g_conic_o[i]  # (d A, d B, d C, d opacity)
+    gc = g_color[i]
+    g_pix[i] = wp.vec4(0.0)
+    g_conic_o[i] = wp.vec4(0.0)
+    g_color[i] = wp.vec3(0.0)
     if (flags & GRAD_COLORS) != 0:
-        colors_grad[i] = colors_grad[i] + g_color[i]
+        colors_grad[i] = colors_grad[i] + gc
     if (flags & GRAD_OPACITY) != 0:
         o = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
         opacity_grad[i] = opacity_grad[i] + gq[3] * o * (1.0 - o)

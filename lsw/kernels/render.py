@@ -8,7 +8,8 @@ hand-written adjoint recorded on the active ``wp.Tape``.
 shrink) and overwrites its outputs (and zeroes their .grad) on every call: record at most one render per
 Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several
 renders can share one tape.
-Host synchronisation: one small copy per call (intersection count + non-finite flags).
+Host synchronisation: one small copy per call (intersection count + non-finite flags); none at all in the
+fixed-capacity mode (``Renderer(capacity=...)``), which makes a whole iteration capturable as a CUDA graph.
 """
 from __future__ import annotations
 
@@ -20,10 +21,11 @@ import numpy as np
 import warp as wp
 import warp._src.context as _wp_context
 
-from lsw.kernels import binning, composite, project
+from lsw.kernels import binning, composite, composite_pixel, project
 from lsw.kernels.types import Camera, Gaussians
 
 _TILE = project.TILE
+_NO_CAPACITY = 2 ** 31 - 1   # capacity argument of the binning kernels in the default (exact-count) mode
 
 
 @dataclass
@@ -35,6 +37,46 @@ class RenderOutput:
     depth: wp.array
     alpha: wp.array
     n_intersections: int = 0
+
+
+class _Launcher:
+    """``wp.launch`` of one kernel whose packed argument block is kept between calls (``record_cmd``): on a
+    later call only the arguments that changed (array pointer/shape, scalar value) are re-packed, which cuts
+    the per-launch Python cost several-fold on the hot path."""
+
+    def __init__(self, kernel, device, block_dim=None):
+        self.kernel = kernel
+        self.device = device
+        self.block_dim = block_dim
+        self.cmd = None
+        self.keys = None
+        self.dim = None
+
+    @staticmethod
+    def _key(a):
+        if isinstance(a, wp.array):
+            return (a.ptr, a.shape, a.strides)
+        if isinstance(a, (int, float)):
+            return (type(a), a)
+        return None   # composite values (vectors, matrices): always re-packed
+
+    def __call__(self, dim, args):
+        if self.cmd is None:
+            self.cmd = wp.launch(self.kernel, dim=dim, inputs=args, device=self.device, block_dim=self.block_dim,
+                                 record_tape=False, record_cmd=True)
+            self.keys = [self._key(a) for a in args]
+            self.dim = dim
+        else:
+            keys = self.keys
+            for i, a in enumerate(args):
+                k = self._key(a)
+                if k is None or k != keys[i]:
+                    self.cmd.set_param_at_index(i, a)
+                    keys[i] = k
+            if dim != self.dim:
+                self.cmd.set_dim(dim)
+                self.dim = dim
+        self.cmd.launch()
 
 
 def _active_tape():
@@ -61,9 +103,21 @@ class Renderer:
 
     ``tile_major``: composite with one thread per tile walking its list once and touching only the pixels in
     each Gaussian's box (default on CPU, where Warp runs a kernel on one thread) instead of one thread per
-    pixel scanning its tile's list (default on CUDA). Both give the same per-pixel results."""
+    pixel scanning its tile's list (default on CUDA). Both give the same per-pixel results.
 
-    def __init__(self, device=None, check_inputs: bool = True, tile_major: bool | None = None):
+    ``capacity``: fixed-capacity mode for CUDA-graph capture of whole iterations. The intersection list has
+    room for ``capacity`` pairs and is sorted at that length (unused slots hold sentinel keys), so a call makes
+    no host read at all: no synchronisation, inputs are not checked per call and ``RenderOutput.n_intersections``
+    is -1. Call ``read_status()`` every few iterations: it raises on non-finite inputs and returns the true
+    count; if that exceeded ``capacity`` the renders since were missing intersections (use a larger capacity,
+    e.g. 1.5× a count measured in the default mode). Warm up (one call) before capturing, and keep N fixed
+    inside a captured graph (buffers only grow outside capture)."""
+
+    def __init__(self, device=None, check_inputs: bool = True, tile_major: bool | None = None,
+                 capacity: int | None = None):
+        if capacity is not None and (int(capacity) != capacity or capacity <= 0):
+            raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
+        self.capacity = int(capacity) if capacity is not None else None
         self.device = wp.get_device(device)
         self.check_inputs = check_inputs
         self.tile_major = self.device.is_cpu if tile_major is None else bool(tile_major)
@@ -76,8 +130,21 @@ class Renderer:
         self._cam = wp.zeros(12, dtype=float, device=d, requires_grad=True)
         self._zero_delta = wp.zeros(6, dtype=float, device=d)
         self._pose_partial = None   # (12·N,) per-Gaussian dL/dcam, allocated when pose gradients are asked for
+        tile_block = composite.TILE_PIXELS
+        self._launch_pose = _Launcher(project.pose_kernel, d)
+        self._launch_project = _Launcher(project.project_kernel, d)
+        self._launch_finish = _Launcher(binning.finish_scan_kernel, d)
+        self._launch_emit = _Launcher(binning.emit_keys_kernel, d)
+        self._launch_fill = _Launcher(binning.fill_sentinel_kernel, d)
+        self._launch_ranges = _Launcher(binning.tile_ranges_kernel, d)
+        self._launch_composite = (_Launcher(composite.composite_tiles_kernel, d) if self.tile_major else
+                                  _Launcher(composite_pixel.composite_kernel, d, block_dim=tile_block))
+        self._launch_composite_adj = (_Launcher(composite.composite_tiles_adjoint_kernel, d) if self.tile_major else
+                                      _Launcher(composite_pixel.composite_adjoint_kernel, d, block_dim=tile_block))
+        self._launch_project_adj = _Launcher(project.project_adjoint_kernel, d)
+        self._scan_views = (None, None, None)   # (n, touched[:n], ends[:n])
         self._grow_n(1)
-        self._grow_m(1)
+        self._grow_m(self.capacity or 1)
 
     # ------------------------------------------------------------------------------------ buffers
     def _grow_n(self, n: int):
@@ -94,6 +161,7 @@ class Renderer:
         self._g_conic_o = wp.zeros(cap, dtype=wp.vec4, device=d)
         self._g_color = wp.zeros(cap, dtype=wp.vec3, device=d)
         self._cap_n = cap
+        self._scan_views = (None, None, None)
 
     def _grow_m(self, m: int):
         if m <= self._cap_m:
@@ -150,57 +218,53 @@ class Renderer:
         T = camera.T_cw
         R0 = wp.mat33d(*[float(x) for x in T[:3, :3].reshape(-1)])
         t0 = wp.vec3d(*[float(x) for x in T[:3, 3]])
-        self._status.zero_()
         delta = pose_delta if pose_delta is not None else self._zero_delta
-        wp.launch(project.pose_kernel, dim=1, inputs=[delta, R0, t0, self._cam, self._status], device=d,
-                  record_tape=False)
+        self._launch_pose(1, [delta, R0, t0, self._cam, self._status])   # also zeroes status
         count = 0
         if n > 0:
             g = gaussians
-            wp.launch(project.project_kernel, dim=n,
-                      inputs=[g.means, g.log_scales, g.quats, g.opacity_logits, g.colors, self._cam,
-                              camera.fx, camera.fy, camera.cx, camera.cy, lim_x, lim_y, w, h],
-                      outputs=[self._pix, self._conic_o, self._rect, self._touched, self._status],
-                      device=d, record_tape=False)
-            wp.utils.array_scan(self._touched[:n], self._ends[:n], inclusive=True)
-            wp.launch(binning.finish_scan_kernel, dim=1, inputs=[self._ends, n, self._status], device=d,
-                      record_tape=False)
-        if n > 0 or pose_delta is not None:
-            wp.copy(self._status_host, self._status)          # the one host sync per call
-            if d.is_cuda:
-                wp.synchronize_stream(wp.get_stream(d))
-            status = self._status_host.numpy()
-            if self.check_inputs:
-                for name, slot in project.STATUS_BAD.items():
-                    if status[slot]:
-                        what = "non-finite values" if name != "quats" else "non-finite or zero-norm values"
-                        raise ValueError(f"{'pose_delta' if name == 'pose_delta' else 'gaussians.' + name}: "
-                                         f"contains {what}")
-            count = int(status[project.STATUS_COUNT]) if n > 0 else 0
-
-        self._ranges.zero_()
-        for a in (self._color, self._depth, self._alpha):   # gradients of the previous call's outputs are stale
-            a.grad.zero_()
-        if count > 0:
-            self._grow_m(count)
-            wp.launch(binning.emit_keys_kernel, dim=n,
-                      inputs=[self._touched, self._ends, self._rect, self._pix, self._tiles_x],
-                      outputs=[self._keys, self._values], device=d, record_tape=False)
-            n_tiles = self._tiles_x * self._tiles_y
-            wp.utils.radix_sort_pairs(self._keys, self._values, count, begin_bit=0,
-                                      end_bit=32 + binning.bits_for(n_tiles))
-            wp.launch(binning.tile_ranges_kernel, dim=count, inputs=[self._keys, count], outputs=[self._ranges],
-                      device=d, record_tape=False)
+            self._launch_project(n, [g.means, g.log_scales, g.quats, g.opacity_logits, g.colors, self._cam,
+                                     camera.fx, camera.fy, camera.cx, camera.cy, lim_x, lim_y, w, h,
+                                     self._pix, self._conic_o, self._rect, self._touched, self._status])
+            if self._scan_views[0] != n:
+                self._scan_views = (n, self._touched[:n], self._ends[:n])
+            wp.utils.array_scan(self._scan_views[1], self._scan_views[2], inclusive=True)
+            self._launch_finish(1, [self._ends, n, self.capacity if self.capacity else _NO_CAPACITY, self._status])
         n_tiles = self._tiles_x * self._tiles_y
-        args = [self._ranges, self._values, self._pix, self._conic_o, gaussians.colors, w, h, self._tiles_x,
-                background, self._color, self._depth, self._alpha, self._T_final, self._last]
-        if self.tile_major:
-            wp.launch(composite.composite_tiles_kernel, dim=n_tiles, inputs=args + [self._done], device=d,
-                      record_tape=False)
+        sentinel = wp.int64(n_tiles << 32)   # key of unused slots: tile n_tiles sorts after every real tile
+        if self.capacity:
+            # fixed capacity: no host read; sort the whole capacity, unused slots hold sentinel keys
+            count = self.capacity
+            self._launch_fill(count, [self._status, sentinel, self._keys, self._values])
+            if n > 0:
+                self._launch_emit(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o, self._tiles_x,
+                                      _TILE, sentinel, count, self._keys, self._values])
+            wp.utils.radix_sort_pairs(self._keys, self._values, count, begin_bit=0,
+                                      end_bit=32 + binning.bits_for(n_tiles + 1))
         else:
-            wp.launch(composite.composite_kernel, dim=n_tiles * composite.TILE_PIXELS, inputs=args, device=d,
-                      block_dim=composite.TILE_PIXELS if d.is_cuda else 256, record_tape=False)
-        out = RenderOutput(self._color, self._depth, self._alpha, count)
+            if n > 0 or pose_delta is not None:
+                wp.copy(self._status_host, self._status)          # the one host sync per call
+                if d.is_cuda:
+                    wp.synchronize_stream(wp.get_stream(d))
+                count = self._check_status(self._status_host.numpy())   # 0 when n == 0
+            if count > 0:
+                self._grow_m(count)
+                self._launch_emit(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o,
+                                      self._tiles_x, _TILE, sentinel, _NO_CAPACITY, self._keys, self._values])
+                wp.utils.radix_sort_pairs(self._keys, self._values, count, begin_bit=0,
+                                          end_bit=32 + binning.bits_for(n_tiles + 1))
+        # binary search per tile: empty tiles (and count == 0) get empty ranges without a zero-fill
+        self._launch_ranges(n_tiles, [self._keys, count, self._ranges])
+        # the composite kernels also zero the outputs' .grad (stale from the previous call)
+        outs = [self._color, self._depth, self._alpha, self._T_final, self._last, self._color.grad,
+                self._depth.grad, self._alpha.grad]
+        args = [self._ranges, self._values, self._pix, self._conic_o, gaussians.colors, w, h, self._tiles_x,
+                background] + outs
+        if self.tile_major:
+            self._launch_composite(n_tiles, args + [self._done])
+        else:
+            self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
+        out = RenderOutput(self._color, self._depth, self._alpha, -1 if self.capacity else count)
 
         tape = _active_tape()
         if tape is not None:
@@ -213,6 +277,25 @@ class Renderer:
                 tape.record_func(backward=lambda: self._backward(ctx), arrays=arrays)
         return out
 
+    def _check_status(self, status) -> int:
+        """Raise ValueError for the non-finite flags (if check_inputs); return the intersection count."""
+        if self.check_inputs:
+            for name, slot in project.STATUS_BAD.items():
+                if status[slot]:
+                    what = "non-finite values" if name != "quats" else "non-finite or zero-norm values"
+                    raise ValueError(f"{'pose_delta' if name == 'pose_delta' else 'gaussians.' + name}: "
+                                     f"contains {what}")
+        return int(status[project.STATUS_COUNT])
+
+    def read_status(self) -> int:
+        """Copy back the last call's status (one device sync): raises ValueError on non-finite inputs (if
+        check_inputs) and returns that call's number of (tile, Gaussian) intersections. In fixed-capacity mode
+        the render was exact iff the returned count ≤ ``capacity`` (call it every few iterations)."""
+        wp.copy(self._status_host, self._status)
+        if self.device.is_cuda:
+            wp.synchronize_stream(wp.get_stream(self.device))
+        return self._check_status(self._status_host.numpy())
+
     # ------------------------------------------------------------------------------------ backward
     def _backward(self, ctx):
         """Adjoint of the last forward: reads color/depth/alpha .grad, adds into the parameters' .grad."""
@@ -220,22 +303,17 @@ class Renderer:
         d = self.device
         h, w = camera.height, camera.width
         if n > 0 and ctx["count"] > 0:
-            self._g_pix.zero_()
-            self._g_conic_o.zero_()
-            self._g_color.zero_()
+            # g_pix / g_conic_o / g_color are zero here: the projection adjoint consumes (and clears) them
             n_tiles = self._tiles_x * self._tiles_y
-            args = [self._ranges, self._values, self._pix, self._conic_o, g.colors, w, h, self._tiles_x,
-                    ctx["background"], self._T_final, self._last, self._color.grad, self._depth.grad,
-                    self._alpha.grad]
+            common = [w, h, self._tiles_x, ctx["background"], self._T_final, self._last, self._color.grad,
+                      self._depth.grad, self._alpha.grad]
             outs = [self._g_pix, self._g_conic_o, self._g_color]
+            lists = [self._ranges, self._values, self._pix, self._conic_o, g.colors]
             if self.tile_major:
-                wp.launch(composite.composite_tiles_adjoint_kernel, dim=n_tiles,
-                          inputs=args + [self._state, self._S_D, self._grad_in, self._grad_a] + outs, device=d,
-                          record_tape=False)
+                self._launch_composite_adj(n_tiles, lists + common + [self._state, self._S_D, self._grad_in,
+                                                                      self._grad_a] + outs)
             else:
-                wp.launch(composite.composite_adjoint_kernel, dim=n_tiles * composite.TILE_PIXELS,
-                          inputs=args + outs, device=d, block_dim=composite.TILE_PIXELS if d.is_cuda else 256,
-                          record_tape=False)
+                self._launch_composite_adj(n_tiles * composite.TILE_PIXELS, lists + common + outs)
             flags = 0
             bits = (project.GRAD_MEANS, project.GRAD_LOG_SCALES, project.GRAD_QUATS, project.GRAD_OPACITY,
                     project.GRAD_COLORS)
@@ -252,11 +330,10 @@ class Renderer:
                 if self._pose_partial is None or self._pose_partial.shape[0] < 12 * n:
                     self._pose_partial = wp.zeros(12 * self._cap_n, dtype=float, device=d)
             lim_x, lim_y = ctx["lims"]
-            wp.launch(project.project_adjoint_kernel, dim=n,
-                      inputs=[g.means, g.log_scales, g.quats, g.opacity_logits, self._cam, camera.fx, camera.fy,
-                              lim_x, lim_y, self._touched, self._g_pix, self._g_conic_o, self._g_color, flags],
-                      outputs=grads + [self._pose_partial if ctx["pose_grad"] else self._cam.grad], device=d,
-                      record_tape=False)
+            self._launch_project_adj(n, [g.means, g.log_scales, g.quats, g.opacity_logits, self._cam, camera.fx,
+                                         camera.fy, lim_x, lim_y, self._touched, self._g_pix, self._g_conic_o,
+                                         self._g_color, flags] + grads
+                                     + [self._pose_partial if ctx["pose_grad"] else self._cam.grad])
             if ctx["pose_grad"]:
                 n_chunks = (n + project.POSE_CHUNK - 1) // project.POSE_CHUNK
                 wp.launch(project.pose_reduce_kernel, dim=12 * n_chunks,

@@ -104,6 +104,13 @@ class Mapper:
         self.device = device
         self.rng = np.random.default_rng(seed)
         self._images = {}      # keyframe id -> (rgb wp, depth wp) of the active submap
+        self._renderer = None  # lsw.kernels.Renderer (buffers reused)
+
+    def _render(self, gaussians, camera):
+        if self._renderer is None:
+            from lsw.kernels import Renderer
+            self._renderer = Renderer(self.device)
+        return self._renderer(gaussians, camera)
 
     def reset_cache(self):
         """Drop device copies of keyframe images (call when a submap is finished)."""
@@ -117,7 +124,7 @@ class Mapper:
 
     def expand(self, submap, rgb, depth, c2w, first: bool) -> dict:
         """Host dict of the expanded Gaussians of ``submap`` (existing + new) for keyframe (rgb, depth, c2w)."""
-        from lsw.kernels.render import render  # (the package attribute 'render' can be the module)
+        render = self._render
         host = submap.host_gaussians()
         if len(host["means"]) == 0:
             cand = expansion_candidates(depth, None, None, 0, 0)
@@ -158,7 +165,7 @@ class Mapper:
         """Adam over all Gaussian parameters of ``g`` against the submap's keyframes. Returns the loss
         of the last iteration (one host read)."""
         from lsw.kernels import Adam, isotropic_reg, l1_depth, l1_rgb, ssim_loss
-        from lsw.kernels.render import render
+        render = self._render
         cfg = self.cfg
         if iterations <= 0:
             return float("nan")

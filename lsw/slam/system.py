@@ -53,7 +53,8 @@ class FrameResult:
     submap_id: int
     tracking_loss: float       # per valid pixel (nan for the first frame)
     tracking_s: float
-    mapping_s: float
+    mapping_s: float           # expansion + optimisation of this keyframe (0 for other frames)
+    loop_s: float              # finishing the previous submap + loop closure (0 unless new_submap)
     n_gaussians: int           # in the active submap after this frame
     loop_report: object = None  # what LoopCloser.on_submap_finished returned, if it ran
 
@@ -154,16 +155,19 @@ class SLAM:
         t1 = time.perf_counter()
         is_kf = j % self.cfg.mapping.keyframe_every == 0
         new_submap, report = False, None
+        loop_s = 0.0
         if j == 0:
             self._start_submap(j, c2w)
             new_submap = True
         elif is_kf and should_start_new_submap(self.submaps[-1], c2w, j, self.cfg.submaps):
+            t_loop = time.perf_counter()
             report = self._finish_active()
+            loop_s = time.perf_counter() - t_loop
             self._start_submap(j, c2w)
             new_submap = True
         if is_kf:
             self.mapper.add_keyframe(self.submaps[-1], int(frame.index), rgb, depth, c2w)
-        mapping_s = time.perf_counter() - t1 if is_kf or new_submap else 0.0
+        mapping_s = time.perf_counter() - t1 - loop_s if is_kf or new_submap else 0.0
 
         self._local_c2w.append(c2w)
         self._frame_submap.append(len(self.submaps) - 1)
@@ -173,7 +177,7 @@ class SLAM:
         result = FrameResult(index=int(frame.index), timestamp=float(frame.timestamp),
                              c2w=active.T_correction @ c2w, tracked=tracked, reinitialised=reinit,
                              is_keyframe=is_kf, new_submap=new_submap, submap_id=active.id,
-                             tracking_loss=loss, tracking_s=tracking_s, mapping_s=mapping_s,
+                             tracking_loss=loss, tracking_s=tracking_s, mapping_s=mapping_s, loop_s=loop_s,
                              n_gaussians=len(active), loop_report=report)
         self.results.append(result)
         return result
@@ -201,7 +205,8 @@ class SLAM:
         offline loop closer runs its single pass here)."""
         if self.submaps and not self.submaps[-1].finished:
             self._finish_active()
-            if self.loop_closer is not None and hasattr(self.loop_closer, "finalize"):
+            offline = not getattr(getattr(self.loop_closer, "cfg", None), "online", False)
+            if self.loop_closer is not None and offline and hasattr(self.loop_closer, "finalize"):
                 report = self.loop_closer.finalize()
                 self.loop_reports.append(report)
                 self._apply_corrections(report)
@@ -227,9 +232,11 @@ class SLAM:
 
     @property
     def timings(self) -> dict:
-        """Per-frame tracking seconds and per-keyframe mapping seconds."""
-        return {"tracking_s": [r.tracking_s for r in self.results if r.index != self.results[0].index],
-                "mapping_s": [r.mapping_s for r in self.results if r.is_keyframe]}
+        """Per-frame tracking seconds (frames after the first), per-keyframe mapping seconds, and the
+        seconds spent finishing submaps + loop closure."""
+        return {"tracking_s": [r.tracking_s for r in self.results[1:]],
+                "mapping_s": [r.mapping_s for r in self.results if r.is_keyframe],
+                "loop_s": float(sum(r.loop_s for r in self.results))}
 
     # ------------------------------------------------------------------------------ evaluation
     def evaluate_keyframes(self) -> list[dict]:

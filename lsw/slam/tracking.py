@@ -71,12 +71,17 @@ class Tracker:
         self.device = device
         self.running_loss = None      # running average of per-frame init losses (per valid pixel)
         self._n_losses = 0
+        self._renderer = None         # lsw.kernels.Renderer: buffers reused across iterations and frames
+
+    def _render(self, gaussians, camera, pose_delta=None):
+        if self._renderer is None:
+            from lsw.kernels import Renderer
+            self._renderer = Renderer(self.device)
+        return self._renderer(gaussians, camera, pose_delta=pose_delta)
 
     # -------------------------------------------------------------------------------- helpers
     def _render_depth(self, gaussians, T_cw):
-        from lsw.kernels.render import render  # (the package attribute 'render' can be the module)
-        out = render(gaussians, _camera(self.intr, T_cw))
-        return out
+        return self._render(gaussians, _camera(self.intr, T_cw))
 
     def _loss_of(self, out, rgb_wp, depth_wp, mask_wp) -> float:
         """Tracking loss (one host read) of a render output."""
@@ -131,7 +136,7 @@ class Tracker:
 
     def _optimise(self, gaussians, T_cw0, rgb_wp, depth_wp, mask_wp, depth_np):
         from lsw.kernels import Adam, tracking_loss
-        from lsw.kernels.render import render
+        render = self._render
         cfg = self.cfg
         n = int(cfg.iterations)
         if n == 0:
@@ -179,8 +184,8 @@ class Tracker:
 # ----------------------------------------------------------------------------- RGB-D odometry
 
 def rgbd_odometry(rgb_src, depth_src, rgb_dst, depth_dst, intr) -> np.ndarray | None:
-    """Relative pose T_src←dst... i.e. ``c2w_dst = c2w_src @ T`` from OpenCV 5 ``cv2.Odometry``
-    (RGB + depth), or None when it fails / is not finite."""
+    """Relative camera motion T (4,4) with ``c2w_dst = c2w_src @ T``, from OpenCV 5 ``cv2.Odometry``
+    (RGB + depth, OdometryType_RGB_DEPTH); None when it fails or is not finite. Images as in Frame."""
     try:
         import cv2
     except ImportError:  # pragma: no cover

@@ -1,0 +1,245 @@
+"""Per-pixel compositing (the default on CUDA): forward and adjoint.
+
+One thread per pixel, threads laid out tile-major (a CUDA block of 256 = one 16×16 tile, a warp = two rows of
+it). Both kernels issue the next list entry's loads (ids[j±1] → pix, conic) before processing the current one.
+(A gather of pix/conic/colour into sorted order was tried: it cost more than it saved at 1M Gaussians.)
+
+Adjoint: the per-pixel arithmetic is the same as ``composite.composite_tiles_adjoint_kernel``, but the loop over
+the tile's list is kept uniform across the warp (it starts at the warp's largest last-contributor index; each
+lane masks the entries it must skip), Gaussians that touch no lane of the warp are skipped with one vote, and
+the others have their 10 gradient components summed across the warp with register shuffles before lane 0
+issues one atomic per array (as gsplat does) — instead of three vector atomics per (pixel, Gaussian).
+
+The warp intrinsics are native CUDA snippets guarded by ``__CUDA_ARCH__``: on the CPU (where Warp runs the
+threads of a kernel one after another) every thread is its own "warp" (sum = its value, lane 0, vote = its
+flag), so the same kernels are exact there too and the CPU tests (``tile_major=False``) cover them.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from lsw.kernels.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, pixel_of
+from lsw.kernels.types import RASTER_MODULE
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
+                     conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
+                     width: int, height: int, tiles_x: int, background: wp.vec3,
+                     out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
+                     out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
+                     last: wp.array2d(dtype=int), grad_color: wp.array2d(dtype=wp.vec3),
+                     grad_depth: wp.array2d(dtype=float), grad_alpha: wp.array2d(dtype=float)):
+    """Front to back over the tile's list (see composite.py for the rules). grad_*: the outputs' .grad arrays,
+    zeroed here (they are stale from the previous call)."""
+    tid = wp.tid()
+    tile, u, v = pixel_of(tid, tiles_x)
+    if u >= width or v >= height:
+        return
+    grad_color[v, u] = wp.vec3(0.0)
+    grad_depth[v, u] = 0.0
+    grad_alpha[v, u] = 0.0
+    start = ranges[tile, 0]
+    end = ranges[tile, 1]
+    fu = float(u)
+    fv = float(v)
+    T = float(1.0)
+    C = wp.vec3(0.0)
+    D = float(0.0)
+    last_j = start
+    gn = int(0)
+    Pn = wp.vec4(0.0)
+    Qn = wp.vec4(0.0)
+    if start < end:
+        gn = ids[start]
+        Pn = pix[gn]
+        Qn = conic_o[gn]
+    for j in range(start, end):
+        g = gn
+        P = Pn
+        Q = Qn
+        if j + 1 < end:   # prefetch the next entry
+            gn = ids[j + 1]
+            Pn = pix[gn]
+            Qn = conic_o[gn]
+        dx = fu - P[0]
+        dy = fv - P[1]
+        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
+            continue
+        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+        if power > 0.0:
+            continue
+        alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
+        if alpha < ALPHA_MIN:
+            continue
+        T_next = T * (1.0 - alpha)
+        if T_next < T_MIN:
+            break
+        w = alpha * T
+        C += w * colors[g]
+        D += w * P[3]
+        T = T_next
+        last_j = j + 1
+    out_color[v, u] = C + T * background
+    out_depth[v, u] = D
+    out_alpha[v, u] = 1.0 - T
+    T_final[v, u] = T
+    last[v, u] = last_j
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)(threadIdx.x & 31);
+#else
+return 0;
+#endif
+""")
+def lane_id() -> int:
+    """Lane of the calling thread in its CUDA warp (0 on the CPU)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __any_sync(0xffffffffu, p);
+#else
+return p;
+#endif
+""")
+def warp_any(p: int) -> int:
+    """Nonzero if p is nonzero on any lane of the warp (must be called by all 32 lanes)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __reduce_max_sync(0xffffffffu, x);
+#else
+return x;
+#endif
+""")
+def warp_max(x: int) -> int:
+    """Maximum of x over the warp (must be called by all 32 lanes)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+for (int o = 16; o > 0; o >>= 1) {
+    a.c[0] += __shfl_xor_sync(0xffffffffu, a.c[0], o);
+    a.c[1] += __shfl_xor_sync(0xffffffffu, a.c[1], o);
+    a.c[2] += __shfl_xor_sync(0xffffffffu, a.c[2], o);
+    a.c[3] += __shfl_xor_sync(0xffffffffu, a.c[3], o);
+}
+#endif
+return a;
+""")
+def warp_sum4(a: wp.vec4) -> wp.vec4:
+    """Component-wise sum of a over the warp, on every lane (must be called by all 32 lanes)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+for (int o = 16; o > 0; o >>= 1) {
+    a.c[0] += __shfl_xor_sync(0xffffffffu, a.c[0], o);
+    a.c[1] += __shfl_xor_sync(0xffffffffu, a.c[1], o);
+    a.c[2] += __shfl_xor_sync(0xffffffffu, a.c[2], o);
+}
+#endif
+return a;
+""")
+def warp_sum3(a: wp.vec3) -> wp.vec3:
+    """Component-wise sum of a over the warp, on every lane (must be called by all 32 lanes)."""
+    ...
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
+                             pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
+                             colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
+                             background: wp.vec3, T_final: wp.array2d(dtype=float), last: wp.array2d(dtype=int),
+                             d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
+                             d_alpha: wp.array2d(dtype=float),
+                             g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
+                             g_color: wp.array(dtype=wp.vec3)):
+    """Back to front from the saved T_final and last contributor: dL/d(mean2d, z) -> g_pix (x, y, -, z),
+    dL/d(conic, opacity) -> g_conic_o, dL/dcolor -> g_color (one atomic per warp and Gaussian). Launch with
+    dim = tiles·256 and block_dim 256: every warp is full; pixels outside the image take part with no
+    contribution."""
+    tid = wp.tid()
+    tile, u, v = pixel_of(tid, tiles_x)
+    inside = u < width and v < height
+    start = ranges[tile, 0]
+    stop = start
+    gC = wp.vec3(0.0)
+    gD = float(0.0)
+    gA = float(0.0)
+    Tf = float(1.0)
+    if inside:
+        stop = last[v, u]
+        gC = d_color[v, u]
+        gD = d_depth[v, u]
+        gA = d_alpha[v, u]
+        Tf = T_final[v, u]
+    stop_w = warp_max(stop)
+    leader = lane_id() == 0
+    fu = float(u)
+    fv = float(v)
+    T = Tf
+    S_C = Tf * background   # colour of everything behind the current Gaussian (incl. background)
+    S_D = float(0.0)
+    gn = int(0)
+    Pn = wp.vec4(0.0)
+    Qn = wp.vec4(0.0)
+    if stop_w > start:
+        gn = ids[stop_w - 1]
+        Pn = pix[gn]
+        Qn = conic_o[gn]
+    for k in range(stop_w - start):
+        j = stop_w - 1 - k
+        g = gn
+        P = Pn
+        Q = Qn
+        if j > start:   # prefetch the next entry (towards the front)
+            gn = ids[j - 1]
+            Pn = pix[gn]
+            Qn = conic_o[gn]
+        dx = fu - P[0]
+        dy = fv - P[1]
+        power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+        G = wp.exp(wp.min(power, 0.0))
+        a0 = Q[3] * G
+        alpha = wp.min(ALPHA_MAX, a0)
+        valid = (j < stop and wp.abs(dx) <= P[2] and wp.abs(dy) <= P[2] and power <= 0.0
+                 and alpha >= ALPHA_MIN)
+        if warp_any(int(valid)) == 0:
+            continue
+        acc_co = wp.vec4(0.0)
+        acc_pix = wp.vec3(0.0)   # (d mean_x, d mean_y, d z)
+        acc_c = wp.vec3(0.0)
+        if valid:
+            c = colors[g]
+            z = P[3]
+            one_m = 1.0 - alpha
+            T = T / one_m
+            w = alpha * T
+            dL_dalpha = (wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m)
+            S_C += w * c
+            S_D += w * z
+            acc_c = w * gC
+            gmx = float(0.0)
+            gmy = float(0.0)
+            if a0 <= ALPHA_MAX:
+                g_pow = alpha * dL_dalpha
+                gmx = g_pow * (Q[0] * dx + Q[1] * dy)
+                gmy = g_pow * (Q[1] * dx + Q[2] * dy)
+                acc_co = wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy, G * dL_dalpha)
+            acc_pix = wp.vec3(gmx, gmy, w * gD)
+        acc_co = warp_sum4(acc_co)
+        acc_pix = warp_sum3(acc_pix)
+        acc_c = warp_sum3(acc_c)
+        if leader:
+            wp.atomic_add(g_conic_o, g, acc_co)
+            wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
+            wp.atomic_add(g_color, g, acc_c)
