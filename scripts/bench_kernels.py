@@ -58,7 +58,7 @@ def _peak_read(device, base):
     return None
 
 
-def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False):
+def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, staged=True, rank_keys=None):
     from lsw.kernels import Camera, Gaussians, Renderer
 
     host, (fx, fy, cx, cy) = make_scene(n, width, height, seed)
@@ -66,7 +66,7 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False):
     mem_base = _peak_reset(device)
     g = Gaussians.from_numpy(**host, device=device, requires_grad=True)
     cam = Camera(fx, fy, cx, cy, width, height, np.eye(4))
-    renderer = Renderer(device)
+    renderer = Renderer(device, staged=staged, rank_keys=rank_keys)
     ones3 = wp.array(np.ones((height, width, 3), np.float32), dtype=wp.vec3, device=device)
     ones1 = wp.array(np.ones((height, width), np.float32), dtype=float, device=device)
 
@@ -131,7 +131,8 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False):
 
     graph_full = None
     if graph and device.is_cuda:
-        graph_full = bench_graph(device, g, cam, ones3, ones1, out, int(out.n_intersections), repeat)
+        graph_full = bench_graph(device, g, cam, ones3, ones1, out, int(out.n_intersections), repeat, staged,
+                                 rank_keys)
 
     graph_bwd = None
     if graph and device.is_cuda:
@@ -171,15 +172,14 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False):
     return res
 
 
-def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat):
+def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat, staged=True, rank_keys=None):
     """Fixed-capacity renderer (capacity 1.25× this scene's count): capture the forward, and the whole
     forward+backward, as CUDA graphs and time their replay; also check the replayed outputs and gradients
-    against an eager render of the default renderer."""
+    against an eager render with 64-bit keys (so a long list also checks the 32-bit rank keys)."""
     from lsw.kernels import Renderer
 
-    eager = [eager_out.color.numpy(), eager_out.depth.numpy(), eager_out.alpha.numpy()]
     g.zero_grad()
-    ref_r = Renderer(device)
+    ref_r = Renderer(device, staged=staged, rank_keys=False)
     tape = wp.Tape()
     with tape:
         o = ref_r(g, cam)
@@ -187,10 +187,14 @@ def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat):
     wp.copy(o.depth.grad, ones1)
     wp.copy(o.alpha.grad, ones1)
     tape.backward()
+    eager = [o.color.numpy(), o.depth.numpy(), o.alpha.numpy()]
+    eager_diff = max(float(np.abs(a - b).max()) for a, b in
+                     zip(eager, [eager_out.color.numpy(), eager_out.depth.numpy(), eager_out.alpha.numpy()]))
     ref_grads = [a.grad.numpy() for a in g.params()]
     g.zero_grad()
 
-    r = Renderer(device, capacity=int(1.25 * count) + 1024, check_inputs=False)
+    r = Renderer(device, capacity=int(1.25 * count) + 1024, check_inputs=False, staged=staged,
+                 rank_keys=rank_keys)
 
     def fwd_bwd():
         tp = wp.Tape()
@@ -231,7 +235,7 @@ def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat):
     grad_rel = max(float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-12)) for a, b in zip(ref_grads, got_grads))
     return dict(graph_capacity=r.capacity, graph_status_count=r.read_status(), graph_forward_ms=fwd_ms,
                 graph_forward_backward_ms=both_ms, graph_output_max_abs_diff=out_diff,
-                graph_grad_max_rel_diff=grad_rel)
+                graph_grad_max_rel_diff=grad_rel, eager_vs_64bit_keys_max_abs_diff=eager_diff)
 
 
 def main(argv=None) -> int:
@@ -245,6 +249,10 @@ def main(argv=None) -> int:
                     help="also time CUDA-graph replays: the backward of the default renderer, and the forward "
                          "and forward+backward of a fixed-capacity renderer (checked against eager)")
     ap.add_argument("--profile", action="store_true", help="also record per-kernel device ms of one fwd+bwd")
+    ap.add_argument("--rank-keys", choices=("auto", "on", "off"), default="auto",
+                    help="32-bit (tile | depth rank) sort keys: renderer default, always, never")
+    ap.add_argument("--no-staged", action="store_true",
+                    help="per-pixel kernels with per-entry loads instead of the warp-staged ones")
     ap.add_argument("--out", default="bench_kernels.json")
     args = ap.parse_args(argv)
 
@@ -263,7 +271,8 @@ def main(argv=None) -> int:
     results = []
     for (w, h) in sizes:
         for n in ns:
-            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile)
+            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile, not args.no_staged,
+                           {"auto": None, "on": True, "off": False}[args.rank_keys])
             results.append(r)
             print(f"{w}x{h} N={n:>8}: fwd {r['forward_ms']:8.2f} ms  bwd {r['backward_ms']:8.2f} ms  "
                   f"fwd+bwd {r['forward_backward_ms']:8.2f} ms  isect {r['intersections']}", flush=True)
@@ -271,12 +280,15 @@ def main(argv=None) -> int:
                 print(f"    graph (capacity {r['graph_capacity']}): fwd {r['graph_forward_ms']:8.2f} ms  "
                       f"fwd+bwd {r['graph_forward_backward_ms']:8.2f} ms  bwd-only graph "
                       f"{r['backward_graph_ms']:8.2f} ms  out diff {r['graph_output_max_abs_diff']:.2e}  "
-                      f"grad rel diff {r['graph_grad_max_rel_diff']:.2e}", flush=True)
+                      f"grad rel diff {r['graph_grad_max_rel_diff']:.2e}  eager vs 64-bit keys "
+                      f"{r['eager_vs_64bit_keys_max_abs_diff']:.2e}", flush=True)
             if "profile_kernel_ms" in r:
                 print("    kernels (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in
                                                      sorted(r["profile_kernel_ms"].items(), key=lambda kv: -kv[1])),
                       flush=True)
-    doc = dict(device=str(device), device_name=getattr(device, "name", str(device)), warp=wp.__version__,
+    doc = dict(staged=not args.no_staged, rank_keys=args.rank_keys, device=str(device),
+               device_name=getattr(device, "name", str(device)),
+               warp=wp.__version__,
                python=sys.version.split()[0], platform=platform.platform(), cpu_count=os.cpu_count(),
                module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,
                load_average=os.getloadavg(),

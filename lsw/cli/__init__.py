@@ -19,6 +19,14 @@ _COMMANDS = {
 }
 
 
+def quiet_warp() -> None:
+    """No Warp banner or per-module load lines in the command's output (Warp 1.19 prints module loads
+    at log level INFO; ``quiet`` only covers the init banner)."""
+    import warp as wp
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lsw", description="Gaussian-splatting RGB-D SLAM (LoopSplat) in NVIDIA Warp")
     parser.add_argument("--version", action="version", version=f"lsw {importlib.import_module('lsw').__version__}")
@@ -44,6 +52,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    if not args.verbose:
+        quiet_warp()
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

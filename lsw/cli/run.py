@@ -22,17 +22,26 @@ log = logging.getLogger(__name__)
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run", help="run SLAM on an RGB-D dataset folder",
                               description="Run SLAM on DATASET_DIR and write trajectory, submaps, metrics and a plot.")
-    p.add_argument("dataset", metavar="DATASET_DIR", help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder")
+    p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", default=None,
+                   help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder (not with --resume)")
     p.add_argument("--config", default=None, help="preset name (tum, replica, scannet, scannetpp, synthetic, demo) "
                    "or YAML file; default: chosen from the dataset kind")
-    p.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default cpu)")
-    p.add_argument("--out", required=True, help="output folder (must be empty unless --overwrite)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default cpu; with --resume "
+                   "the saved one)")
+    p.add_argument("--out", default=None, help="output folder (must be empty unless --overwrite); required "
+                   "unless --resume")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--stride", type=int, default=1, help="use every S-th frame")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set mapping.iterations=50 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                   help="save the full SLAM state to OUT/checkpoint.pkl every N frames (default 0: only on "
+                        "Ctrl-C); deleted when the run finishes")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue the interrupted run in RUN_DIR from its checkpoint.pkl (same dataset, "
+                        "config and options) and write its outputs there")
     p.set_defaults(func=run)
 
     d = subparsers.add_parser("demo", help="generate the synthetic loop scene and run SLAM on it (< 5 min on CPU)",
@@ -48,6 +57,15 @@ def add_parser(subparsers) -> None:
 
 _PRESET_FOR_KIND = {"tum": "tum", "replica": "replica", "scannet": "scannet", "scannetpp": "scannetpp",
                     "7scenes": "tum", "generic": "tum"}
+
+
+def default_preset(ds) -> str:
+    """Preset for a dataset: by kind, and 'synthetic' for folders written by ``lsw synth``
+    (TUM layout with the generator's scene.yaml and intrinsics.yaml)."""
+    root = Path(getattr(ds, "root", "."))
+    if ds.kind == "tum" and (root / "scene.yaml").is_file() and (root / "intrinsics.yaml").is_file():
+        return "synthetic"
+    return _PRESET_FOR_KIND.get(ds.kind, "base")
 
 
 def _prepare_out(out, overwrite: bool) -> Path:
@@ -79,15 +97,28 @@ def _ate(est, gt):
     return {k: float(r[k]) if k != "n" else int(r[k]) for k in ("rmse", "mean", "median", "max", "n")}
 
 
-def run_slam(dataset, cfg, device="cpu", progress=True, out=None) -> tuple[object, dict]:
-    """Run SLAM over ``dataset``; if ``out`` is a folder, write the outputs there. Returns (slam, metrics)."""
+def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_every=0, resume=None,
+             run_info=None) -> tuple[object, dict]:
+    """Run SLAM over ``dataset``; if ``out`` is a folder, write the outputs there. Returns (slam, metrics).
+
+    Checkpoints (``lsw.slam.checkpoint``): with ``out``, the state is saved to ``out/checkpoint.pkl``
+    every ``checkpoint_every`` frames and on Ctrl-C / SIGTERM (which stop after the current frame, write
+    the partial outputs and raise ``RunInterrupted``); ``resume`` (a ``Checkpoint``) continues from one.
+    ``run_info`` (dataset path and options) is stored in the checkpoints for ``lsw run --resume``."""
     import warp as wp
 
+    from lsw.slam.checkpoint import InterruptGuard, RunCheckpointer, RunInterrupted, frames_from
     from lsw.slam.system import SLAM
     wp.config.quiet = True
     wp.init()
-    slam = SLAM(cfg, dataset.intrinsics, device=device)
-    gts: list = []
+    start, wall_before = 0, 0.0
+    if resume is not None:
+        slam, gts = resume.slam, list(resume.extra["gts"])
+        start, wall_before = int(resume.extra["next_index"]), float(resume.extra.get("wall_s", 0.0))
+    else:
+        slam = SLAM(cfg, dataset.intrinsics, device=device)
+        gts: list = []
+    ckpt = RunCheckpointer(out, checkpoint_every or 0, run_info) if out is not None else None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -95,7 +126,8 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None) -> tuple[objec
             total = len(dataset)
         except TypeError:
             total = None
-        bar = tqdm(total=total, unit="frame", desc=getattr(dataset, "name", "slam"), file=sys.stderr)
+        bar = tqdm(total=total, initial=start, unit="frame", desc=getattr(dataset, "name", "slam"),
+                   file=sys.stderr)
 
     def on_frame(r):
         if bar is None:
@@ -117,18 +149,32 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None) -> tuple[objec
         from tqdm.contrib.logging import logging_redirect_tqdm
         redirect = logging_redirect_tqdm()
     t0 = time.perf_counter()
-    with redirect:
-        for frame in dataset:
+    with redirect, InterruptGuard() as interrupt:
+        for frame in frames_from(dataset, start):
             r = slam.step(frame)
             gts.append(frame.c2w_gt)
             on_frame(r)
-        slam.finish()
-    wall = time.perf_counter() - t0
+            if ckpt is not None:
+                ckpt.after_frame(slam, frame.index, gts, wall_before + time.perf_counter() - t0,
+                                 stop=interrupt.requested)
+            if interrupt.requested:
+                break
+        stopped = interrupt.requested  # a Ctrl-C during finish() lets the run complete
+        if not stopped:
+            slam.finish()
+    wall = wall_before + time.perf_counter() - t0
     if bar is not None:
         bar.close()
     metrics = collect_metrics(slam, gts, wall, dataset, cfg)
     if out is not None:
         write_outputs(Path(out), slam, gts, metrics, cfg)
+        if cfg.run.plot:
+            from lsw.report import write_report
+            write_report(Path(out), slam=slam, gt_c2w=gts)
+    if stopped:
+        raise RunInterrupted(ckpt.path if ckpt is not None else None, len(slam.results), interrupt.signum)
+    if ckpt is not None:
+        ckpt.remove()
     return slam, metrics
 
 
@@ -143,6 +189,11 @@ def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
          "tracking_failures": [r.index for r in res if not r.tracked and r is not res[0]],
          "reinitialisations": [r.index for r in res if r.reinitialised],
          "wall_s": wall_s}
+    root = getattr(dataset, "root", None)
+    if root is not None:
+        m["dataset_path"] = str(Path(root).resolve())
+    it = slam.intrinsics
+    m["intrinsics"] = {"fx": it.fx, "fy": it.fy, "cx": it.cx, "cy": it.cy, "width": it.width, "height": it.height}
     gt_ok = [g is not None for g in gts]
     if len(gts) >= 2 and all(gt_ok):
         m["ate"] = _ate(est, np.stack(gts))
@@ -269,6 +320,12 @@ def run(args) -> int:
     _quiet_warp()
     from lsw.io.config import load_config
     from lsw.io.datasets import open_dataset
+    if args.resume is not None:
+        return _resume(args)
+    if args.dataset is None or args.out is None:
+        raise ValueError("lsw run needs DATASET_DIR and --out DIR (or --resume RUN_DIR)")
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.stride < 1:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
     if args.max_frames is not None and args.max_frames < 1:
@@ -276,12 +333,53 @@ def run(args) -> int:
     if not Path(args.dataset).is_dir():
         raise FileNotFoundError(f"DATASET_DIR {args.dataset}: no such folder")
     ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames)
-    cfg = load_config(args.config or _PRESET_FOR_KIND.get(ds.kind, "base"), overrides=args.overrides)
+    cfg = load_config(args.config or default_preset(ds), overrides=args.overrides)
     out = _prepare_out(args.out, args.overwrite)
-    _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out)
+    device = args.device or "cpu"
+    info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
+            "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
+    return _run_and_report(ds, cfg, device, args, out, info, resume=None)
+
+
+def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:
+    """run_slam + the summary; Ctrl-C / SIGTERM: exit code 130 / 143 with the state saved; out of memory:
+    one line."""
+    from lsw.slam import checkpoint
+    try:
+        _, m = run_slam(ds, cfg, device=device, progress=not args.no_progress, out=out,
+                        checkpoint_every=info["checkpoint_every"], resume=resume, run_info=info)
+    except checkpoint.RunInterrupted as exc:
+        print(f"lsw run: {exc}; continue with: lsw run --resume {out}", file=sys.stderr)
+        return exc.exit_code
+    except (RuntimeError, MemoryError) as exc:
+        if not checkpoint.is_out_of_memory(exc):
+            raise
+        raise checkpoint.out_of_memory_error(exc, device, out / checkpoint.CHECKPOINT_NAME) from None
     print(f"lsw run: {ds.name} ({ds.kind}, preset {cfg.name}) -> {out}")
     print(format_metrics(m))
     return 0
+
+
+def _resume(args) -> int:
+    """``lsw run --resume RUN_DIR``: the saved config, dataset and options; only --device (where the
+    arrays are restored), --checkpoint-every and --no-progress may be given."""
+    from lsw.slam import checkpoint
+    given = [name for name, v in (("DATASET_DIR", args.dataset), ("--out", args.out), ("--config", args.config),
+                                  ("--set", args.overrides), ("--max-frames", args.max_frames),
+                                  ("--stride", args.stride != 1 or None)) if v]
+    if given:
+        raise ValueError(f"--resume continues with the saved dataset, config and options; do not pass "
+                         f"{', '.join(given)}")
+    ck, ds = checkpoint.open_resume(args.resume, device=args.device)
+    info = dict(ck.extra["run"])
+    if args.checkpoint_every is not None:
+        if args.checkpoint_every < 0:
+            raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+        info["checkpoint_every"] = args.checkpoint_every
+    out = Path(args.resume)
+    print(f"lsw run: resuming {out} at frame {ck.extra['next_index']} of {len(ds)} "
+          f"({len(ck.slam.results)} frames done)", file=sys.stderr)
+    return _run_and_report(ds, ck.slam.cfg, ck.slam.device, args, out, info, resume=ck)
 
 
 def run_demo(args) -> int:

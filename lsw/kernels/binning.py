@@ -1,9 +1,12 @@
-"""Tile intersection: one (tile, Gaussian) pair per tile a Gaussian's rect touches, 64-bit keys
-``(tile_id << 32) | float_bits(z)`` (z > 0, so its IEEE bits sort like the float), radix sort restricted to the
-bits in use, and per-tile [start, end) ranges into the sorted list.
+"""Tile intersection: one (tile, Gaussian) pair per tile of a Gaussian's rect that its α ≥ 1/255 ellipse
+reaches (exact, conservative test ``tile_hit``: culling changes no pixel), 64-bit keys
+``(tile_id << 32) | float_bits(z)`` (z > 0, so its IEEE bits sort like the float) or, for long lists, 32-bit
+keys ``(tile_id << rank_bits) | depth_rank`` (same order), radix sort restricted to the bits in use, and
+per-tile [start, end) ranges into the sorted list by binary search.
 
 Offsets come from an inclusive ``wp.utils.array_scan`` of the per-Gaussian tile counts on the device; the
-total is the only value read back to the host per render call.
+total is the only value read back to the host per render call (none in the fixed-capacity mode, where unused
+slots get sentinel keys that sort after every tile).
 """
 from __future__ import annotations
 
@@ -162,3 +165,80 @@ def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.ar
 def bits_for(n: int) -> int:
     """Number of bits needed to store values 0..n-1 (at least 1)."""
     return max(1, int(n - 1).bit_length())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# 32-bit keys (used when they fit and the list is long): the depth part of the key is the Gaussian's rank in a
+# stable depth sort of the N Gaussians instead of its 32 float bits, so key = tile << rank_bits | rank fits in
+# 31 bits and the long sort moves 8 instead of 12 bytes per entry in fewer passes. Same order as the 64-bit
+# keys: ranks follow the float order and ties keep Gaussian-index order in both (stable radix sorts).
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def rank_kernel(order: wp.array(dtype=int), rank: wp.array(dtype=int)):
+    """rank[order[k]] = k: position of each Gaussian in the depth-sorted order."""
+    k = wp.tid()
+    rank[order[k]] = k
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def emit_keys32_kernel(touched: wp.array(dtype=int), ends: wp.array(dtype=int), rect: wp.array(dtype=wp.vec4i),
+                       pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4), rank: wp.array(dtype=int),
+                       tiles_x: int, tile: int, rank_bits: int, sentinel: int, capacity: int,
+                       keys: wp.array(dtype=int), values: wp.array(dtype=int)):
+    """As emit_keys_kernel with 32-bit keys (tile << rank_bits) | rank[i]."""
+    i = wp.tid()
+    n = touched[i]
+    if n == 0:
+        return
+    k = ends[i] - n
+    k_end = wp.min(ends[i], capacity)
+    if k >= k_end:
+        return
+    r = rect[i]
+    P = pix[i]
+    Q = conic_o[i]
+    kq = alpha_level(Q[3])
+    ri = rank[i]
+    for ty in range(r[1], r[3] + 1):
+        for tx in range(r[0], r[2] + 1):
+            if k < k_end:
+                if tile_hit(P, Q, kq, float(tx * tile), float(tx * tile + tile - 1), float(ty * tile),
+                            float(ty * tile + tile - 1)):
+                    keys[k] = wp.lshift(ty * tiles_x + tx, rank_bits) | ri
+                    values[k] = i
+                    k += 1
+    while k < k_end:
+        keys[k] = sentinel
+        values[k] = i
+        k += 1
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def fill_sentinel32_kernel(status: wp.array(dtype=int), sentinel: int, keys: wp.array(dtype=int),
+                           values: wp.array(dtype=int)):
+    """As fill_sentinel_kernel, 32-bit keys."""
+    i = wp.tid()
+    if i >= status[0]:
+        keys[i] = sentinel
+        values[i] = 0
+
+
+@wp.func
+def first_key32_of_tile(keys: wp.array(dtype=int), count: int, rank_bits: int, tile: int):
+    lo = int(0)
+    hi = count
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if wp.rshift(keys[mid], rank_bits) < tile:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def tile_ranges32_kernel(keys: wp.array(dtype=int), count: int, rank_bits: int, ranges: wp.array2d(dtype=int)):
+    """As tile_ranges_kernel, 32-bit keys."""
+    tile = wp.tid()
+    ranges[tile, 0] = first_key32_of_tile(keys, count, rank_bits, tile)
+    ranges[tile, 1] = first_key32_of_tile(keys, count, rank_bits, tile + 1)

@@ -4,8 +4,9 @@ composite_pixel.py; both give the same per-pixel results.
 
 Per-pixel threads are laid out tile-major (256 consecutive threads = one 16×16 tile) so a CUDA block of 256
 shares one tile's list (``pixel_of``). Pixel (u, v) has its centre at image coordinates (u, v). A Gaussian
-contributes to a pixel only if |u − mean_x| ≤ r and |v − mean_y| ≤ r (r = its 3σ radius); α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is
-skipped; a Gaussian that would take the transmittance T below 1e-4 is not composited and ends the pixel.
+contributes to a pixel only if |u − mean_x| ≤ r and |v − mean_y| ≤ r (r = its 3σ radius);
+α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is skipped; a Gaussian that would take the transmittance T below
+1e-4 is not composited and ends the pixel.
 Outputs: color = Σ T_i α_i c_i + T_final·background, depth = Σ T_i α_i z_i, alpha = 1 − T_final (= Σ T_i α_i).
 """
 from __future__ import annotations
@@ -74,8 +75,9 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
                            out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
                            last: wp.array2d(dtype=int), grad_color: wp.array2d(dtype=wp.vec3),
                            grad_depth: wp.array2d(dtype=float), grad_alpha: wp.array2d(dtype=float),
-                           done: wp.array2d(dtype=int)):
-    tile = wp.tid()
+                           done: wp.array2d(dtype=int), tile_stride: int, tile_offset: int):
+    """Thread t handles tile t·tile_stride + tile_offset (the CPU splits the tiles over a few host threads)."""
+    tile = wp.tid() * tile_stride + tile_offset
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
     u0 = tx * TILE
@@ -152,10 +154,12 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                                    state: wp.array2d(dtype=wp.vec4), S_D: wp.array2d(dtype=float),
                                    grad_in: wp.array2d(dtype=wp.vec4), grad_a: wp.array2d(dtype=float),
                                    g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
-                                   g_color: wp.array(dtype=wp.vec3)):
+                                   g_color: wp.array(dtype=wp.vec3), tile_stride: int, tile_offset: int):
     """Tile-major adjoint (CPU). Per-pixel scratch: state = (T, colour behind), S_D = depth behind,
-    grad_in = (dL/dcolor, dL/ddepth), grad_a = dL/dalpha · T_final."""
-    tile = wp.tid()
+    grad_in = (dL/dcolor, dL/ddepth), grad_a = dL/dalpha · T_final. Thread t handles tile
+    t·tile_stride + tile_offset; host threads running different offsets need their own g_* arrays (CPU
+    atomics are plain adds), summed afterwards by accumulate_clear_kernel."""
+    tile = wp.tid() * tile_stride + tile_offset
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
     u0 = tx * TILE
@@ -231,3 +235,17 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
         wp.atomic_add(g_pix, g, acc_pix)
         wp.atomic_add(g_conic_o, g, acc_co)
         wp.atomic_add(g_color, g, acc_c)
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def accumulate_clear_kernel(g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
+                            g_color: wp.array(dtype=wp.vec3), part_pix: wp.array(dtype=wp.vec4),
+                            part_conic_o: wp.array(dtype=wp.vec4), part_color: wp.array(dtype=wp.vec3)):
+    """g_* += part_*, then part_* = 0 (merges one host thread's share of the tile-major adjoint)."""
+    i = wp.tid()
+    g_pix[i] = g_pix[i] + part_pix[i]
+    g_conic_o[i] = g_conic_o[i] + part_conic_o[i]
+    g_color[i] = g_color[i] + part_color[i]
+    part_pix[i] = wp.vec4(0.0)
+    part_conic_o[i] = wp.vec4(0.0)
+    part_color[i] = wp.vec3(0.0)

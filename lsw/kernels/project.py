@@ -3,8 +3,9 @@ update T_cw' = se3_exp(pose_delta) · T_cw on the device.
 
 Per-camera data lives in a 12-float device array ``cam``: R' row-major (9) then t' (3), world->camera.
 Per Gaussian the forward writes ``pix`` = (mean_x, mean_y, radius, z) in pixels / metres, ``conic_o`` =
-(A, B, C, opacity) with the inverse 2D covariance [[A, B], [B, C]], the pixel-rect of tiles it touches and
-how many. Pixel centres are at integer image coordinates (OpenCV): pixel (u, v) ↔ (u, v).
+(A, B, C, opacity) with the inverse 2D covariance [[A, B], [B, C]], the rect of tiles its footprint can reach
+(square 3σ box ∩ bounding box of the α ≥ 1/255 ellipse) and how many of them ``binning.tile_hit`` keeps.
+Pixel centres are at integer image coordinates (OpenCV): pixel (u, v) ↔ (u, v).
 """
 from __future__ import annotations
 
@@ -132,9 +133,14 @@ def project_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp
                    fx: float, fy: float, cx: float, cy: float, lim_x: float, lim_y: float,
                    width: int, height: int,
                    pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4), rect: wp.array(dtype=wp.vec4i),
-                   touched: wp.array(dtype=int), status: wp.array(dtype=int)):
+                   touched: wp.array(dtype=int), depth_keys: wp.array(dtype=int), depth_ids: wp.array(dtype=int),
+                   status: wp.array(dtype=int)):
+    """depth_keys/depth_ids: input of the depth sort of the 32-bit-key path (float bits of z, or INT32_MAX for
+    a Gaussian that touches no tile; Gaussian index)."""
     i = wp.tid()
     touched[i] = 0
+    depth_keys[i] = 2147483647
+    depth_ids[i] = i
     m = means[i]
     ls = log_scales[i]
     q = quats[i]
@@ -194,7 +200,10 @@ def project_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp
     pix[i] = P
     conic_o[i] = Q
     rect[i] = rc
-    touched[i] = binning.count_tiles(P, Q, rc, TILE)   # tiles of the rect the ellipse really reaches
+    nt = binning.count_tiles(P, Q, rc, TILE)   # tiles of the rect the ellipse really reaches
+    touched[i] = nt
+    if nt > 0:
+        depth_keys[i] = binning.float_bits(z)
 
 
 # --------------------------------------------------------------------------------------- adjoint

@@ -9,10 +9,20 @@ shrink) and overwrites its outputs (and zeroes their .grad) on every call: recor
 Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several
 renders can share one tape.
 Host synchronisation: one small copy per call (intersection count + non-finite flags); none at all in the
-fixed-capacity mode (``Renderer(capacity=...)``), which makes a whole iteration capturable as a CUDA graph.
+fixed-capacity mode (``Renderer(capacity=...)``), which makes a whole iteration capturable as a CUDA graph:
+
+    r = Renderer("cuda:0", capacity=int(1.5 * measured_count))   # measured_count: n_intersections of a normal call
+    step()                                   # one eager iteration first (allocations, sort scratch)
+    with wp.ScopedCapture("cuda:0") as cap:
+        step()                               # tape: r(g, cam, pose_delta=d) → loss → tape.backward() → Adam
+    for it in range(iters): wp.capture_launch(cap.graph)
+    r.read_status()                          # every few iterations: raises on non-finite input; > capacity = overflow
+
+Launch overhead: each kernel's packed argument block is kept between calls (``_Launcher``).
 """
 from __future__ import annotations
 
+import os
 import sys as _sys
 import types as _types
 from dataclasses import dataclass
@@ -25,6 +35,7 @@ from lsw.kernels import binning, composite, composite_pixel, project
 from lsw.kernels.types import Camera, Gaussians
 
 _TILE = project.TILE
+RANK_KEYS_MIN = 1 << 19      # intersections from which the 32-bit rank keys are used by default
 _NO_CAPACITY = 2 ** 31 - 1   # capacity argument of the binning kernels in the default (exact-count) mode
 
 
@@ -79,6 +90,28 @@ class _Launcher:
         self.cmd.launch()
 
 
+_MAX_CPU_PARTS = 4
+_POOL = None
+
+
+def _worker_pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL = ThreadPoolExecutor(max_workers=_MAX_CPU_PARTS - 1, thread_name_prefix="lsw-raster")
+    return _POOL
+
+
+def _part_dim(n_tiles: int, parts: int, k: int) -> int:
+    """Number of tiles k, k + parts, k + 2·parts, ... below n_tiles."""
+    return max(0, (n_tiles - k + parts - 1) // parts)
+
+
+def _capturing(device) -> bool:
+    get = getattr(_wp_context, "_get_apic_capture_for_device", None)
+    return get is not None and get(device) is not None
+
+
 def _active_tape():
     rt = _wp_context.runtime
     return getattr(rt, "tape", None) if rt is not None else None
@@ -103,7 +136,11 @@ class Renderer:
 
     ``tile_major``: composite with one thread per tile walking its list once and touching only the pixels in
     each Gaussian's box (default on CPU, where Warp runs a kernel on one thread) instead of one thread per
-    pixel scanning its tile's list (default on CUDA). Both give the same per-pixel results.
+    pixel scanning its tile's list (default on CUDA). Both give the same per-pixel results; on the CPU the
+    tile-major kernels split the tiles over min(4, cpu_count) host threads. ``staged`` (per-pixel
+    path only): the warp-staged kernels of composite_pixel.py (default) or the per-entry-load ones.
+    ``rank_keys``: sort 32-bit (tile | depth rank) keys instead of 64-bit (tile | depth bits) ones — same order;
+    None = when they fit and the list has ≥ RANK_KEYS_MIN entries.
 
     ``capacity``: fixed-capacity mode for CUDA-graph capture of whole iterations. The intersection list has
     room for ``capacity`` pairs and is sorted at that length (unused slots hold sentinel keys), so a call makes
@@ -114,10 +151,11 @@ class Renderer:
     inside a captured graph (buffers only grow outside capture)."""
 
     def __init__(self, device=None, check_inputs: bool = True, tile_major: bool | None = None,
-                 capacity: int | None = None):
+                 capacity: int | None = None, staged: bool = True, rank_keys: bool | None = None):
         if capacity is not None and (int(capacity) != capacity or capacity <= 0):
             raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
         self.capacity = int(capacity) if capacity is not None else None
+        self.rank_keys = rank_keys
         self.device = wp.get_device(device)
         self.check_inputs = check_inputs
         self.tile_major = self.device.is_cpu if tile_major is None else bool(tile_major)
@@ -136,11 +174,24 @@ class Renderer:
         self._launch_finish = _Launcher(binning.finish_scan_kernel, d)
         self._launch_emit = _Launcher(binning.emit_keys_kernel, d)
         self._launch_fill = _Launcher(binning.fill_sentinel_kernel, d)
+        self._launch_rank = _Launcher(binning.rank_kernel, d)
+        self._launch_emit32 = _Launcher(binning.emit_keys32_kernel, d)
+        self._launch_fill32 = _Launcher(binning.fill_sentinel32_kernel, d)
+        self._launch_ranges32 = _Launcher(binning.tile_ranges32_kernel, d)
         self._launch_ranges = _Launcher(binning.tile_ranges_kernel, d)
-        self._launch_composite = (_Launcher(composite.composite_tiles_kernel, d) if self.tile_major else
-                                  _Launcher(composite_pixel.composite_kernel, d, block_dim=tile_block))
-        self._launch_composite_adj = (_Launcher(composite.composite_tiles_adjoint_kernel, d) if self.tile_major else
-                                      _Launcher(composite_pixel.composite_adjoint_kernel, d, block_dim=tile_block))
+        cp = composite_pixel
+        fwd, adj = ((cp.composite_staged_kernel, cp.composite_staged_adjoint_kernel) if staged else
+                    (cp.composite_kernel, cp.composite_adjoint_kernel))
+        self._launch_composite = _Launcher(fwd, d, block_dim=tile_block)
+        self._launch_composite_adj = _Launcher(adj, d, block_dim=tile_block)
+        # tile-major path: on the CPU the tiles are split over a few host threads (Warp runs one CPU kernel
+        # on one thread and releases the GIL while it runs); part k takes tiles k, k + parts, ...
+        self._max_parts = max(1, min(_MAX_CPU_PARTS, os.cpu_count() or 1)) if d.is_cpu and self.tile_major else 1
+        self._launch_tile_parts = [_Launcher(composite.composite_tiles_kernel, d) for _ in range(self._max_parts)]
+        self._launch_tile_adj_parts = [_Launcher(composite.composite_tiles_adjoint_kernel, d)
+                                       for _ in range(self._max_parts)]
+        self._launch_accumulate = _Launcher(composite.accumulate_clear_kernel, d)
+        self._g_parts = []   # per extra host thread: its own (g_pix, g_conic_o, g_color)
         self._launch_project_adj = _Launcher(project.project_adjoint_kernel, d)
         self._scan_views = (None, None, None)   # (n, touched[:n], ends[:n])
         self._grow_n(1)
@@ -160,6 +211,11 @@ class Renderer:
         self._g_pix = wp.zeros(cap, dtype=wp.vec4, device=d)
         self._g_conic_o = wp.zeros(cap, dtype=wp.vec4, device=d)
         self._g_color = wp.zeros(cap, dtype=wp.vec3, device=d)
+        self._g_parts = [[wp.zeros(cap, dtype=wp.vec4, device=d), wp.zeros(cap, dtype=wp.vec4, device=d),
+                          wp.zeros(cap, dtype=wp.vec3, device=d)] for _ in range(self._max_parts - 1)]
+        self._depth_keys = wp.zeros(2 * cap, dtype=int, device=d)   # depth sort of the 32-bit-key path
+        self._depth_ids = wp.zeros(2 * cap, dtype=int, device=d)
+        self._rank = wp.zeros(cap, dtype=int, device=d)
         self._cap_n = cap
         self._scan_views = (None, None, None)
 
@@ -168,6 +224,7 @@ class Renderer:
             return
         cap = max(m, int(self._cap_m * 1.5))
         self._keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)   # radix sort needs 2×count
+        self._keys32 = wp.zeros(2 * cap, dtype=int, device=self.device)
         self._values = wp.zeros(2 * cap, dtype=int, device=self.device)
         self._cap_m = cap
 
@@ -225,22 +282,17 @@ class Renderer:
             g = gaussians
             self._launch_project(n, [g.means, g.log_scales, g.quats, g.opacity_logits, g.colors, self._cam,
                                      camera.fx, camera.fy, camera.cx, camera.cy, lim_x, lim_y, w, h,
-                                     self._pix, self._conic_o, self._rect, self._touched, self._status])
+                                     self._pix, self._conic_o, self._rect, self._touched, self._depth_keys,
+                                     self._depth_ids, self._status])
             if self._scan_views[0] != n:
                 self._scan_views = (n, self._touched[:n], self._ends[:n])
             wp.utils.array_scan(self._scan_views[1], self._scan_views[2], inclusive=True)
             self._launch_finish(1, [self._ends, n, self.capacity if self.capacity else _NO_CAPACITY, self._status])
         n_tiles = self._tiles_x * self._tiles_y
-        sentinel = wp.int64(n_tiles << 32)   # key of unused slots: tile n_tiles sorts after every real tile
         if self.capacity:
             # fixed capacity: no host read; sort the whole capacity, unused slots hold sentinel keys
             count = self.capacity
-            self._launch_fill(count, [self._status, sentinel, self._keys, self._values])
-            if n > 0:
-                self._launch_emit(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o, self._tiles_x,
-                                      _TILE, sentinel, count, self._keys, self._values])
-            wp.utils.radix_sort_pairs(self._keys, self._values, count, begin_bit=0,
-                                      end_bit=32 + binning.bits_for(n_tiles + 1))
+            self._bin(n, n_tiles, count, count, fill=True)
         else:
             if n > 0 or pose_delta is not None:
                 wp.copy(self._status_host, self._status)          # the one host sync per call
@@ -249,19 +301,17 @@ class Renderer:
                 count = self._check_status(self._status_host.numpy())   # 0 when n == 0
             if count > 0:
                 self._grow_m(count)
-                self._launch_emit(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o,
-                                      self._tiles_x, _TILE, sentinel, _NO_CAPACITY, self._keys, self._values])
-                wp.utils.radix_sort_pairs(self._keys, self._values, count, begin_bit=0,
-                                          end_bit=32 + binning.bits_for(n_tiles + 1))
-        # binary search per tile: empty tiles (and count == 0) get empty ranges without a zero-fill
-        self._launch_ranges(n_tiles, [self._keys, count, self._ranges])
+            self._bin(n, n_tiles, count, _NO_CAPACITY, fill=False)
         # the composite kernels also zero the outputs' .grad (stale from the previous call)
         outs = [self._color, self._depth, self._alpha, self._T_final, self._last, self._color.grad,
                 self._depth.grad, self._alpha.grad]
         args = [self._ranges, self._values, self._pix, self._conic_o, gaussians.colors, w, h, self._tiles_x,
                 background] + outs
         if self.tile_major:
-            self._launch_composite(n_tiles, args + [self._done])
+            parts = self._parts(n_tiles)
+            self._run_parts([lambda k=k: self._launch_tile_parts[k](_part_dim(n_tiles, parts, k),
+                                                                     args + [self._done, parts, k])
+                             for k in range(parts)])
         else:
             self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
         out = RenderOutput(self._color, self._depth, self._alpha, -1 if self.capacity else count)
@@ -276,6 +326,58 @@ class Renderer:
                 arrays = [self._color, self._depth, self._alpha] + wants + ([pose_delta] if pose_grad else [])
                 tape.record_func(backward=lambda: self._backward(ctx), arrays=arrays)
         return out
+
+    def _bin(self, n: int, n_tiles: int, count: int, capacity: int, fill: bool):
+        """Keys of the ``count`` intersection slots (tile | depth), sorted, and the per-tile ranges. fill: the
+        slots the Gaussians do not use get sentinel keys (fixed-capacity mode). 32-bit rank keys when they fit
+        and the list is long enough for their extra depth sort of the N Gaussians to pay (``rank_keys``)."""
+        rank_bits = binning.bits_for(max(n, 1))
+        tile_bits = binning.bits_for(n_tiles + 1)
+        use32 = rank_bits + tile_bits <= 31 and n > 0 and (
+            self.rank_keys if self.rank_keys is not None else count >= RANK_KEYS_MIN)
+        if use32:
+            sentinel = n_tiles << rank_bits    # tile n_tiles sorts after every real tile, in no range
+            keys = self._keys32
+            if fill:
+                self._launch_fill32(count, [self._status, sentinel, keys, self._values])
+            if count > 0:
+                wp.utils.radix_sort_pairs(self._depth_keys, self._depth_ids, n, begin_bit=0, end_bit=31)
+                self._launch_rank(n, [self._depth_ids, self._rank])
+                self._launch_emit32(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o, self._rank,
+                                        self._tiles_x, _TILE, rank_bits, sentinel, capacity, keys, self._values])
+                wp.utils.radix_sort_pairs(keys, self._values, count, begin_bit=0, end_bit=rank_bits + tile_bits)
+            self._launch_ranges32(n_tiles, [keys, count, rank_bits, self._ranges])
+        else:
+            sentinel = wp.int64(n_tiles << 32)
+            keys = self._keys
+            if fill:
+                self._launch_fill(count, [self._status, sentinel, keys, self._values])
+            if count > 0 and n > 0:
+                self._launch_emit(n, [self._touched, self._ends, self._rect, self._pix, self._conic_o, self._tiles_x,
+                                      _TILE, sentinel, capacity, keys, self._values])
+            if count > 0:
+                wp.utils.radix_sort_pairs(keys, self._values, count, begin_bit=0, end_bit=32 + tile_bits)
+            # binary search per tile: empty tiles (and count == 0) get empty ranges without a zero-fill
+            self._launch_ranges(n_tiles, [keys, count, self._ranges])
+
+    def _parts(self, n_tiles: int) -> int:
+        """Host threads for the tile-major kernels of this call (1 while a Warp graph capture is recording)."""
+        if self._max_parts > 1 and _capturing(self.device):
+            return 1
+        return max(1, min(self._max_parts, n_tiles))
+
+    @staticmethod
+    def _run_parts(jobs):
+        """Run jobs[0] here and the others on the shared worker threads; wait for all (errors propagate)."""
+        if len(jobs) == 1:
+            jobs[0]()
+            return
+        futures = [_worker_pool().submit(job) for job in jobs[1:]]
+        try:
+            jobs[0]()
+        finally:
+            for f in futures:
+                f.result()
 
     def _check_status(self, status) -> int:
         """Raise ValueError for the non-finite flags (if check_inputs); return the intersection count."""
@@ -310,8 +412,14 @@ class Renderer:
             outs = [self._g_pix, self._g_conic_o, self._g_color]
             lists = [self._ranges, self._values, self._pix, self._conic_o, g.colors]
             if self.tile_major:
-                self._launch_composite_adj(n_tiles, lists + common + [self._state, self._S_D, self._grad_in,
-                                                                      self._grad_a] + outs)
+                parts = self._parts(n_tiles)
+                scratch = [self._state, self._S_D, self._grad_in, self._grad_a]
+                part_outs = [outs] + self._g_parts[:parts - 1]
+                self._run_parts([lambda k=k: self._launch_tile_adj_parts[k](
+                    _part_dim(n_tiles, parts, k), lists + common + scratch + part_outs[k] + [parts, k])
+                    for k in range(parts)])
+                for extra in part_outs[1:]:
+                    self._launch_accumulate(n, outs + extra)
             else:
                 self._launch_composite_adj(n_tiles * composite.TILE_PIXELS, lists + common + outs)
             flags = 0

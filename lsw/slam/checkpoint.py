@@ -36,14 +36,17 @@ over integers only, and Warp runs CPU kernels serially, so float atomics (``wp.a
 rasterizer adjoints and the loss reductions) accumulate in a fixed order. Two CPU runs with the same
 inputs and seed give bit-identical trajectories, and a run killed at frame k and resumed from its
 checkpoint gives the same trajectory bit for bit (``tests/test_determinism.py``, ``tests/test_checkpoint.py``).
-On CUDA the order in which threads' ``atomic_add``s land is not fixed: the per-Gaussian gradient
-accumulation of the composite adjoint (many pixels adding into one Gaussian), the pose-gradient
-reduction and the loss sums differ in their last bits from run to run. Those differences feed the Adam
-steps and grow through tracking → mapping → the next frame, so two GPU runs are not bit-identical;
-the size of the difference on the lead's GPU runs is recorded in the project report (measured by
-running the same sequence twice with ``--device cuda:0`` and comparing ``trajectory.txt``), and a GPU run
-resumed from a checkpoint is only as close to the uninterrupted run as two uninterrupted GPU runs are
-to each other.
+On CUDA the order in which threads' float ``wp.atomic_add``s land is not fixed, and float addition is
+not associative: the composite adjoints (``lsw/kernels/composite.py``, ``composite_pixel.py``: many pixels
+adding into one Gaussian's ``g_pix`` / ``g_conic_o`` / ``g_color``), the pose-gradient reduction
+(``project.py``: ``cam_grad``), the loss and SSIM sums (``losses.py``, ``ssim.py``) and the exposure
+gradients of registration (``exposure.py``) differ in their last bits from run to run (relative ~1e-7
+per sum). Those differences feed the Adam steps and the best-iteration choice of tracking, and grow
+through tracking → mapping → the next frame, so two GPU runs of the same sequence are not bit-identical
+(the forward render itself, the radix sort of the intersections and every host-side step are). The size
+of the GPU difference is measured by the lead (run the same sequence twice with ``--device cuda:0`` and
+compare the two ``trajectory.txt``); a GPU run resumed from a checkpoint is only as close to the
+uninterrupted run as two uninterrupted GPU runs are to each other.
 """
 from __future__ import annotations
 
@@ -274,38 +277,125 @@ def frames_from(dataset, start: int = 0):
 
 
 class InterruptGuard:
-    """Defer Ctrl-C (SIGINT) to a safe point: inside the ``with`` block the first SIGINT only sets
-    ``requested`` (the loop checks it between frames, saves and stops); a second one raises
-    KeyboardInterrupt at once. Outside the main thread (where signals cannot be caught) it does nothing."""
+    """Defer Ctrl-C (SIGINT) and SIGTERM (e.g. a job scheduler's preemption) to a safe point: inside the
+    ``with`` block the first signal only sets ``requested`` and ``signum`` (the loop checks it between
+    frames, saves and stops); a second one raises KeyboardInterrupt at once. Outside the main thread
+    (where signals cannot be caught) it does nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.requested = False
-        self._old = None
+        self.signum = None
+        self._old = {}
 
     def _handler(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
-        log.warning("interrupt: finishing the current frame, then saving the state (Ctrl-C again to abort)")
+        self.requested, self.signum = True, signum
+        log.warning("%s: finishing the current frame, then saving the state (again to abort)",
+                    signal.Signals(signum).name)
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            with contextlib.suppress(ValueError, OSError):
-                self._old = signal.signal(signal.SIGINT, self._handler)
+            for sig in self.SIGNALS:
+                with contextlib.suppress(ValueError, OSError):
+                    self._old[sig] = signal.signal(sig, self._handler)
         return self
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
         return False
 
 
-class RunInterrupted(Exception):
-    """A run stopped on Ctrl-C after saving its state (``checkpoint``: the file, or None)."""
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped on Ctrl-C / SIGTERM after the current frame, with its state saved to ``checkpoint`` (a
+    Path, or None without an output folder) and the partial outputs written; ``exit_code`` is 128 + the
+    signal number (130 for Ctrl-C). A KeyboardInterrupt, so any caller that handles Ctrl-C (the ``lsw``
+    dispatcher: exit code 130) handles it."""
 
-    def __init__(self, checkpoint, frames: int):
+    def __init__(self, checkpoint, frames: int, signum: int | None = None):
         self.checkpoint = checkpoint
         self.frames = frames
+        self.exit_code = 128 + int(signum if signum is not None else signal.SIGINT)
         where = f"state saved to {checkpoint}" if checkpoint else "no output folder, state not saved"
         super().__init__(f"interrupted after {frames} frames; {where}")
+
+
+class RunCheckpointer:
+    """Checkpoints of a CLI run in ``out/checkpoint.pkl``: every ``every`` processed frames (0 = only
+    on interrupt) and when asked to stop. ``run_info`` (dataset path, options) is stored with each, so
+    ``lsw run --resume OUT`` can reopen the dataset. ``remove()`` deletes the file after a finished run."""
+
+    def __init__(self, out, every: int, run_info: dict | None = None):
+        if isinstance(every, bool) or not isinstance(every, int) or every < 0:
+            raise ValueError(f"--checkpoint-every must be an integer >= 0, got {every!r}")
+        self.path = Path(out) / CHECKPOINT_NAME
+        self.every = every
+        self.run_info = dict(run_info or {})
+        self.saved_frames = None
+
+    def after_frame(self, slam, frame_index: int, gts: list, wall_s: float, stop: bool = False) -> bool:
+        """Save if ``every`` frames have passed or ``stop``; ``frame_index`` is the dataset position of
+        the frame just processed. Returns True if it saved."""
+        n = len(slam.results)
+        if not stop and (self.every == 0 or n % self.every != 0):
+            return False
+        extra = {"run": self.run_info, "gts": list(gts), "next_index": int(frame_index) + 1, "wall_s": float(wall_s)}
+        save_checkpoint(slam, self.path, extra=extra)
+        self.saved_frames = n
+        log.debug("checkpoint: %d frames -> %s", n, self.path)
+        return True
+
+    def remove(self) -> None:
+        """Delete the checkpoint of a run that finished (its outputs are complete)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+def open_resume(run_dir, device=None):
+    """(Checkpoint, dataset) to continue the run in ``run_dir``: reads ``run_dir/checkpoint.pkl`` (arrays on
+    ``device``, default the saved one) and reopens its dataset with the saved options, checking that the
+    dataset still has the same frames. Raises FileNotFoundError / ValueError naming the file."""
+    from lsw.io.datasets import open_dataset
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"--resume {run_dir}: no such folder")
+    path = run_dir / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume {run_dir}: no {CHECKPOINT_NAME} (the run finished, or was started "
+                                f"without --checkpoint-every and not interrupted)")
+    for stale in run_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # left by a save that was killed
+        with contextlib.suppress(OSError):
+            stale.unlink()
+    ck = read_checkpoint(path, device=device)
+    info = ck.extra.get("run") or {}
+    if "dataset" not in info or "next_index" not in ck.extra:
+        raise ValueError(f"{path}: not a checkpoint of 'lsw run' (no dataset information)")
+    ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"))
+    if "dataset_len" in info and len(ds) != info["dataset_len"]:
+        raise ValueError(f"--resume {run_dir}: dataset {info['dataset']} now has {len(ds)} frames, the run "
+                         f"started with {info['dataset_len']}")
+    return ck, ds
+
+
+def is_out_of_memory(exc: BaseException) -> bool:
+    """True for Warp's allocation failures ("Failed to allocate N bytes on device ...") and CUDA OOM."""
+    text = str(exc).lower()
+    return isinstance(exc, (RuntimeError, MemoryError)) and (
+        isinstance(exc, MemoryError) or "failed to allocate" in text or "out of memory" in text)
+
+
+def out_of_memory_error(exc: BaseException, device: str, checkpoint=None) -> ValueError:
+    """The one-line error the CLI prints for an allocation failure (no fallback: the frame in progress
+    is lost; the last checkpoint, if any, can be resumed, also on another device)."""
+    first = (str(exc).splitlines() or [type(exc).__name__])[0]
+    if checkpoint is not None and Path(checkpoint).is_file():
+        hint = (f"the last checkpoint ({checkpoint}) is intact: resume with 'lsw run --resume "
+                f"{Path(checkpoint).parent}' (add --device cpu to continue on the CPU)")
+    else:
+        hint = "reduce memory (e.g. --set run.downscale=2) or use --checkpoint-every N to be able to resume"
+    return ValueError(f"out of memory on device {device} ({first}); {hint}")

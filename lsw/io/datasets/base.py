@@ -4,8 +4,9 @@ A loader parses its index files when opened (cheap) into a list of :class:`Frame
 decodes images only in ``ds[i]`` (lazy). Every loaded frame is checked:
 
 - colour and depth must have the same size, and that size must match the intrinsics;
-- depth becomes float32 metres, 0 = invalid (NaN / inf / negative and the dataset's invalid
-  code, e.g. 65535 in 7-Scenes, become 0);
+- depth becomes float32 metres, 0 = invalid (NaN / inf / negative and the invalid code of 16-bit
+  depth, 65535 — the sensor's saturation / "no reading" value, never a real measurement at the
+  datasets' scales, e.g. 13.1 m in TUM — become 0);
 - a ground-truth pose must be a finite rigid 4x4 transform (``lsw.geometry.rigid_error`` <=
   ``pose_tol`` = 1e-3: the 7-Scenes KinectFusion poses are printed with 8 digits and reach 2.2e-4).
 
@@ -63,7 +64,7 @@ class RGBDDataset:
     """
 
     kind = "base"
-    depth_invalid_value: int | None = None
+    depth_invalid_value: int | None = 65535   # uint16 saturation code (None: keep it as a depth)
     pose_tol = 1e-3
 
     def __init__(self, root, records, intrinsics: Intrinsics, depth_scale: float, *, stride=1,
