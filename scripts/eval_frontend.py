@@ -59,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="bench", help="synthetic size: bench (640×480) | small | tiny")
     ap.add_argument("--synthetic-preset", default="synthetic")
     ap.add_argument("--sevenscenes-preset", default="tum")
+    ap.add_argument("--sevenscenes-dir", default=str(SEVEN_SCENES),
+                    help="the 7-Scenes frame folder (default: ../shared/data/7scenes-redkitchen-150-199)")
     ap.add_argument("--downscale", type=int, default=1, help="image downscale for both runs (CPU)")
     ap.add_argument("--max-frames", type=int, default=None, help="limit the synthetic run")
     ap.add_argument("--skip", choices=["synthetic", "7scenes"], action="append", default=[])
@@ -93,10 +95,11 @@ def main(argv=None) -> int:
         report["targets"]["synthetic_psnr_ge_30db"] = s["keyframe_psnr_db"] is not None and s["keyframe_psnr_db"] >= 30
 
     if "7scenes" not in args.skip:
-        if not SEVEN_SCENES.is_dir():
-            print(f"{SEVEN_SCENES} missing; skipping 7-Scenes", file=sys.stderr)
+        seven = Path(args.sevenscenes_dir)
+        if not seven.is_dir():
+            print(f"{seven} missing; skipping 7-Scenes", file=sys.stderr)
         else:
-            ds = open_dataset(SEVEN_SCENES)
+            ds = open_dataset(seven)
             cfg = load_config(args.sevenscenes_preset, overrides=overrides)
             _, m = run_slam(ds, cfg, device=args.device, progress=True)
             s = _summary(m, cfg)

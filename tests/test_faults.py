@@ -310,9 +310,10 @@ def test_out_of_device_memory(tiny_scene, tmp_path, capsys, monkeypatch):
     assert len(trajectory(out)[0]) == N_FRAMES
 
 
-def test_sudden_1m_jump(scene, tmp_path):
-    """Frames 5.. rendered 1 m to the side of their path: the run completes with finite, rigid poses.
-    (Tracking does not detect the jump at 64x48: see the robustness report.)"""
+def test_sudden_1m_jump(scene, tiny_scene, tmp_path, caplog):
+    """Frames 5.. rendered 1 m to the side of their path: tracking reports frame 5 as a failure (the
+    depth-residual jump check; RGB-D odometry cannot re-initialise a 1 m jump at 64x48), the run
+    completes with finite, rigid poses; the clean scene has no failure."""
     import cv2
 
     from lsw.geometry import rigid_error, rotmat_to_quat
@@ -332,11 +333,17 @@ def test_sudden_1m_jump(scene, tmp_path):
     rows = [f"{r.split()[0]} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {w[1]:.9f} {w[2]:.9f} {w[3]:.9f} {w[0]:.9f}"
             for r, T, w in zip(rows, c2w, q)]
     (scene / "groundtruth.txt").write_text("\n".join(head + rows) + "\n")
-    assert run_lsw([scene], tmp_path / "out", ["--set", "tracking.iterations=10"]) == 0
+    converged = ["--set", "tracking.iterations=30", "--set", "mapping.iterations=100",   # the check needs a
+                 "--set", "mapping.new_submap_iterations=100"]                          # converged map
+    assert run_lsw([scene], tmp_path / "out", converged) == 0
     ts, est, m = trajectory(tmp_path / "out")
     assert len(ts) == N_FRAMES
     assert max(rigid_error(T) for T in est) < 1e-6
     assert np.isfinite(m["ate"]["rmse"])
+    assert 5 in m["tracking_failures"]
+    assert any("sudden jump" in r.getMessage() for r in caplog.records)
+    assert run_lsw([tiny_scene], tmp_path / "clean", converged) == 0
+    assert trajectory(tmp_path / "clean")[2]["tracking_failures"] == []
 
 
 @pytest.mark.parametrize("signum,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])

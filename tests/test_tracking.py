@@ -136,3 +136,50 @@ def test_bad_init_triggers_odometry_reinit(device, rng):
     e_bad = np.linalg.norm((invert_pose(c2w_b) @ bad)[:3, 3])
     e = np.linalg.norm((invert_pose(c2w_b) @ res.c2w)[:3, 3])
     assert e < 0.2 * e_bad, (e, e_bad)
+
+
+def test_capacity_mode_matches_eager(device, rng):
+    """The fixed-capacity iteration path (what the CUDA graph replays; not captured on CPU) gives the same
+    pose as the eager path, with learning-rate decay on; a too-small capacity is detected and the frame is
+    re-run eagerly with the same result."""
+    pytest.importorskip("lsw.kernels.render")
+    from lsw.io.config import load_config
+    from lsw.io.types import Intrinsics
+    from lsw.kernels import Camera, Gaussians
+    from lsw.kernels.render import render
+    from lsw.slam.tracking import Tracker
+
+    g = Gaussians.from_numpy(**_scene(rng), device=device, requires_grad=True)
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    c2w_true = make_pose(so3_exp(np.array([0.01, -0.02, 0.01])), np.array([0.03, -0.01, 0.05]))
+    out = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w_true)))
+    a = out.alpha.numpy()
+    rgb = out.color.numpy().astype(np.float32)
+    depth = np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32)
+    c2w_init = c2w_true @ se3_exp(np.array([0.01, -0.01, 0.005, 0.01, -0.005, 0.01]))
+    cfg = load_config("tum", overrides=["tracking.iterations=12", "tracking.lr_final_factor=0.3",
+                                        "tracking.inlier_refresh_every=5"]).tracking
+    eager = Tracker(cfg, intr, device, mode="eager")
+    fixed = Tracker(cfg, intr, device, mode="capacity")
+    r_e = eager.track(g, rgb, depth, c2w_init)
+    r_f = fixed.track(g, rgb, depth, c2w_init)
+    assert r_e.ok and r_f.ok and r_e.loss < r_e.init_loss
+    assert np.abs(r_e.c2w - r_f.c2w).max() < 1e-6, np.abs(r_e.c2w - r_f.c2w).max()
+    assert abs(r_e.loss - r_f.loss) <= 1e-5 * abs(r_e.loss)
+    assert fixed.n_overflows == 0 and fixed._fixed.capacity >= fixed._last_count
+    # the learning-rate decay reaches the device array the Adam step reads
+    step = fixed._step
+    np.testing.assert_allclose(step.opt.groups[0].lr_arr.numpy(),
+                               step.lr_base.numpy() * 0.3 ** (12 / 11), rtol=1e-5)
+    # overflow: force a tiny capacity → detected, frame re-run eagerly, capacity grown for the next frame
+    from lsw.kernels import Renderer
+    fixed._fixed = Renderer(device, capacity=16)
+    keep = fixed._ensure_capacity
+    fixed._ensure_capacity = lambda need: None      # keep the tiny renderer for this frame
+    r_o = fixed.track(g, rgb, depth, c2w_init)
+    assert fixed.n_overflows == 1 and fixed._fixed is None
+    assert np.abs(r_o.c2w - r_e.c2w).max() < 1e-6
+    fixed._ensure_capacity = keep
+    r_n = fixed.track(g, rgb, depth, c2w_init)
+    assert fixed._fixed.capacity >= 1.5 * fixed._last_count and fixed.n_overflows == 1
+    assert np.abs(r_n.c2w - r_e.c2w).max() < 1e-6

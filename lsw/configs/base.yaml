@@ -12,6 +12,8 @@ tracking:
   reinit_loss_ratio: 50.0  # re-initialise with RGB-D odometry when init loss > 50× running average
   reinit_with_odometry: true
   first_pose_from_gt: true
+  cuda_graph: true         # CUDA only: one tracking iteration captured as a CUDA graph and replayed (lsw option)
+  jump_residual_ratio: 4.0  # lsw: report a tracking failure when the median depth residual > 4x its running level
 mapping:
   keyframe_every: 1        # Gaussian-SLAM configs/TUM_RGBD/tum_rgbd.yaml map_every
   iterations: 100          # iter_m

@@ -35,6 +35,8 @@ class TrackingConfig:
     reinit_loss_ratio: float = 50.0    # init loss > ratio × running average → RGB-D odometry re-init
     reinit_with_odometry: bool = True
     first_pose_from_gt: bool = True    # first frame takes its ground-truth pose when it has one
+    cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.tracking)
+    jump_residual_ratio: float = 4.0   # lsw: failure if the median depth residual > ratio × its running level (0: off)
 
 
 @dataclass
@@ -253,6 +255,7 @@ def _validate(cfg: Config, source: str) -> Config:
     """Range checks that types alone cannot express."""
     checks = [
         (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
+        (cfg.tracking.jump_residual_ratio >= 0, "tracking.jump_residual_ratio must be >= 0 (0: off)"),
         (0.0 <= cfg.tracking.lambda_color <= 1.0, "tracking.lambda_color must be in [0, 1]"),
         (cfg.mapping.keyframe_every >= 1, "mapping.keyframe_every must be >= 1"),
         (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),

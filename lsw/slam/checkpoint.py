@@ -85,6 +85,9 @@ def _lsw_version() -> str:
 def _cache_types() -> tuple:
     """Types dropped from a checkpoint (loaded as None, rebuilt lazily by their owners)."""
     types = [wp.Tape, wp.Kernel]
+    for name in ("Graph", "Launch", "ScopedCapture"):   # captured CUDA graphs, recorded launches
+        if isinstance(getattr(wp, name, None), type):
+            types.append(getattr(wp, name))
     mod = sys.modules.get("lsw.kernels.render")     # only if it was imported: no compile for a save
     if mod is not None and hasattr(mod, "Renderer"):
         types.append(mod.Renderer)
@@ -250,11 +253,12 @@ def load_checkpoint(path, device=None):
 
 
 def _retarget(slam, device: str) -> None:
-    """Point the device strings of the SLAM parts at ``device`` (arrays were rebuilt there)."""
+    """Point the device attributes of the SLAM parts at ``device`` (arrays were rebuilt there; Warp
+    ``Device`` objects were remapped by the unpickler), keeping each attribute's type (str or Device)."""
     for obj in (slam, getattr(slam, "tracker", None), getattr(slam, "mapper", None),
                 getattr(slam, "loop_closer", None)):
         if obj is not None and hasattr(obj, "device"):
-            obj.device = device
+            obj.device = wp.get_device(device) if isinstance(obj.device, wp.Device) else device
 
 
 # --------------------------------------------------------------------------------- run helpers

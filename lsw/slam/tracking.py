@@ -6,14 +6,29 @@ Loss: Σ_px M_in · α³ · (λc |Î − I|₁ + (1 − λc) |D̂ − D|) over p
 ``inlier_factor`` × the median depth error; it is computed on the host from the render at the
 initial pose (and refreshed every ``inlier_refresh_every`` iterations if that is > 0).
 
-The pose is optimised as a left se(3) delta on the world→camera transform (``render(pose_delta=δ)``,
-translation first) with Adam and per-element learning rates [l_t]*3 + [l_r]*3 (optionally decayed exponentially to
-``lr_final_factor`` × their value over the iterations; 1 = constant, as in the paper). Each iteration's loss
-and δ are copied into device buffers; the best one is read once at the end (no per-iteration sync).
+The pose is optimised as a left se(3) delta on the world→camera transform (T_cw = exp(δ)·T_cw0,
+translation first) with Adam and per-element learning rates [l_t]*3 + [l_r]*3 (optionally decayed
+exponentially to ``lr_final_factor`` × their value over the iterations; 1 = constant, as in the paper).
+The best finite (loss, δ) over the iterations is kept on the device and read once at the end.
+
+Execution modes (``Tracker(mode=...)``; default "graph" on CUDA when ``tracking.cuda_graph`` is on, else
+"eager"). All three run the same iteration (``lsw.slam.tracking_step.TrackingStep.iteration``) on fixed
+device buffers (camera-frame copies of the Gaussians, frame images copied in place; see that module):
+
+* "eager": default-mode ``Renderer`` (one host read of the intersection count per render).
+* "capacity": a fixed-capacity ``Renderer`` (capacity = 1.5 × the count of the frame's initial eager render,
+  rounded up, kept while ≥ 1.2 × the count), no host read per iteration; the renderer's status is folded
+  into a running maximum on the device and checked once per frame. Overflow (some iteration had more
+  intersections than the capacity) → the frame is re-run eagerly and the capacity grows. Testable on CPU.
+* "graph": "capacity" with the iteration captured once as a CUDA graph (``wp.ScopedCapture``) and replayed
+  ``iterations`` times (``wp.capture_launch``). Re-captured when the Gaussian buffer length (n_cap, with
+  25 % head-room), the capacity or the iteration count changes; a failed capture logs a warning and the
+  tracker uses "eager" for the rest of the run.
 """
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,23 +80,50 @@ def _camera(intr, T_cw):
 class Tracker:
     """Optimise frame poses against the active submap. ``cfg`` is a ``TrackingConfig``."""
 
-    def __init__(self, cfg, intrinsics, device="cpu"):
+    def __init__(self, cfg, intrinsics, device="cpu", mode: str | None = None):
         self.cfg = cfg
         self.intr = intrinsics
-        self.device = device
+        self.device = wp.get_device(device)
+        if mode is None:
+            mode = "graph" if (self.device.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
+        if mode not in ("eager", "capacity", "graph") or (mode == "graph" and not self.device.is_cuda):
+            raise ValueError(f"Tracker mode: expected 'eager', 'capacity' or 'graph' (CUDA only), got {mode!r} "
+                             f"on {self.device}")
+        self.mode = mode              # "graph": captured iterations; "capacity": same, not captured
         self.running_loss = None      # running average of per-frame init losses (per valid pixel)
         self._n_losses = 0
-        self._renderer = None         # lsw.kernels.Renderer: buffers reused across iterations and frames
+        self._residuals: list[float] = []   # median depth residuals [m] of the last tracked frames (jump check)
+        self._renderer = None         # default-mode lsw.kernels.Renderer (init render, eager iterations)
+        self._fixed = None            # fixed-capacity Renderer of the "capacity"/"graph" modes
+        self._step = None             # lsw.slam.tracking_step.TrackingStep (fixed device buffers)
+        self._graph = None            # captured iteration and the key it is valid for
+        self._graph_key = None
+        self._last_count = 0          # intersection count of the last initial render
+        self._overflow_count = 0      # max count of a frame that overflowed the capacity
+        self.n_captures = 0
+        self.n_overflows = 0
 
-    def _render(self, gaussians, camera, pose_delta=None):
+    def _eager_renderer(self):
         if self._renderer is None:
             from lsw.kernels import Renderer
             self._renderer = Renderer(self.device)
-        return self._renderer(gaussians, camera, pose_delta=pose_delta)
+        return self._renderer
+
+    def _render(self, gaussians, camera, pose_delta=None):
+        return self._eager_renderer()(gaussians, camera, pose_delta=pose_delta)
 
     # -------------------------------------------------------------------------------- helpers
     def _render_depth(self, gaussians, T_cw):
         return self._render(gaussians, _camera(self.intr, T_cw))
+
+    def _depth_residual(self, gaussians, T_cw, depth: np.ndarray) -> float:
+        """Median |D̂/α − D| [m] over pixels with valid depth and rendered α > 0.5 (NaN if < 10 such)."""
+        out = self._render_depth(gaussians, T_cw)
+        a, d = out.alpha.numpy(), out.depth.numpy()
+        cov = (a > 0.5) & (depth > 0)
+        if int(cov.sum()) < 10:
+            return float("nan")
+        return float(np.median(np.abs(d[cov] / a[cov] - depth[cov])))
 
     def _loss_of(self, out, rgb_wp, depth_wp, mask_wp) -> float:
         """Tracking loss (one host read) of a render output."""
@@ -101,6 +143,7 @@ class Tracker:
         n_valid = max(int((depth > 0).sum()), 1)
         T_cw0 = invert_pose(c2w_init)
         out0 = self._render_depth(gaussians, T_cw0)
+        count0 = out0.n_intersections
         mask = inlier_mask(out0.depth.numpy(), depth, self.cfg.inlier_factor)
         mask_wp = wp.array(mask, dtype=float, device=self.device)
         init_loss = self._loss_of(out0, rgb_wp, depth_wp, mask_wp) / n_valid
@@ -118,14 +161,25 @@ class Tracker:
                 log.info("tracking: init loss %.4g > %.0f× running %.4g; odometry re-init gives %.4g",
                          init_loss, self.cfg.reinit_loss_ratio, self.running_loss, loss_o)
                 if loss_o < init_loss:
-                    c2w_init, T_cw0, mask_wp, init_loss, reinit = c2w_odo, T_cw_odo, mask_o_wp, loss_o, True
-        T_best, best_loss, ok = self._optimise(gaussians, T_cw0, rgb_wp, depth_wp, mask_wp, depth)
+                    c2w_init, T_cw0, mask, init_loss, reinit = c2w_odo, T_cw_odo, mask_o, loss_o, True
+                    count0 = out0.n_intersections
+        self._last_count = count0
+        T_best, best_loss, ok = self._optimise(gaussians, T_cw0, rgb, depth, mask)
         best_loss /= n_valid
         c2w = invert_pose(T_best)
         if not (ok and np.all(np.isfinite(c2w))):
             log.warning("tracking failed (non-finite pose or loss); keeping the initial pose")
             c2w, ok = np.array(c2w_init, dtype=np.float64), False
             best_loss = init_loss
+        elif self.cfg.jump_residual_ratio > 0:
+            resid = self._depth_residual(gaussians, T_best, depth)
+            level = float(np.median(self._residuals)) if self._residuals else None
+            if level is not None and resid > self.cfg.jump_residual_ratio * max(level, 1e-4):
+                log.warning("tracking: median depth residual %.3g m is %.1f× its running level %.3g m (sudden "
+                            "jump?); reporting a tracking failure", resid, resid / max(level, 1e-4), level)
+                c2w, ok, best_loss = np.array(c2w_init, dtype=np.float64), False, init_loss
+            elif np.isfinite(resid):
+                self._residuals = (self._residuals + [resid])[-10:]
         # running level of the initial loss (what the next frame's init loss is compared to)
         if np.isfinite(init_loss):
             self._n_losses += 1
@@ -134,51 +188,99 @@ class Tracker:
         return TrackResult(c2w=c2w, loss=float(best_loss), init_loss=float(init_loss), ok=ok,
                            reinitialised=reinit, iterations=self.cfg.iterations)
 
-    def _optimise(self, gaussians, T_cw0, rgb_wp, depth_wp, mask_wp, depth_np):
-        from lsw.kernels import Adam, tracking_loss
-        render = self._render
-        cfg = self.cfg
-        n = int(cfg.iterations)
+    def _optimise(self, gaussians, T_cw0, rgb_np, depth_np, mask_np):
+        """Optimise δ (T_cw = exp(δ)·T_cw0) for ``iterations`` steps; (best T_cw, best loss, ok)."""
+        n = int(self.cfg.iterations)
         if n == 0:
             return T_cw0, float("inf"), True
-        lt, lr = cfg.lr_translation, cfg.lr_rotation
-        delta = wp.zeros(6, dtype=float, device=self.device, requires_grad=True)
-        opt = Adam([(delta, [lt, lt, lt, lr, lr, lr])])
-        losses = wp.zeros(n + 1, dtype=float, device=self.device)
-        deltas = wp.zeros(6 * (n + 1), dtype=float, device=self.device)
-        cam = _camera(self.intr, T_cw0)
-        loss = wp.zeros(1, dtype=float, device=self.device, requires_grad=True)
-        for it in range(n + 1):
-            if cfg.inlier_refresh_every > 0 and 0 < it < n and it % cfg.inlier_refresh_every == 0:
-                T_now = se3_exp(delta.numpy().astype(np.float64)) @ T_cw0
-                mask = inlier_mask(render(gaussians, _camera(self.intr, T_now)).depth.numpy(), depth_np,
-                                   cfg.inlier_factor)
-                mask_wp = wp.array(mask, dtype=float, device=self.device)
-            loss.zero_()
-            wp.copy(deltas, delta, dest_offset=6 * it, src_offset=0, count=6)
-            if it == n:  # evaluate the final pose, no step
-                out = render(gaussians, cam, pose_delta=delta)
-                tracking_loss(out, rgb_wp, depth_wp, mask_wp, cfg.lambda_color, loss)
-                wp.copy(losses, loss, dest_offset=it, src_offset=0, count=1)
-                break
-            tape = wp.Tape()
-            with tape:
-                out = render(gaussians, cam, pose_delta=delta)
-                tracking_loss(out, rgb_wp, depth_wp, mask_wp, cfg.lambda_color, loss)
-            wp.copy(losses, loss, dest_offset=it, src_offset=0, count=1)
-            tape.backward(loss)
-            if cfg.lr_final_factor != 1.0 and it > 0:
-                f = cfg.lr_final_factor ** (it / max(n - 1, 1))
-                opt.set_lr(0, [lt * f] * 3 + [lr * f] * 3)
-            opt.step()
-            tape.zero()
-        losses_np = losses.numpy()
-        deltas_np = deltas.numpy().reshape(n + 1, 6).astype(np.float64)
-        finite = np.isfinite(losses_np) & np.all(np.isfinite(deltas_np), axis=1)
-        if not finite.any():
+        if self._step is None:
+            from lsw.slam.tracking_step import TrackingStep
+            self._step = TrackingStep(self.cfg, self.intr, self.device, pad=self.mode != "eager")
+        step = self._step
+        grown = step.load_frame(gaussians, T_cw0, rgb_np, depth_np, mask_np)
+        status = None
+        fixed = self.mode != "eager"
+        if fixed:
+            status = self._run_fixed_capacity(step, grown, n, depth_np)
+        if status is None:            # eager mode, or the fixed-capacity run overflowed / failed
+            if fixed:
+                step.reset()
+                step.set_mask(mask_np)
+            self._run_iterations(step, n, depth_np, lambda: step.iteration(self._eager_renderer()))
+            step.iteration(self._eager_renderer(), backward=False)
+            best_delta, best_loss, _ = step.result()
+        else:
+            best_delta, best_loss = status
+        if not (np.isfinite(best_loss) and np.all(np.isfinite(best_delta))):
             return T_cw0, float("inf"), False
-        best = int(np.argmin(np.where(finite, losses_np, np.inf)))
-        return se3_exp(deltas_np[best]) @ T_cw0, float(losses_np[best]), True
+        return se3_exp(best_delta) @ T_cw0, float(best_loss), True
+
+    def _run_iterations(self, step, n, depth_np, one_iteration):
+        """n iterations of ``one_iteration``; the inlier mask is refreshed on the host every
+        ``inlier_refresh_every`` iterations (0: never) from a render at the current δ."""
+        every = int(self.cfg.inlier_refresh_every)
+        for it in range(n):
+            if every > 0 and 0 < it < n and it % every == 0:
+                out = self._eager_renderer()(step.g, step.cam, pose_delta=step.delta)
+                step.set_mask(inlier_mask(out.depth.numpy(), depth_np, self.cfg.inlier_factor))
+            one_iteration()
+
+    def _ensure_capacity(self, need: int):
+        """Fixed-capacity renderer with room for 1.5 × ``need`` intersections (rounded up to 16384), kept
+        while its capacity is in [1.2, 4] × need (+ 65536)."""
+        from lsw.kernels import Renderer
+        need = max(need, self._overflow_count)   # a count that overflowed an earlier frame
+        self._overflow_count = 0
+        if self._fixed is None or self._fixed.capacity < 1.2 * need or self._fixed.capacity > 4 * need + 65536:
+            cap = int(math.ceil(1.5 * max(need, 1) / 16384.0)) * 16384
+            self._fixed = Renderer(self.device, capacity=cap)
+            self._graph = None
+
+    def _run_fixed_capacity(self, step, grown, n, depth_np):
+        """Iterations with the fixed-capacity renderer, captured as one CUDA graph in "graph" mode.
+        Returns (best δ, best loss), or None when the capacity overflowed or capture failed (the caller
+        then runs the frame eagerly)."""
+        from lsw.kernels.project import STATUS_BAD, STATUS_COUNT
+        self._ensure_capacity(self._last_count)
+        key = (step.n_cap, self._fixed.capacity, step.hw, n)
+        if grown or self._graph_key != key:
+            self._graph = None
+        r = self._fixed
+        if self.mode == "graph" and self._graph is None:
+            try:
+                step.iteration(r)                    # warm-up: allocations, sort scratch, module loads
+                wp.synchronize_device(self.device)
+                with wp.ScopedCapture(self.device) as cap:
+                    step.iteration(r)
+                self._graph, self._graph_key = cap.graph, key
+                self.n_captures += 1
+            except Exception as exc:                 # never fail a run because of capture
+                log.warning("tracking: CUDA graph capture failed (%s: %s); using eager iterations for this run",
+                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+                self.mode = "eager"
+                self._graph = None
+                return None
+            step.reset()                             # undo the warm-up iteration
+        if self.mode == "graph":
+            graph = self._graph
+            self._run_iterations(step, n, depth_np, lambda: wp.capture_launch(graph))
+        else:                                        # "capacity": same iteration, not captured (CPU tests)
+            self._run_iterations(step, n, depth_np, lambda: step.iteration(r))
+        step.iteration(r, backward=False)            # loss of the final δ
+        best_delta, best_loss, status = step.result()
+        count = int(status[STATUS_COUNT])
+        bad_pose = bool(status[STATUS_BAD["pose_delta"]])
+        status[STATUS_BAD["pose_delta"]] = 0
+        r._check_status(status)                      # non-finite Gaussians: ValueError, as the eager path
+        if count > r.capacity:
+            log.info("tracking: %d intersections > capacity %d; re-running the frame eagerly", count, r.capacity)
+            self.n_overflows += 1
+            self._overflow_count = count             # next frame: capacity ≥ 1.5× this
+            self._fixed, self._graph = None, None
+            return None
+        if bad_pose:
+            log.warning("tracking: pose delta became non-finite; keeping the best finite iterate")
+        return best_delta, best_loss
 
 
 # ----------------------------------------------------------------------------- RGB-D odometry
