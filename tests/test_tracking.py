@@ -183,3 +183,50 @@ def test_capacity_mode_matches_eager(device, rng):
     r_n = fixed.track(g, rgb, depth, c2w_init)
     assert fixed._fixed.capacity >= 1.5 * fixed._last_count and fixed.n_overflows == 1
     assert np.abs(r_n.c2w - r_e.c2w).max() < 1e-6
+
+
+def test_mapping_capacity_mode_matches_eager(device, rng):
+    """Mapping: the fixed-capacity iteration path (keyframe stacks selected on the device; what the CUDA
+    graph replays) updates the Gaussians as the eager path does, over two keyframes."""
+    pytest.importorskip("lsw.kernels.render")
+    from lsw.io.config import load_config
+    from lsw.io.types import Intrinsics
+    from lsw.kernels import Camera, Gaussians
+    from lsw.kernels.render import render
+    from lsw.slam.mapping import Mapper
+    from lsw.slam.submap import Submap
+
+    params = _scene(rng)
+    truth = Gaussians.from_numpy(**params, device=device)
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    poses = [np.eye(4), make_pose(so3_exp(np.array([0.0, 0.03, 0.0])), np.array([0.05, 0.0, 0.0]))]
+    views = []
+    for c2w in poses:
+        out = render(truth, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w)))
+        a = out.alpha.numpy()
+        views.append((out.color.numpy().astype(np.float32),
+                      np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32)))
+    cfg = load_config("tum", overrides=["mapping.iterations=7", "mapping.newest_fraction=0.4"]).mapping
+    start = {k: v.copy() for k, v in params.items()}
+    start["colors"] = np.clip(start["colors"] + 0.1, 0, 1).astype(np.float32)   # something to optimise
+    results = []
+    for mode in ("eager", "capacity"):
+        m = Mapper(cfg, intr, device, seed=3, mode=mode)
+        sub = Submap(id=0, gaussians=None)
+        for k, c2w in enumerate(poses):
+            sub.add_keyframe(k, c2w, *views[k])
+        g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
+        loss = m.optimise(g, sub, 7)
+        results.append((g.numpy(), loss, m))
+    (ge, le, _), (gc, lc, mc) = results
+    assert np.isfinite(le) and abs(le - lc) <= 1e-5 * abs(le)
+    for key in ge:
+        assert np.abs(ge[key] - gc[key]).max() < 1e-6, key
+    assert np.abs(ge["colors"] - start["colors"]).max() > 1e-4     # the update did something
+    assert mc.n_overflows == 0 and mc._fixed.capacity >= mc._max_count
+    # a too-small capacity is detected at the next status read; the rest of the update runs eagerly
+    from lsw.kernels import Renderer
+    mc._fixed, mc._max_count, mc.CHECK_EVERY = Renderer(device, capacity=16), 1, 2
+    g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
+    assert np.isfinite(mc.optimise(g, sub, 7))
+    assert mc.n_overflows == 1 and mc._fixed is None and mc._max_count > 16

@@ -39,6 +39,7 @@ mapping:
   lr_quats: 0.001
   lr_opacity: 0.05
   lr_colors: 0.0025
+  cuda_graph: true         # CUDA only: one mapping iteration captured as a CUDA graph per update (lsw option)
 submaps:
   trigger: motion          # d_thre / θ_thre from the submap's first keyframe
   translation_threshold: 0.5

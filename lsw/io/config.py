@@ -65,6 +65,7 @@ class MappingConfig:
     lr_quats: float = 0.001
     lr_opacity: float = 0.05
     lr_colors: float = 0.0025
+    cuda_graph: bool = True            # CUDA: capture one iteration per update as a CUDA graph (lsw.slam.mapping)
 
 
 @dataclass

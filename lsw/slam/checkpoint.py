@@ -5,18 +5,20 @@ What is saved: the ``SLAM`` object with everything it references — the config,
 the per-frame poses and ``FrameResult``s, the frame counter and previous frame, the tracker (running
 loss level), the mapper (its ``numpy.random.Generator``, pickled with its ``bit_generator.state``), and
 the loop closer (finished submaps — the same objects as ``slam.submaps`` —, place-recognizer database
-and vocabulary, odometry and loop edges, tried pairs, reports, PGO count). Adam moments are not part of
-the state: lsw creates a fresh optimiser per tracked frame and per keyframe mapping, so nothing of the
-optimiser lives from one frame to the next. ``extra`` (a dict) carries what the caller needs to resume
-(the CLI stores the dataset path, options, ground-truth poses seen so far and the next frame index).
+and vocabulary, odometry and loop edges, tried pairs, reports, PGO count). No Adam moments carry from one
+frame to the next (the mapper makes a fresh optimiser per keyframe; the tracker resets its step's
+optimiser per frame and drops its device buffers when pickled), so none need saving. ``extra`` (a dict)
+carries what the caller needs to resume (the CLI stores the dataset path, options, ground-truth poses
+seen so far and the next frame index).
 
 How: one pickle, written by a ``pickle.Pickler`` whose ``reducer_override``
   - turns every ``wp.array`` into (host copy, dtype, requires_grad, grad copy, device) and rebuilds it on
     load, on the saved device or on ``load_checkpoint(..., device=)``; shared references stay shared;
   - turns a Warp ``Device`` into its alias (remapped the same way);
   - drops caches that hold kernels, launch objects and scratch buffers (``lsw.kernels.Renderer``,
-    ``wp.Tape``, Warp kernels/modules): they load as ``None`` and their owners rebuild them lazily (the
-    tracker and mapper create their ``Renderer`` on first use).
+    ``wp.Tape``, captured ``wp.Graph``s, recorded launches, Warp kernels/modules): they load as ``None`` and
+    their owners rebuild them lazily (the tracker and mapper create their ``Renderer`` on first use; the
+    tracker's ``__getstate__`` also drops its fixed-capacity buffers and CUDA graph).
 The caches carry no state that changes results: a fresh ``Renderer`` renders the same pixels as a warm
 one (the test ``tests/test_checkpoint.py`` checks that a resumed run is bit-identical on CPU).
 
@@ -259,6 +261,9 @@ def _retarget(slam, device: str) -> None:
                 getattr(slam, "loop_closer", None)):
         if obj is not None and hasattr(obj, "device"):
             obj.device = wp.get_device(device) if isinstance(obj.device, wp.Device) else device
+    tracker = getattr(slam, "tracker", None)
+    if getattr(tracker, "mode", None) == "graph" and not wp.get_device(device).is_cuda:
+        tracker.mode = "eager"          # CUDA-graph tracking saved on a GPU, resumed on the CPU
 
 
 # --------------------------------------------------------------------------------- run helpers

@@ -13,6 +13,7 @@ densification; after the update, Gaussians with opacity < o_thre are pruned.
 """
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -20,6 +21,8 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from lsw.geometry import invert_pose
+
+log = logging.getLogger(__name__)
 
 
 def backproject(depth: np.ndarray, intr, c2w: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -96,31 +99,57 @@ def _camera(intr, c2w):
 
 
 class Mapper:
-    """Expand and optimise the active submap at keyframes. ``cfg`` is a ``MappingConfig``."""
+    """Expand and optimise the active submap at keyframes. ``cfg`` is a ``MappingConfig``.
 
-    def __init__(self, cfg, intrinsics, device="cpu", seed: int = 0):
+    ``mode`` (default "graph" on CUDA when ``mapping.cuda_graph`` is on, else "eager"): all modes run the
+    same iteration (``lsw.slam.mapping_step``). "capacity" uses a fixed-capacity ``Renderer`` (1.5 × the
+    largest intersection count seen in this submap, rounded up) and reads the status every ``CHECK_EVERY``
+    iterations: on overflow the rest of the update runs eagerly and the capacity grows (the iterations since
+    the last check ran with an incomplete intersection list; logged). "graph" = "capacity" with iterations
+    1.. replayed from one CUDA graph captured per update (iteration 0 runs eagerly and warms up); a failed
+    capture logs a warning and the mapper stays eager for the run."""
+
+    CHECK_EVERY = 25
+
+    def __init__(self, cfg, intrinsics, device="cpu", seed: int = 0, mode: str | None = None):
         self.cfg = cfg
         self.intr = intrinsics
         self.device = device
         self.rng = np.random.default_rng(seed)
-        self._images = {}      # keyframe id -> (rgb wp, depth wp) of the active submap
-        self._renderer = None  # lsw.kernels.Renderer (buffers reused)
+        dev = wp.get_device(device)
+        if mode is None:
+            mode = "graph" if (dev.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
+        if mode not in ("eager", "capacity", "graph") or (mode == "graph" and not dev.is_cuda):
+            raise ValueError(f"Mapper mode: expected 'eager', 'capacity' or 'graph' (CUDA only), got {mode!r} "
+                             f"on {dev}")
+        self.mode = mode
+        self._renderer = None  # default-mode lsw.kernels.Renderer (buffers reused)
+        self._fixed = None     # fixed-capacity Renderer ("capacity" / "graph")
+        self._step = None      # lsw.slam.mapping_step.MappingStep (keyframe stacks, fixed buffers)
+        self._max_count = 0    # largest intersection count seen in the active submap
+        self.n_captures = 0
+        self.n_overflows = 0
+
+    def __getstate__(self):
+        """Pickling (checkpoints): device caches are dropped and rebuilt lazily."""
+        state = dict(self.__dict__)
+        state.update(_renderer=None, _fixed=None, _step=None)
+        return state
 
     def _render(self, gaussians, camera):
+        return self._eager_renderer()(gaussians, camera)
+
+    def _eager_renderer(self):
         if self._renderer is None:
             from lsw.kernels import Renderer
             self._renderer = Renderer(self.device)
-        return self._renderer(gaussians, camera)
+        return self._renderer
 
     def reset_cache(self):
         """Drop device copies of keyframe images (call when a submap is finished)."""
-        self._images = {}
-
-    def _device_images(self, kf_id, rgb, depth):
-        if kf_id not in self._images:
-            self._images[kf_id] = (wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=self.device),
-                                   wp.array(np.ascontiguousarray(depth, np.float32), dtype=float, device=self.device))
-        return self._images[kf_id]
+        if self._step is not None:
+            self._step.reset()
+        self._max_count = 0
 
     def expand(self, submap, rgb, depth, c2w, first: bool) -> dict:
         """Host dict of the expanded Gaussians of ``submap`` (existing + new) for keyframe (rgb, depth, c2w)."""
@@ -164,8 +193,7 @@ class Mapper:
     def optimise(self, g, submap, iterations: int) -> float:
         """Adam over all Gaussian parameters of ``g`` against the submap's keyframes. Returns the loss
         of the last iteration (one host read)."""
-        from lsw.kernels import Adam, isotropic_reg, l1_depth, l1_rgb, ssim_loss
-        render = self._render
+        from lsw.kernels import Adam
         cfg = self.cfg
         if iterations <= 0:
             return float("nan")
@@ -173,29 +201,70 @@ class Mapper:
                     (g.opacity_logits, cfg.lr_opacity), (g.colors, cfg.lr_colors)])
         n_kf = len(submap.keyframe_ids)
         n_newest = int(math.ceil(cfg.newest_fraction * iterations))
-        h, w = self.intr.height, self.intr.width
-        loss = wp.zeros(1, dtype=float, device=self.device, requires_grad=True)
-        n_valid = {}
-        for it in range(iterations):
-            k = n_kf - 1 if (it < n_newest or n_kf == 1) else int(self.rng.integers(n_kf))
-            kf_id = submap.keyframe_ids[k]
-            rgb_wp, depth_wp = self._device_images(kf_id, submap.keyframe_rgb[k], submap.keyframe_depth[k])
-            if kf_id not in n_valid:
-                n_valid[kf_id] = max(int((submap.keyframe_depth[k] > 0).sum()), 1)
-            cam = _camera(self.intr, submap.keyframe_c2w[k])
-            loss.zero_()
-            g.zero_grad()
-            tape = wp.Tape()
-            with tape:
-                out = render(g, cam)
-                c = cfg.lambda_color
-                l1_rgb(out.color, rgb_wp, loss, scale=c * (1.0 - cfg.lambda_ssim) / (3.0 * h * w))
-                if cfg.lambda_ssim > 0:
-                    ssim_loss(out.color, rgb_wp, loss, scale=c * cfg.lambda_ssim)
-                l1_depth(out.depth, depth_wp, loss, scale=cfg.lambda_depth / n_valid[kf_id])
-                if cfg.lambda_reg > 0:
-                    isotropic_reg(g.log_scales, loss, scale=cfg.lambda_reg)
-            tape.backward(loss)
-            opt.step()
-            tape.zero()
-        return float(loss.numpy()[0])
+        schedule = [n_kf - 1 if (it < n_newest or n_kf == 1) else int(self.rng.integers(n_kf))
+                    for it in range(iterations)]
+        if self._step is None:
+            from lsw.slam.mapping_step import MappingStep
+            self._step = MappingStep(cfg, self.intr, self.device)
+        step = self._step
+        step.load(submap, schedule, iterations)
+        it = 0
+        if self.mode != "eager":
+            it = self._run_fixed_capacity(step, g, opt, submap, iterations)
+        eager = self._eager_renderer()
+        for _ in range(it, iterations):
+            step.iteration(eager, g, opt)
+        if it < iterations:
+            self._max_count = max(self._max_count, int(step.read_status()[0].max()))
+        return float(step.loss.numpy()[0])
+
+    def _run_fixed_capacity(self, step, g, opt, submap, iterations: int) -> int:
+        """Iterations with the fixed-capacity renderer (iteration 0 eager-launched, the rest replayed from a
+        CUDA graph in "graph" mode), status read every CHECK_EVERY. Returns the number of iterations done
+        (< iterations: overflow or failed capture; the caller runs the rest eagerly)."""
+        from lsw.kernels import Renderer
+        from lsw.kernels.project import STATUS_COUNT
+        if self._max_count == 0:   # a render from the newest keyframe measures the count
+            out = self._eager_renderer()(g, _camera(self.intr, submap.keyframe_c2w[-1]))
+            self._max_count = out.n_intersections
+        need = self._max_count
+        if self._fixed is None or self._fixed.capacity < 1.2 * need or self._fixed.capacity > 4 * need + 65536:
+            self._fixed = Renderer(self.device, capacity=int(math.ceil(1.5 * max(need, 1) / 16384.0)) * 16384)
+        r = self._fixed
+        step.iteration(r, g, opt)          # iteration 0 (also the warm-up before a capture)
+        done = 1
+        graph = None
+        if self.mode == "graph" and iterations > 1:
+            try:
+                wp.synchronize_device(self.device)
+                with wp.ScopedCapture(self.device) as cap:
+                    step.iteration(r, g, opt)
+                graph = cap.graph
+                self.n_captures += 1
+            except Exception as exc:       # never fail a run because of capture
+                log.warning("mapping: CUDA graph capture failed (%s: %s); using eager iterations for this run",
+                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+                self.mode = "eager"
+                return done
+        while done < iterations:
+            chunk = min(self.CHECK_EVERY - (done % self.CHECK_EVERY), iterations - done)
+            for _ in range(chunk):
+                if graph is not None:
+                    wp.capture_launch(graph)
+                else:
+                    step.iteration(r, g, opt)
+            done += chunk
+            if done % self.CHECK_EVERY == 0 or done == iterations:
+                counts, status = step.read_status()
+                bad = status.copy()
+                bad[STATUS_COUNT] = 0
+                r._check_status(bad)       # non-finite parameters: ValueError, as the eager path
+                count = int(counts[:done].max())
+                self._max_count = max(self._max_count, count)
+                if count > r.capacity:
+                    log.info("mapping: %d intersections > capacity %d within iterations ..%d; the remaining "
+                             "iterations run eagerly", count, r.capacity, done)
+                    self.n_overflows += 1
+                    self._fixed = None
+                    return done
+        return done

@@ -103,6 +103,12 @@ class Tracker:
         self.n_captures = 0
         self.n_overflows = 0
 
+    def __getstate__(self):
+        """Pickling (checkpoints): device caches (buffers, renderers, graphs) are dropped, rebuilt lazily."""
+        state = dict(self.__dict__)
+        state.update(_renderer=None, _fixed=None, _step=None, _graph=None, _graph_key=None)
+        return state
+
     def _eager_renderer(self):
         if self._renderer is None:
             from lsw.kernels import Renderer
@@ -117,7 +123,16 @@ class Tracker:
         return self._render(gaussians, _camera(self.intr, T_cw))
 
     def _depth_residual(self, gaussians, T_cw, depth: np.ndarray) -> float:
-        """Median |D̂/α − D| [m] over pixels with valid depth and rendered α > 0.5 (NaN if < 10 such)."""
+        """Median |D̂/α − D| [m] over pixels with valid depth and rendered α > 0.5 (NaN if < 10 such).
+
+        Jump check (``tracking.jump_residual_ratio``, lsw option, 0 = off): the α³ weight hides the pixels
+        a sudden camera jump uncovers, so the loss barely rises (1 m jump of the tiny synthetic scene:
+        init loss 2.4× its running level, far below ``reinit_loss_ratio`` = 50, and RGB-D odometry finds
+        0.07 m of the 1.01 m at 64×48). This residual at the tracked pose does rise (8.5 cm vs ~1 cm,
+        7.7× the median of the last 10 frames; at most 1.7× on 7-Scenes redkitchen 150–199 at 160×120):
+        above the ratio the frame is reported as a tracking failure (``ok`` False, the initial pose).
+        Costs one forward render per frame; needs a converged map (with very few mapping iterations the
+        running level is 4–7 cm and the same jump gives ~3×, not reported)."""
         out = self._render_depth(gaussians, T_cw)
         a, d = out.alpha.numpy(), out.depth.numpy()
         cov = (a > 0.5) & (depth > 0)
