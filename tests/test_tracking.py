@@ -138,11 +138,13 @@ def test_bad_init_triggers_odometry_reinit(device, rng):
     assert e < 0.2 * e_bad, (e, e_bad)
 
 
-def test_capacity_mode_matches_eager(device, rng):
-    """The fixed-capacity iteration path (what the CUDA graph replays; not captured on CPU) gives the same
-    pose as the eager path, with learning-rate decay on; a too-small capacity is detected and the frame is
-    re-run eagerly with the same result."""
-    pytest.importorskip("lsw.kernels.render")
+def test_capacity_mode_matches_eager(device, rng, monkeypatch):
+    """The fixed-capacity iteration path, and that iteration captured and replayed ("graph"; on the CPU
+    Warp's APIC capture), give the same pose as the eager path, with learning-rate decay and inlier-mask
+    refresh on; a too-small capacity is detected and the frame is re-run eagerly with the same result."""
+    render_mod = pytest.importorskip("lsw.kernels.render")
+    # one host thread per CPU render (a captured render always uses one): the same summation order
+    monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
@@ -167,10 +169,27 @@ def test_capacity_mode_matches_eager(device, rng):
     assert np.abs(r_e.c2w - r_f.c2w).max() < 1e-6, np.abs(r_e.c2w - r_f.c2w).max()
     assert abs(r_e.loss - r_f.loss) <= 1e-5 * abs(r_e.loss)
     assert fixed.n_overflows == 0 and fixed._fixed.capacity >= fixed._last_count
+    # the captured iteration (on the CPU: Warp's APIC capture/replay), reused for a second frame
+    graph = Tracker(cfg, intr, device, mode="graph")
+    for _ in range(2):
+        r_g = graph.track(g, rgb, depth, c2w_init)
+        assert graph.mode == "graph" and graph.n_captures == 1
+        assert np.abs(r_e.c2w - r_g.c2w).max() < 1e-6, np.abs(r_e.c2w - r_g.c2w).max()
     # the learning-rate decay reaches the device array the Adam step reads
     step = fixed._step
     np.testing.assert_allclose(step.opt.groups[0].lr_arr.numpy(),
                                step.lr_base.numpy() * 0.3 ** (12 / 11), rtol=1e-5)
+    # a failing capture: logged, the tracker goes eager for the run, the frame is still tracked
+
+    def no_capture(*args, **kwargs):
+        raise RuntimeError("capture not supported here")
+    import warp as wp
+    monkeypatch.setattr(wp, "ScopedCapture", no_capture)
+    broken = Tracker(cfg, intr, device, mode="graph")
+    r_b = broken.track(g, rgb, depth, c2w_init)
+    assert broken.mode == "eager" and np.abs(r_e.c2w - r_b.c2w).max() < 1e-6
+    monkeypatch.undo()
+    monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
     # overflow: force a tiny capacity → detected, frame re-run eagerly, capacity grown for the next frame
     from lsw.kernels import Renderer
     fixed._fixed = Renderer(device, capacity=16)
@@ -185,10 +204,12 @@ def test_capacity_mode_matches_eager(device, rng):
     assert np.abs(r_n.c2w - r_e.c2w).max() < 1e-6
 
 
-def test_mapping_capacity_mode_matches_eager(device, rng):
+def test_mapping_capacity_mode_matches_eager(device, rng, monkeypatch):
     """Mapping: the fixed-capacity iteration path (keyframe stacks selected on the device; what the CUDA
-    graph replays) updates the Gaussians as the eager path does, over two keyframes."""
-    pytest.importorskip("lsw.kernels.render")
+    graph replays; on the CPU Warp's APIC capture) updates the Gaussians as the eager path does, over two
+    keyframes."""
+    render_mod = pytest.importorskip("lsw.kernels.render")
+    monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)   # as a captured render: one host thread
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
@@ -210,7 +231,7 @@ def test_mapping_capacity_mode_matches_eager(device, rng):
     start = {k: v.copy() for k, v in params.items()}
     start["colors"] = np.clip(start["colors"] + 0.1, 0, 1).astype(np.float32)   # something to optimise
     results = []
-    for mode in ("eager", "capacity"):
+    for mode in ("eager", "capacity", "graph"):
         m = Mapper(cfg, intr, device, seed=3, mode=mode)
         sub = Submap(id=0, gaussians=None)
         for k, c2w in enumerate(poses):
@@ -218,10 +239,12 @@ def test_mapping_capacity_mode_matches_eager(device, rng):
         g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
         loss = m.optimise(g, sub, 7)
         results.append((g.numpy(), loss, m))
-    (ge, le, _), (gc, lc, mc) = results
-    assert np.isfinite(le) and abs(le - lc) <= 1e-5 * abs(le)
+    (ge, le, _), (gc, lc, mc), (gg, lg, mg) = results
+    assert np.isfinite(le) and abs(le - lc) <= 1e-5 * abs(le) and abs(le - lg) <= 1e-5 * abs(le)
     for key in ge:
         assert np.abs(ge[key] - gc[key]).max() < 1e-6, key
+        assert np.abs(ge[key] - gg[key]).max() < 1e-6, key
+    assert mg.mode == "graph" and mg.n_captures == 1
     assert np.abs(ge["colors"] - start["colors"]).max() > 1e-4     # the update did something
     assert mc.n_overflows == 0 and mc._fixed.capacity >= mc._max_count
     # a too-small capacity is detected at the next status read; the rest of the update runs eagerly
@@ -230,3 +253,32 @@ def test_mapping_capacity_mode_matches_eager(device, rng):
     g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
     assert np.isfinite(mc.optimise(g, sub, 7))
     assert mc.n_overflows == 1 and mc._fixed is None and mc._max_count > 16
+
+
+def test_camera_frame_copy_renders_like_world_frame(device, rng):
+    """The tracker renders camera-frame copies of the Gaussians (μ' = Rμ + t, q' = q_R ⊗ q; padding rows
+    behind the camera) with the identity camera: same image as the world-frame Gaussians at T_cw."""
+    pytest.importorskip("lsw.kernels.render")
+    from lsw.io.config import load_config
+    from lsw.io.types import Intrinsics
+    from lsw.kernels import Camera, Gaussians
+    from lsw.kernels.render import render
+    from lsw.slam.tracking_step import TrackingStep
+
+    p = _scene(rng)
+    k = len(p["means"])
+    p["log_scales"] = np.log(rng.uniform(0.01, 0.08, (k, 3))).astype(np.float32)   # anisotropic, rotated
+    p["quats"] = rng.normal(size=(k, 4)).astype(np.float32)
+    g = Gaussians.from_numpy(**p, device=device)
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    T_cw = invert_pose(make_pose(so3_exp(np.array([0.1, -0.2, 0.15])), np.array([0.1, -0.05, 0.2])))
+    ref = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, T_cw))
+    cfg = load_config("tum").tracking
+    step = TrackingStep(cfg, intr, device, pad=True)
+    z = np.zeros((48, 64), np.float32)
+    step.load_frame(g, T_cw, np.zeros((48, 64, 3), np.float32), z, z)
+    assert step.n_cap > k                          # padded
+    got = render(step.g, step.cam)
+    for a, b in ((ref.color, got.color), (ref.depth, got.depth), (ref.alpha, got.alpha)):
+        assert np.abs(a.numpy() - b.numpy()).max() < 1e-4
+    assert ref.alpha.numpy().mean() > 0.3

@@ -10,6 +10,9 @@ Update: optimise all Gaussians of the submap for ``iterations`` over its keyfram
 L = λcolor((1−λssim)·L1 + λssim·(1−SSIM)) + λdepth·L1_depth + λreg·iso-reg (L1 terms are means, as
 in Gaussian-SLAM). A fresh Adam (Gaussian-SLAM's per-group learning rates) per keyframe; no
 densification; after the update, Gaussians with opacity < o_thre are pruned.
+
+Execution: every update iteration is ``lsw.slam.mapping_step.MappingStep.iteration`` (keyframes in device
+stacks, selected by an on-device schedule), run eagerly or replayed from a CUDA graph — see ``Mapper``.
 """
 from __future__ import annotations
 
@@ -101,7 +104,8 @@ def _camera(intr, c2w):
 class Mapper:
     """Expand and optimise the active submap at keyframes. ``cfg`` is a ``MappingConfig``.
 
-    ``mode`` (default "graph" on CUDA when ``mapping.cuda_graph`` is on, else "eager"): all modes run the
+    ``mode`` (default "graph" on CUDA when ``mapping.cuda_graph`` is on, else "eager"; "graph" on the CPU
+    only when asked for, with Warp's APIC capture): all modes run the
     same iteration (``lsw.slam.mapping_step``). "capacity" uses a fixed-capacity ``Renderer`` (1.5 × the
     largest intersection count seen in this submap, rounded up) and reads the status every ``CHECK_EVERY``
     iterations: on overflow the rest of the update runs eagerly and the capacity grows (the iterations since
@@ -119,9 +123,8 @@ class Mapper:
         dev = wp.get_device(device)
         if mode is None:
             mode = "graph" if (dev.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
-        if mode not in ("eager", "capacity", "graph") or (mode == "graph" and not dev.is_cuda):
-            raise ValueError(f"Mapper mode: expected 'eager', 'capacity' or 'graph' (CUDA only), got {mode!r} "
-                             f"on {dev}")
+        if mode not in ("eager", "capacity", "graph"):   # "graph" on CPU: Warp's APIC capture (tests)
+            raise ValueError(f"Mapper mode: expected 'eager', 'capacity' or 'graph', got {mode!r}")
         self.mode = mode
         self._renderer = None  # default-mode lsw.kernels.Renderer (buffers reused)
         self._fixed = None     # fixed-capacity Renderer ("capacity" / "graph")
@@ -237,7 +240,7 @@ class Mapper:
         if self.mode == "graph" and iterations > 1:
             try:
                 wp.synchronize_device(self.device)
-                with wp.ScopedCapture(self.device) as cap:
+                with wp.ScopedCapture(self.device, force_module_load=False) as cap:
                     step.iteration(r, g, opt)
                 graph = cap.graph
                 self.n_captures += 1
@@ -246,7 +249,7 @@ class Mapper:
                             type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
                 self.mode = "eager"
                 return done
-        while done < iterations:
+        while True:
             chunk = min(self.CHECK_EVERY - (done % self.CHECK_EVERY), iterations - done)
             for _ in range(chunk):
                 if graph is not None:
@@ -254,7 +257,7 @@ class Mapper:
                 else:
                     step.iteration(r, g, opt)
             done += chunk
-            if done % self.CHECK_EVERY == 0 or done == iterations:
+            if done % self.CHECK_EVERY == 0 or done >= iterations:
                 counts, status = step.read_status()
                 bad = status.copy()
                 bad[STATUS_COUNT] = 0
@@ -267,4 +270,5 @@ class Mapper:
                     self.n_overflows += 1
                     self._fixed = None
                     return done
-        return done
+            if done >= iterations:
+                return done

@@ -12,8 +12,9 @@ exponentially to ``lr_final_factor`` × their value over the iterations; 1 = con
 The best finite (loss, δ) over the iterations is kept on the device and read once at the end.
 
 Execution modes (``Tracker(mode=...)``; default "graph" on CUDA when ``tracking.cuda_graph`` is on, else
-"eager"). All three run the same iteration (``lsw.slam.tracking_step.TrackingStep.iteration``) on fixed
-device buffers (camera-frame copies of the Gaussians, frame images copied in place; see that module):
+"eager"; "graph" on the CPU, only when asked for, uses Warp's APIC capture/replay — the tests do). All
+three run the same iteration (``lsw.slam.tracking_step.TrackingStep.iteration``) on fixed device buffers
+(camera-frame copies of the Gaussians, frame images copied in place; see that module):
 
 * "eager": default-mode ``Renderer`` (one host read of the intersection count per render).
 * "capacity": a fixed-capacity ``Renderer`` (capacity = 1.5 × the count of the frame's initial eager render,
@@ -86,9 +87,8 @@ class Tracker:
         self.device = wp.get_device(device)
         if mode is None:
             mode = "graph" if (self.device.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
-        if mode not in ("eager", "capacity", "graph") or (mode == "graph" and not self.device.is_cuda):
-            raise ValueError(f"Tracker mode: expected 'eager', 'capacity' or 'graph' (CUDA only), got {mode!r} "
-                             f"on {self.device}")
+        if mode not in ("eager", "capacity", "graph"):   # "graph" on CPU: Warp's APIC capture (tests)
+            raise ValueError(f"Tracker mode: expected 'eager', 'capacity' or 'graph', got {mode!r}")
         self.mode = mode              # "graph": captured iterations; "capacity": same, not captured
         self.running_loss = None      # running average of per-frame init losses (per valid pixel)
         self._n_losses = 0
@@ -265,7 +265,7 @@ class Tracker:
             try:
                 step.iteration(r)                    # warm-up: allocations, sort scratch, module loads
                 wp.synchronize_device(self.device)
-                with wp.ScopedCapture(self.device) as cap:
+                with wp.ScopedCapture(self.device, force_module_load=False) as cap:
                     step.iteration(r)
                 self._graph, self._graph_key = cap.graph, key
                 self.n_captures += 1

@@ -147,7 +147,8 @@ class TrackingStep:
         n = len(gaussians)
         grown = False
         need = _round_up(1.25 * n, 1024) if self.pad else n
-        if self.g is None or n > self.n_cap or (self.pad and self.n_cap > 2 * need) or (not self.pad and n != self.n_cap):
+        stale = n > self.n_cap or (self.n_cap > 2 * need if self.pad else n != self.n_cap)
+        if self.g is None or stale:
             d = self.device
             self.n_cap = need
             self.g = Gaussians(wp.zeros(need, dtype=wp.vec3, device=d), wp.zeros(need, dtype=wp.vec3, device=d),
