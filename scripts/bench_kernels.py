@@ -260,7 +260,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     wp.init()
     device = wp.get_device(args.device)
-    import lsw.kernels.render  # noqa: F401  (registers the rasterizer kernels)
+    import lsw.kernels.rasterize  # noqa: F401  (registers the rasterizer kernels)
     from lsw.kernels import project
 
     t1 = time.perf_counter()

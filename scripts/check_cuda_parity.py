@@ -19,7 +19,7 @@ from scripts.bench_kernels import make_scene  # noqa: E402
 
 def run_once(device, params, intr, width, height, seed_grad):
     from lsw.kernels import Camera, Gaussians, l1_rgb, l1_depth, ssim_loss
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     g = Gaussians.from_numpy(**params, device=device, requires_grad=True)
     fx, fy, cx, cy = intr
     cam = Camera(fx, fy, cx, cy, width, height, np.eye(4))

@@ -270,7 +270,7 @@ def _render_keyframe(g, c2w, device):
     """RGB-D keyframe as a perfectly fitted submap would reproduce it: the render of its own Gaussians
     (depth = accumulated depth where alpha > 0.5, else invalid)."""
     from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
 
     G = Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"],
                              device=device)

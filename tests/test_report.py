@@ -15,7 +15,7 @@ from lsw.geometry import make_pose, so3_exp
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """A real `lsw run` on the tiny synthetic scene (8 frames, few iterations): (scene, out, slam, gts)."""
-    pytest.importorskip("lsw.kernels.render")
+    pytest.importorskip("lsw.kernels.rasterize")
     synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.cli.run import _prepare_out, run_slam
     from lsw.io.config import load_config

@@ -104,7 +104,7 @@ def test_sampling_respects_rho_and_count(rng):
 
 
 def test_short_slam_run_writes_outputs(tmp_path, device):
-    pytest.importorskip("lsw.kernels.render")
+    pytest.importorskip("lsw.kernels.rasterize")
     synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.cli import main
     scene = synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0)
@@ -142,7 +142,7 @@ class _FakeCloser:
 
 
 def test_loop_closer_hook_applies_corrections(tmp_path, device):
-    pytest.importorskip("lsw.kernels.render")
+    pytest.importorskip("lsw.kernels.rasterize")
     synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.io.config import load_config
     from lsw.io.datasets import open_dataset

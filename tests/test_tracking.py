@@ -52,7 +52,7 @@ def _scene(rng, n=2500):
 
 def test_tracking_recovers_small_perturbation(device, rng):
     wp = pytest.importorskip("warp")
-    kernels = pytest.importorskip("lsw.kernels.render")
+    kernels = pytest.importorskip("lsw.kernels.rasterize")
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Gaussians
@@ -63,7 +63,7 @@ def test_tracking_recovers_small_perturbation(device, rng):
     intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
     c2w_true = make_pose(so3_exp(np.array([0.02, -0.03, 0.01])), np.array([0.05, -0.02, 0.1]))
     from lsw.kernels import Camera
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     out = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w_true)))
     rgb = out.color.numpy().astype(np.float32)
     alpha = out.alpha.numpy()
@@ -106,11 +106,11 @@ def test_bad_init_triggers_odometry_reinit(device, rng):
     """An initial loss far above the running level re-initialises from RGB-D odometry; the pose
     stays finite and ends nearer the truth than the bad initial guess."""
     pytest.importorskip("cv2")
-    pytest.importorskip("lsw.kernels.render")
+    pytest.importorskip("lsw.kernels.rasterize")
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     from lsw.slam.tracking import Tracker
 
     g = Gaussians.from_numpy(**_scene(rng), device=device)
@@ -142,13 +142,13 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     """The fixed-capacity iteration path, and that iteration captured and replayed ("graph"; on the CPU
     Warp's APIC capture), give the same pose as the eager path, with learning-rate decay and inlier-mask
     refresh on; a too-small capacity is detected and the frame is re-run eagerly with the same result."""
-    render_mod = pytest.importorskip("lsw.kernels.render")
+    render_mod = pytest.importorskip("lsw.kernels.rasterize")
     # one host thread per CPU render (a captured render always uses one): the same summation order
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     from lsw.slam.tracking import Tracker
 
     g = Gaussians.from_numpy(**_scene(rng), device=device, requires_grad=True)
@@ -208,12 +208,12 @@ def test_mapping_capacity_mode_matches_eager(device, rng, monkeypatch):
     """Mapping: the fixed-capacity iteration path (keyframe stacks selected on the device; what the CUDA
     graph replays; on the CPU Warp's APIC capture) updates the Gaussians as the eager path does, over two
     keyframes."""
-    render_mod = pytest.importorskip("lsw.kernels.render")
+    render_mod = pytest.importorskip("lsw.kernels.rasterize")
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)   # as a captured render: one host thread
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     from lsw.slam.mapping import Mapper
     from lsw.slam.submap import Submap
 
@@ -258,11 +258,11 @@ def test_mapping_capacity_mode_matches_eager(device, rng, monkeypatch):
 def test_camera_frame_copy_renders_like_world_frame(device, rng):
     """The tracker renders camera-frame copies of the Gaussians (μ' = Rμ + t, q' = q_R ⊗ q; padding rows
     behind the camera) with the identity camera: same image as the world-frame Gaussians at T_cw."""
-    pytest.importorskip("lsw.kernels.render")
+    pytest.importorskip("lsw.kernels.rasterize")
     from lsw.io.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     from lsw.slam.tracking_step import TrackingStep
 
     p = _scene(rng)

@@ -125,7 +125,7 @@ def _summary(rows: list) -> dict:
 
 def _render_acc(g, intr, c2w):
     from lsw.slam.global_map import camera_for_image
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     out = render(g, camera_for_image(intr, intr.width, intr.height, c2w))
     return out.color.numpy(), out.depth.numpy()
 

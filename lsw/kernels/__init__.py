@@ -10,8 +10,8 @@ import importlib
 _LAZY = {
     # types.py
     "Gaussians": "types", "Camera": "types",
-    # render.py
-    "render": "render", "Renderer": "render", "RenderOutput": "render",
+    # rasterize.py (named so that the module does not shadow the function `render`)
+    "render": "rasterize", "Renderer": "rasterize", "RenderOutput": "rasterize",
     # losses.py / ssim.py / adam.py
     "l1_rgb": "losses", "l1_depth": "losses", "tracking_loss": "losses", "isotropic_reg": "losses",
     "ssim_loss": "ssim", "ssim_value": "ssim",

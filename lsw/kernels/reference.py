@@ -1,4 +1,4 @@
-"""Plain NumPy float64 reference renderer (no tiles): the same semantics as lsw.kernels.render, for tests only.
+"""Plain NumPy float64 reference renderer (no tiles): the same semantics as lsw.kernels.rasterize, for tests only.
 
 Dense loops: Gaussians one at a time in front-to-back order (stable sort on view z), every pixel at once.
 """

@@ -90,7 +90,7 @@ def _cache_types() -> tuple:
     for name in ("Graph", "Launch", "ScopedCapture"):   # captured CUDA graphs, recorded launches
         if isinstance(getattr(wp, name, None), type):
             types.append(getattr(wp, name))
-    mod = sys.modules.get("lsw.kernels.render")     # only if it was imported: no compile for a save
+    mod = sys.modules.get("lsw.kernels.rasterize")     # only if it was imported: no compile for a save
     if mod is not None and hasattr(mod, "Renderer"):
         types.append(mod.Renderer)
     if hasattr(wp, "Module"):

@@ -133,7 +133,7 @@ def to_device(g: dict, device="cpu", requires_grad: bool = False):
 def render_views(gaussians, intrinsics, c2w, width=None, height=None, alpha_min: float = 0.5):
     """Render a device ``Gaussians`` at ``c2w``. Returns host (color (H,W,3) accumulated,
     depth (H,W) = Σ T α z / Σ T α where alpha > alpha_min else 0, alpha (H,W))."""
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     w = intrinsics.width if width is None else width
     h = intrinsics.height if height is None else height
     out = render(gaussians, camera_for_image(intrinsics, w, h, c2w))
@@ -157,7 +157,7 @@ def map_loss(gaussians: dict, keyframes, intrinsics, device="cpu", mapping_cfg=N
     :func:`refine_global_map` lowers. For tests and diagnostics."""
     import warp as wp
     from lsw.kernels import isotropic_reg, l1_depth, l1_rgb, ssim_loss
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     cfg = _mapping_cfg(mapping_cfg)
     g = to_device(_check_gaussians(gaussians), device)
     total = 0.0
@@ -203,7 +203,7 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
     """
     import warp as wp
     from lsw.kernels import Adam, isotropic_reg, l1_depth, l1_rgb, ssim_loss
-    from lsw.kernels.render import render
+    from lsw.kernels.rasterize import render
     g_host = _check_gaussians(gaussians)
     extra = {k: v for k, v in g_host.items() if k not in GAUSSIAN_KEYS}
     if int(iterations) != iterations or iterations < 0:

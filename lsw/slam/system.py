@@ -245,7 +245,7 @@ class SLAM:
         Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
         from lsw import metrics
         from lsw.kernels import Camera, Gaussians
-        from lsw.kernels.render import render
+        from lsw.kernels.rasterize import render
         from lsw.geometry import invert_pose
         rows = []
         for sm in self.submaps:

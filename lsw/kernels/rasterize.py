@@ -23,8 +23,6 @@ Launch overhead: each kernel's packed argument block is kept between calls (``_L
 from __future__ import annotations
 
 import os
-import sys as _sys
-import types as _types
 from dataclasses import dataclass
 
 import numpy as np
@@ -459,14 +457,3 @@ def render(gaussians: Gaussians, camera: Camera, background=(0.0, 0.0, 0.0), pos
     if not isinstance(gaussians, Gaussians):
         raise ValueError(f"gaussians: expected lsw.kernels.Gaussians, got {type(gaussians).__name__}")
     return Renderer(gaussians.device, check_inputs, tile_major)(gaussians, camera, background, pose_delta)
-
-
-# ``lsw.kernels.render`` is both this module and the function above: once the module is imported Python binds
-# the package attribute ``render`` to the module, so ``from lsw.kernels import render`` yields the module.
-# Making the module callable (forwarding to render()) keeps the contract working until the file is renamed.
-class _CallableModule(_types.ModuleType):
-    def __call__(self, *args, **kwargs):
-        return render(*args, **kwargs)
-
-
-_sys.modules[__name__].__class__ = _CallableModule
