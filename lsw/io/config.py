@@ -12,7 +12,6 @@ raises one ``ValueError`` naming the key and the file. Command-line overrides us
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,35 +77,9 @@ class SubmapConfig:
     max_keyframe_side: int = 640       # finished submaps keep keyframe images downsampled to this
 
 
-@dataclass
-class LoopClosureFallbackConfig:
-    """Loop-detection/PGO settings (supplementary "Loop Closure" table); used when
-    lsw.slam.loop_closure does not define LoopClosureConfig."""
-    min_interval: int = 4              # interval_min: submap-id distance of a loop
-    overlap_min: float = 0.2           # overlap_min (overlap ratio)
-    self_similarity_percentile: float = 50.0
-
-
-@dataclass
-class RegistrationFallbackConfig:
-    """3DGS registration settings; used when lsw.slam.registration has no RegistrationConfig."""
-    lr_rotation: float = 0.015
-    lr_translation: float = 0.005
-    lr_exposure: float = 0.1
-    top_k: int = 2
-
-
-def _external_config(module: str, name: str, fallback):
-    """The dataclass ``module.name`` if that module imports and defines it, else ``fallback``."""
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except Exception:  # module absent or still being written: use our own fields
-        return fallback
-    return cls if dataclasses.is_dataclass(cls) else fallback
-
-
-LoopClosureConfig = _external_config("lsw.slam.loop_closure", "LoopClosureConfig", LoopClosureFallbackConfig)
-RegistrationConfig = _external_config("lsw.slam.registration", "RegistrationConfig", RegistrationFallbackConfig)
+# The loop-closure and registration settings are defined next to the code that uses them.
+from lsw.slam.loop_closure import LoopClosureConfig  # noqa: E402
+from lsw.slam.registration import RegistrationConfig  # noqa: E402
 
 
 @dataclass
