@@ -74,7 +74,7 @@ _DUMMIES: dict = {}
 
 
 def dummy(device, dtype=wp.float32, ndim: int = 2):
-    """A (1,)*ndim placeholder array passed where an optional input is absent (flag = 0)."""
+    """A (1,)*ndim stand-in array passed where an optional input is absent (its flag is 0, so it is never read)."""
     key = (str(device), dtype, ndim)
     if key not in _DUMMIES:
         _DUMMIES[key] = wp.zeros((1,) * ndim, dtype=dtype, device=device)

@@ -429,7 +429,7 @@ class Renderer:
                     flags |= bit
                     grads.append(a.grad)
                 else:
-                    grads.append(a)   # placeholder, never written
+                    grads.append(a)   # stand-in argument: its flag bit is off, so the kernel never writes it
             if ctx["pose_grad"]:
                 flags |= project.GRAD_POSE
                 self._cam.grad.zero_()
