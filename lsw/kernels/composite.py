@@ -38,33 +38,97 @@ def pixel_of(tid: int, tiles_x: int):
 
 @wp.func
 def tile_rows(P: wp.vec4, Q: wp.vec4, v0: int, v1: int):
-    """Rows [by0, by1] of the tile that can hold a pixel passing both the box test and α ≥ 1/255, and the
-    level k of the conservative ellipse dᵀQd ≤ k (its true level 2·ln(255·o) plus a 0.1 margin) that holds
-    every such pixel. by1 < by0 if none can. The exact tests are still applied per pixel."""
+    """Rows [by0, by1] of the tile that can hold a pixel passing both the box test and α ≥ 1/255, the level k
+    of the conservative ellipse dᵀQd ≤ k (its true level 2·ln(255·o) plus a 0.1 margin) that holds every such
+    pixel, and the row-span coefficients S = (B/A, k/A, det/A²) of row_span. by1 < by0 if no row can.
+    The ellipse bounds are rounded inwards (a pixel centre inside the true ellipse is ≥ 0.008 px inside the
+    margined one for A ≤ 1/LOW_PASS, far above float rounding), the box bounds outwards; the exact tests are
+    still applied per pixel."""
     o = Q[3]
     if o < ALPHA_MIN:   # α ≤ o < 1/255 everywhere
-        return 1, 0, 0.0
+        return 1, 0, 0.0, wp.vec3(0.0)
     k = 2.0 * wp.log(o / ALPHA_MIN) + 0.1
+    inv_a = 1.0 / Q[0]
     det = Q[0] * Q[2] - Q[1] * Q[1]
-    ey = wp.min(P[2], wp.sqrt(k * Q[0] / det))
-    by0 = int(wp.max(float(v0), wp.floor(P[1] - ey)))
-    by1 = int(wp.min(float(v1), wp.ceil(P[1] + ey)))
-    return by0, by1, k
+    ey = wp.sqrt(k * Q[0] / det)
+    by0 = int(wp.max(float(v0), wp.max(wp.floor(P[1] - P[2]), wp.ceil(P[1] - ey))))
+    by1 = int(wp.min(float(v1), wp.min(wp.ceil(P[1] + P[2]), wp.floor(P[1] + ey))))
+    return by0, by1, k, wp.vec3(Q[1] * inv_a, k * inv_a, det * inv_a * inv_a)
 
 
 @wp.func
-def row_span(P: wp.vec4, Q: wp.vec4, k: float, dy: float, u0: int, u1: int):
-    """Columns [bx0, bx1] of row dy (relative to the mean) inside the k-ellipse and the box (rounded outwards;
-    the 0.1 margin on k keeps this conservative under float rounding)."""
-    disc = Q[1] * Q[1] * dy * dy - Q[0] * (Q[2] * dy * dy - k)
-    if disc < 0.0:
+def row_span(P: wp.vec4, S: wp.vec3, dy: float, u0: int, u1: int):
+    """Columns [bx0, bx1] of row dy (relative to the mean) inside the k-ellipse (rounded inwards) and the box
+    (rounded outwards); S from tile_rows. The ellipse row is centred at −(B/A)·dy, half-width
+    sqrt(k/A − (det/A²)·dy²)."""
+    h2 = S[1] - S[2] * dy * dy
+    if h2 < 0.0:
         return 1, 0
-    sq = wp.sqrt(disc)
-    xa = wp.max((-Q[1] * dy - sq) / Q[0], -P[2])
-    xb = wp.min((-Q[1] * dy + sq) / Q[0], P[2])
-    bx0 = int(wp.max(float(u0), wp.floor(P[0] + xa)))
-    bx1 = int(wp.min(float(u1), wp.ceil(P[0] + xb)))
+    h = wp.sqrt(h2)
+    c = P[0] - S[0] * dy
+    bx0 = int(wp.max(float(u0), wp.max(wp.floor(P[0] - P[2]), wp.ceil(c - h))))
+    bx1 = int(wp.min(float(u1), wp.min(wp.ceil(P[0] + P[2]), wp.floor(c + h))))
     return bx0, bx1
+
+
+# The kernels get exp(power) without one exp per pixel: power(x, y) = −½(A x² + 2B x y + C y²) is
+# quadratic, so G = exp(power), E = G(x + 1, y) / G(x, y) and F = G(x, y + 1) / G(x, y) step by products:
+#   x + 1: G·E, E·e^(−A), F·e^(−B);   x − 1: E·e^(A), G/E, F·e^(B);   y + 1: G·F, F·e^(−C), E·e^(−B).
+# A walker W = (G, E, F) (float64: the few dozen products of a tile lose nothing against expf) follows the
+# first column of each row; it is started with exps at the first pixel of a row (again after an empty row),
+# so it only visits points near the ellipse and stays far from float64 over/underflow.
+
+@wp.func
+def walk_start(P: wp.vec4, Q: wp.vec4, u: int, v: int):
+    """Walker (G, E, F) at pixel (u, v)."""
+    half = wp.float64(0.5)
+    A = wp.float64(Q[0])
+    B = wp.float64(Q[1])
+    C = wp.float64(Q[2])
+    x = wp.float64(u) - wp.float64(P[0])
+    y = wp.float64(v) - wp.float64(P[1])
+    G = wp.exp(-half * (A * x * x + wp.float64(2.0) * B * x * y + C * y * y))
+    return wp.vec3d(G, wp.exp(-A * (x + half) - B * y), wp.exp(-C * (y + half) - B * x))
+
+
+@wp.func
+def walk_row(P: wp.vec4, Q: wp.vec4, S: wp.vec3, K: wp.vec3d, W: wp.vec3d, us: int, v: int, u0: int, u1: int):
+    """Columns [bx0, bx1] of row v (row_span; empty if the row fails the box test) and the walker moved
+    there: returns bx0, bx1, W at (bx0, v), us = bx0 (−1 after an empty row: restart). On entry W is at
+    (us, v − 1) unless us < 0. K = (e^(−A), e^(−B), e^(−C))."""
+    G = W[0]
+    E = W[1]
+    F = W[2]
+    if us >= 0:   # down one row
+        G = G * F
+        F = F * K[2]
+        E = E * K[1]
+    dy = float(v) - P[1]
+    bx0 = int(1)
+    bx1 = int(0)
+    if wp.abs(dy) <= P[2]:
+        bx0, bx1 = row_span(P, S, dy, u0, u1)
+    if bx1 < bx0:
+        return bx0, bx1, W, -1
+    if us < 0:
+        return bx0, bx1, walk_start(P, Q, bx0, v), bx0
+    while us < bx0:
+        G = G * E
+        E = E * K[0]
+        F = F * K[1]
+        us += 1
+    while us > bx0:
+        E = E / K[0]
+        G = G / E
+        F = F / K[1]
+        us -= 1
+    return bx0, bx1, wp.vec3d(G, E, F), bx0
+
+
+@wp.func
+def walk_factors(Q: wp.vec4):
+    """K = (e^(−A), e^(−B), e^(−C)) of walk_row."""
+    return wp.vec3d(wp.exp(-wp.float64(Q[0])), wp.exp(-wp.float64(Q[1])), wp.exp(-wp.float64(Q[2])))
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -75,8 +139,9 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
                            out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
                            last: wp.array2d(dtype=int), grad_color: wp.array2d(dtype=wp.vec3),
                            grad_depth: wp.array2d(dtype=float), grad_alpha: wp.array2d(dtype=float),
-                           done: wp.array2d(dtype=int), tile_stride: int, tile_offset: int):
-    """Thread t handles tile t·tile_stride + tile_offset (the CPU splits the tiles over a few host threads)."""
+                           tile_stride: int, tile_offset: int):
+    """Thread t handles tile t·tile_stride + tile_offset (the CPU splits the tiles over a few host threads).
+    A finished pixel (the next Gaussian would take T below T_MIN) keeps −T in T_final until the last pass."""
     tile = wp.tid() * tile_stride + tile_offset
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
@@ -92,7 +157,6 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
             out_depth[v, u] = 0.0
             T_final[v, u] = 1.0
             last[v, u] = start
-            done[v, u] = 0
             grad_color[v, u] = wp.vec3(0.0)
             grad_depth[v, u] = 0.0
             grad_alpha[v, u] = 0.0
@@ -101,36 +165,45 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
         g = ids[j]
         P = pix[g]
         Q = conic_o[g]
-        by0, by1, kq = tile_rows(P, Q, v0, v1)
+        c = colors[g]
+        by0, by1, kq, S = tile_rows(P, Q, v0, v1)
         pmin = -0.5 * kq   # below the (margined) level of α = 1/255
+        K = walk_factors(Q)
+        W = wp.vec3d()
+        us = int(-1)
         for v in range(by0, by1 + 1):
-            dy = float(v) - P[1]
-            if wp.abs(dy) > P[2]:
+            bx0, bx1, W, us = walk_row(P, Q, S, K, W, us, v, u0, u1)
+            if bx1 < bx0:
                 continue
-            bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            dy = float(v) - P[1]
             p0 = -0.5 * Q[2] * dy * dy   # power = p0 + dx·(p1 − ½A·dx), row terms hoisted
             p1 = -Q[1] * dy
             hA = 0.5 * Q[0]
+            Gd = W[0]   # exp(power) along the row: Gd·Ed, Ed·e^(−A)
+            Ed = W[1]
             for u in range(bx0, bx1 + 1):
-                if done[v, u] != 0:
+                G = float(Gd)   # = exp(power) of this pixel
+                Gd = Gd * Ed
+                Ed = Ed * K[0]
+                T = T_final[v, u]
+                if T < 0.0:   # finished
                     continue
                 dx = float(u) - P[0]
                 if wp.abs(dx) > P[2]:
                     continue
                 power = p0 + dx * (p1 - hA * dx)
-                if power > 0.0 or power < pmin:   # power < pmin ⇒ α < 1/255: skip the exp
+                if power > 0.0 or power < pmin:   # power < pmin ⇒ α < 1/255
                     continue
-                alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
+                alpha = wp.min(ALPHA_MAX, Q[3] * G)
                 if alpha < ALPHA_MIN:
                     continue
-                T = T_final[v, u]
                 T_next = T * (1.0 - alpha)
                 if T_next < T_MIN:
-                    done[v, u] = 1
+                    T_final[v, u] = -T
                     active -= 1
                     continue
                 w = alpha * T
-                out_color[v, u] = out_color[v, u] + w * colors[g]
+                out_color[v, u] = out_color[v, u] + w * c
                 out_depth[v, u] = out_depth[v, u] + w * P[3]
                 T_final[v, u] = T_next
                 last[v, u] = j + 1
@@ -138,7 +211,8 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
             break
     for v in range(v0, v1 + 1):
         for u in range(u0, u1 + 1):
-            T = T_final[v, u]
+            T = wp.abs(T_final[v, u])
+            T_final[v, u] = T
             out_color[v, u] = out_color[v, u] + T * background
             out_alpha[v, u] = 1.0 - T
 
@@ -151,12 +225,12 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                                    last: wp.array2d(dtype=int),
                                    d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
                                    d_alpha: wp.array2d(dtype=float),
-                                   state: wp.array2d(dtype=wp.vec4), S_D: wp.array2d(dtype=float),
-                                   grad_in: wp.array2d(dtype=wp.vec4), grad_a: wp.array2d(dtype=float),
+                                   state: wp.array2d(dtype=wp.vec2), grad_in: wp.array2d(dtype=wp.vec4),
                                    g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
                                    g_color: wp.array(dtype=wp.vec3), tile_stride: int, tile_offset: int):
-    """Tile-major adjoint (CPU). Per-pixel scratch: state = (T, colour behind), S_D = depth behind,
-    grad_in = (dL/dcolor, dL/ddepth), grad_a = dL/dalpha · T_final. Thread t handles tile
+    """Tile-major adjoint (CPU). Per-pixel scratch: grad_in = (dL/dcolor, dL/ddepth) and state = (T, B),
+    B = grad_in · (colour, depth) accumulated behind (background included) − dL/dalpha · T_final: then
+    dL/dα_i = T_i·(grad_in · (c_i, z_i)) − B/(1 − α_i), and B += w_i·(grad_in · (c_i, z_i)). Thread t handles tile
     t·tile_stride + tile_offset; host threads running different offsets need their own g_* arrays (CPU
     atomics are plain adds), summed afterwards by accumulate_clear_kernel."""
     tile = wp.tid() * tile_stride + tile_offset
@@ -171,12 +245,9 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
     for v in range(v0, v1 + 1):
         for u in range(u0, u1 + 1):
             Tf = T_final[v, u]
-            bg = Tf * background
-            state[v, u] = wp.vec4(Tf, bg[0], bg[1], bg[2])
-            S_D[v, u] = 0.0
             gc = d_color[v, u]
+            state[v, u] = wp.vec2(Tf, Tf * (wp.dot(gc, background) - d_alpha[v, u]))
             grad_in[v, u] = wp.vec4(gc[0], gc[1], gc[2], d_depth[v, u])
-            grad_a[v, u] = d_alpha[v, u] * Tf
             stop = wp.max(stop, last[v, u])
     for k in range(stop - start):
         j = stop - 1 - k
@@ -188,17 +259,25 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
         acc_pix = wp.vec4(0.0)
         acc_co = wp.vec4(0.0)
         acc_c = wp.vec3(0.0)
-        by0, by1, kq = tile_rows(P, Q, v0, v1)
+        by0, by1, kq, S = tile_rows(P, Q, v0, v1)
         pmin = -0.5 * kq
+        K = walk_factors(Q)
+        W = wp.vec3d()
+        us = int(-1)
         for v in range(by0, by1 + 1):
-            dy = float(v) - P[1]
-            if wp.abs(dy) > P[2]:
+            bx0, bx1, W, us = walk_row(P, Q, S, K, W, us, v, u0, u1)
+            if bx1 < bx0:
                 continue
-            bx0, bx1 = row_span(P, Q, kq, dy, u0, u1)
+            dy = float(v) - P[1]
             p0 = -0.5 * Q[2] * dy * dy
             p1 = -Q[1] * dy
             hA = 0.5 * Q[0]
+            Gd = W[0]   # exp(power) along the row: Gd·Ed, Ed·e^(−A)
+            Ed = W[1]
             for u in range(bx0, bx1 + 1):
+                G = float(Gd)
+                Gd = Gd * Ed
+                Ed = Ed * K[0]
                 if j >= last[v, u]:
                     continue
                 dx = float(u) - P[0]
@@ -207,7 +286,6 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                 power = p0 + dx * (p1 - hA * dx)
                 if power > 0.0 or power < pmin:
                     continue
-                G = wp.exp(power)
                 a0 = Q[3] * G
                 alpha = wp.min(ALPHA_MAX, a0)
                 if alpha < ALPHA_MIN:
@@ -217,11 +295,9 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                 inv = 1.0 / (1.0 - alpha)
                 T = st[0] * inv
                 w = alpha * T
-                sd = S_D[v, u]
-                dL_dalpha = (gi[0] * (c[0] * T - st[1] * inv) + gi[1] * (c[1] * T - st[2] * inv)
-                             + gi[2] * (c[2] * T - st[3] * inv) + gi[3] * (z * T - sd * inv) + grad_a[v, u] * inv)
-                state[v, u] = wp.vec4(T, st[1] + w * c[0], st[2] + w * c[1], st[3] + w * c[2])
-                S_D[v, u] = sd + w * z
+                gdot = gi[0] * c[0] + gi[1] * c[1] + gi[2] * c[2] + gi[3] * z
+                dL_dalpha = T * gdot - st[1] * inv
+                state[v, u] = wp.vec2(T, st[1] + w * gdot)
                 acc_c += w * wp.vec3(gi[0], gi[1], gi[2])
                 gmx = float(0.0)
                 gmy = float(0.0)

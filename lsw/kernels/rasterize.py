@@ -239,11 +239,8 @@ class Renderer:
         self._last = wp.zeros((h, w), dtype=int, device=d)
         self._ranges = wp.zeros((self._tiles_x * self._tiles_y, 2), dtype=int, device=d)
         if self.tile_major:   # per-pixel scratch of the tile-major kernels
-            self._done = wp.zeros((h, w), dtype=int, device=d)
-            self._state = wp.zeros((h, w), dtype=wp.vec4, device=d)
-            self._S_D = wp.zeros((h, w), dtype=float, device=d)
+            self._state = wp.zeros((h, w), dtype=wp.vec2, device=d)
             self._grad_in = wp.zeros((h, w), dtype=wp.vec4, device=d)
-            self._grad_a = wp.zeros((h, w), dtype=float, device=d)
         self._hw = (h, w)
 
     # ------------------------------------------------------------------------------------ forward
@@ -308,7 +305,7 @@ class Renderer:
         if self.tile_major:
             parts = self._parts(n_tiles)
             self._run_parts([lambda k=k: self._launch_tile_parts[k](_part_dim(n_tiles, parts, k),
-                                                                     args + [self._done, parts, k])
+                                                                     args + [parts, k])
                              for k in range(parts)])
         else:
             self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
@@ -411,7 +408,7 @@ class Renderer:
             lists = [self._ranges, self._values, self._pix, self._conic_o, g.colors]
             if self.tile_major:
                 parts = self._parts(n_tiles)
-                scratch = [self._state, self._S_D, self._grad_in, self._grad_a]
+                scratch = [self._state, self._grad_in]
                 part_outs = [outs] + self._g_parts[:parts - 1]
                 self._run_parts([lambda k=k: self._launch_tile_adj_parts[k](
                     _part_dim(n_tiles, parts, k), lists + common + scratch + part_outs[k] + [parts, k])
