@@ -1,5 +1,5 @@
 # `lsw demo`: the "small" synthetic loop scene (160×120, 60 frames) on a 2-core CPU in < 5 minutes
-# (measured: 100 s on an idle 2-core machine, ATE 1.4 cm): full resolution, fewer iterations than the
+# (measured: 100–120 s on the 2-core machine, ATE 1.4 cm): full resolution, fewer iterations than the
 # paper, at most 6K new Gaussians per keyframe (12K for a new submap), learning rates decayed 10× over
 # each tracking run (lsw option) so that 60 iterations settle; loop closure on. For a quicker look:
 # `lsw demo --set run.downscale=2` (80×60, about 35 s, ATE 3.8 cm).
