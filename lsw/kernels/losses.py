@@ -149,14 +149,10 @@ def _l1_rgb_bwd(pred: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec
     pred_grad[i, j] = pred_grad[i, j] + g * _sgn3(pred[i, j] - target[i, j])
 
 
-def l1_rgb(pred, target, out, weight=None, scale: float = 1.0):
-    """Add ``scale · Σ_px weight·Σ_c |pred − target|`` to ``out``.
-
-    pred, target: (H, W) ``wp.vec3`` images; weight: (H, W) float or None (= 1); out: float (1,).
-    Gradient (on an active tape) to ``pred``.
-    """
-    check_image(pred, "pred", wp.vec3)
-    check_image(target, "target", wp.vec3, pred.shape, pred.device)
+def _launch_l1(fwd, bwd, dtype, pred, target, out, weight, scale):
+    """Shared wrapper of the L1 losses: checks, the strip-reduced forward, the adjoint on the tape."""
+    check_image(pred, "pred", dtype)
+    check_image(target, "target", dtype, pred.shape, pred.device)
     check_out(out, pred.device)
     if weight is not None:
         check_image(weight, "weight", wp.float32, pred.shape, pred.device)
@@ -165,13 +161,22 @@ def l1_rgb(pred, target, out, weight=None, scale: float = 1.0):
     w_arr = weight if weight is not None else dummy(dev)
     use_w = int(weight is not None)
     h, w = pred.shape
-    wp.launch(_l1_rgb_fwd, dim=(_strips(h), w), inputs=[pred, target, w_arr, use_w, scale, _ROWS],
+    wp.launch(fwd, dim=(_strips(h), w), inputs=[pred, target, w_arr, use_w, scale, _ROWS],
               outputs=[out], device=dev, record_tape=False)
     if wants_grad(out) and _has_grad(pred):
         def backward():
-            wp.launch(_l1_rgb_bwd, dim=(h, w), inputs=[pred, target, w_arr, use_w, scale, out.grad],
+            wp.launch(bwd, dim=(h, w), inputs=[pred, target, w_arr, use_w, scale, out.grad],
                       outputs=[pred.grad], device=dev, record_tape=False)
         active_tape().record_func(backward=backward, arrays=[pred, out])
+
+
+def l1_rgb(pred, target, out, weight=None, scale: float = 1.0):
+    """Add ``scale · Σ_px weight·Σ_c |pred − target|`` to ``out``.
+
+    pred, target: (H, W) ``wp.vec3`` images; weight: (H, W) float or None (= 1); out: float (1,).
+    Gradient (on an active tape) to ``pred``.
+    """
+    _launch_l1(_l1_rgb_fwd, _l1_rgb_bwd, wp.vec3, pred, target, out, weight, scale)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -210,25 +215,7 @@ def l1_depth(pred, target, out, weight=None, scale: float = 1.0):
     pred, target: (H, W) float depth in metres; weight: (H, W) float or None; out: float (1,).
     Gradient (on an active tape) to ``pred``.
     """
-    check_image(pred, "pred", wp.float32)
-    check_image(target, "target", wp.float32, pred.shape, pred.device)
-    check_out(out, pred.device)
-    if weight is not None:
-        check_image(weight, "weight", wp.float32, pred.shape, pred.device)
-    scale = check_scalar(scale, "scale")
-    dev = pred.device
-    w_arr = weight if weight is not None else dummy(dev)
-    use_w = int(weight is not None)
-    h, w = pred.shape
-    wp.launch(_l1_depth_fwd, dim=(_strips(h), w),
-              inputs=[pred, target, w_arr, use_w, scale, _ROWS], outputs=[out], device=dev,
-              record_tape=False)
-    if wants_grad(out) and _has_grad(pred):
-        def backward():
-            wp.launch(_l1_depth_bwd, dim=(h, w),
-                      inputs=[pred, target, w_arr, use_w, scale, out.grad], outputs=[pred.grad],
-                      device=dev, record_tape=False)
-        active_tape().record_func(backward=backward, arrays=[pred, out])
+    _launch_l1(_l1_depth_fwd, _l1_depth_bwd, wp.float32, pred, target, out, weight, scale)
 
 
 # ----------------------------------------------------------------------------------------------
