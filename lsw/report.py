@@ -56,24 +56,27 @@ def update_metrics(run_dir, updates: dict) -> dict:
     merged dict. Non-finite floats are stored as null."""
     from lsw.io.atomic import atomic_open
     m = read_metrics(run_dir)
-    m.update(_jsonable(updates))
+    m.update(jsonable(updates))
     with atomic_open(Path(run_dir) / "metrics.json", "w") as f:
         json.dump(m, f, indent=1)
     return m
 
 
-def _jsonable(x):
+def jsonable(x):
+    """Numpy → Python (dicts, lists, scalars), non-finite floats → None: strict JSON."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, np.generic):
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
         return None
-    return x
+    if isinstance(x, (bool, int, float, str)) or x is None:
+        return x
+    return str(x)
 
 
 def write_gt_trajectory(run_dir, timestamps, gt_c2w) -> Path | None:
@@ -287,7 +290,7 @@ def write_report(run_dir, slam=None, gt_c2w=None, views=None, max_views: int = 4
     if slam is not None:
         ts, est = slam.trajectory()
         metrics = update_metrics(run_dir, loop_info_from_slam(slam)) if (run_dir / "metrics.json").is_file() \
-            else {**read_metrics(run_dir), **_jsonable(loop_info_from_slam(slam))}
+            else {**read_metrics(run_dir), **jsonable(loop_info_from_slam(slam))}
     else:
         from lsw.io.trajectory import read_tum_trajectory
         traj = run_dir / "trajectory.txt"

@@ -360,3 +360,73 @@ def test_register_submaps_rejects_unrelated_keyframes(device, rng, caplog):
                                  RegistrationConfig(iterations=5, lr_translation=1e38), device=device)
     assert np.isfinite(eps) and np.allclose(c2w, c2w0, atol=1e-6)
     assert "view stopped at iteration" in caplog.text
+
+
+# ------------------------------------------------------------------------------ execution modes
+def _mode_pair(device):
+    from lsw.io.types import Intrinsics
+    T_PQ = make_pose(so3_exp(np.radians([1.0, -1.0, 0.5])), [0.02, -0.01, 0.015])
+    P, Q = _loop_pair(device, T_PQ)
+    return P, Q, Intrinsics(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H), T_PQ
+
+
+def test_registration_capacity_and_graph_modes_match_eager(device):
+    """The fixed-capacity loop (lsw.slam.registration_step) runs the same iterations as the eager one;
+    the captured one (APIC on the CPU, CUDA graphs on a GPU) agrees to float rounding."""
+    from lsw.slam.registration import register_submaps
+    P, Q, intr, T_PQ = _mode_pair(device)
+    runs = {}
+    for mode in ("eager", "capacity", "graph"):
+        cfg = RegistrationConfig.preset("synthetic", iterations=60, mode=mode, check_every=20)
+        runs[mode] = register_submaps(P, Q, intr, cfg, device=device)
+    e, c, g = runs["eager"], runs["capacity"], runs["graph"]
+    assert [x["iterations"] for x in c.estimates] == [x["iterations"] for x in e.estimates]
+    assert np.allclose(c.T_PQ, e.T_PQ, atol=1e-5) and abs(c.residual - e.residual) < 1e-5
+    assert np.allclose(g.T_PQ, e.T_PQ, atol=2e-3)
+    for res in runs.values():
+        E = invert_pose(T_PQ) @ res.T_PQ
+        assert res.success and np.linalg.norm(E[:3, 3]) < 0.01 and rotation_angle_deg(E[:3, :3]) < 0.5
+
+
+def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, caplog):
+    import logging
+
+    import lsw.slam.registration_step as step
+    from lsw.slam.registration import register_submaps
+    P, Q, intr, _ = _mode_pair(device)
+    cfg = dict(iterations=20, check_every=10)
+    eager = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="eager", **cfg),
+                             device=device)
+    monkeypatch.setattr(step, "_CAPACITY_FACTOR", 0.01)     # far too small: every view overflows
+    monkeypatch.setattr(step, "_CAPACITY_HEADROOM", 16)
+    monkeypatch.setattr(step, "_CAPACITY_STEP", 16)
+    with caplog.at_level(logging.INFO, logger="lsw.slam.registration"):
+        res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity", **cfg),
+                               device=device)
+    assert "overflowed the fixed render capacity" in caplog.text
+    assert np.allclose(res.T_PQ, eager.T_PQ, atol=1e-6)
+
+
+def test_plateau_update_drops_rate_then_stops():
+    import types as _types
+
+    from lsw.slam.registration import plateau_update
+    cfg = RegistrationConfig(early_stop_rel=0.01, plateau_lr_factor=0.1)
+    st = _types.SimpleNamespace(last_check=np.inf, lr_scale=1.0)
+    assert not plateau_update(st, 1.0, cfg)            # first check: nothing to compare with
+    assert not plateau_update(st, 0.5, cfg)            # improving
+    assert not plateau_update(st, 0.499, cfg) and st.lr_scale == 0.1   # plateau: fine phase
+    assert not plateau_update(st, 0.45, cfg)           # (re-armed) ...
+    assert not plateau_update(st, 0.40, cfg)
+    assert plateau_update(st, 0.3999, cfg)             # second plateau: converged
+    st = _types.SimpleNamespace(last_check=np.inf, lr_scale=1.0)
+    cfg1 = RegistrationConfig(early_stop_rel=0.01, plateau_lr_factor=1.0)
+    assert not plateau_update(st, 1.0, cfg1) and plateau_update(st, 0.999, cfg1)
+
+
+def test_registration_rejects_bad_mode(device):
+    from lsw.slam.registration import localize_keyframes
+    with pytest.raises(ValueError, match="mode"):
+        localize_keyframes([], RegistrationConfig(mode="fast"), device=device)
+    with pytest.raises(ValueError, match="lr_decay"):
+        localize_keyframes([], RegistrationConfig(lr_decay=0.0), device=device)

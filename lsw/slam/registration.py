@@ -65,7 +65,11 @@ class RegistrationConfig:
     min_coverage: float = 0.2          # a view fails if Σ weight < this × its valid-depth pixels
     image_downscale: int = 1           # integer downscale of the keyframe images before localising
     check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
-    early_stop_rel: float = 0.0005     # stop a view when its best loss improved < this fraction in N its
+    mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
+    streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
+    early_stop_rel: float = 0.0005     # a view's plateau: its best loss improved < this fraction in N its
+    plateau_lr_factor: float = 0.1     # at the first plateau the learning rates drop by this factor and the
+                                       # view goes on (fine phase); at the next one it stops (1 = stop at once)
     max_residual: float = 0.5          # a view fits if its ε (weight-normalised loss) is ≤ this
     correspondence_distance: float = 0.05   # information matrix: max distance of a correspondence (m)
     information_max_points: int = 20000     # subsample P's centres for the information matrix (0 = all)
@@ -144,30 +148,10 @@ class _ViewState:
     def __init__(self, view: LocalizationView, cfg: RegistrationConfig, device, renderer):
         import warp as wp  # noqa: PLC0415
 
-        Adam, Camera = _kernel("Adam"), _kernel("Camera")
-
-        rgb = np.ascontiguousarray(view.rgb, dtype=np.float32)
-        depth = np.ascontiguousarray(view.depth, dtype=np.float32)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
-            raise ValueError(f"registration: keyframe rgb {rgb.shape} / depth {depth.shape} do not match")
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-        h, w = depth.shape
-        fx, fy, cx, cy = view.pinhole
-        self.T_cw_init = invert_pose(view.c2w_init)
-        self.camera = Camera(fx, fy, cx, cy, w, h, self.T_cw_init)
-        self.gaussians = view.gaussians
-        self.n_valid = int((depth > 0).sum())
-        self.rgb_host, self.depth_host = rgb, depth
-        self.rgb = wp.array(rgb, dtype=wp.vec3, device=device)
-        self.depth = wp.array(depth, dtype=float, device=device)
-        self.weight = wp.zeros((h, w), dtype=float, device=device)
-        self.exposed = wp.zeros((h, w), dtype=wp.vec3, device=device, requires_grad=True)
-        self.pose_delta = wp.zeros(6, dtype=float, device=device, requires_grad=True)
-        self.exposure = wp.zeros(6, dtype=float, device=device, requires_grad=True)
-        self.loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+        from lsw.slam.registration_step import load_view_buffers  # noqa: PLC0415
+        Adam = _kernel("Adam")
+        load_view_buffers(self, view, device)
         self.best_loss = wp.array([np.finfo(np.float32).max], dtype=float, device=device)
-        self.best_pose_delta = wp.zeros(6, dtype=float, device=device)
-        self.best_exposure = wp.zeros(6, dtype=float, device=device)
         lt, lr = cfg.lr_translation, cfg.lr_rotation
         self.lrs = (np.array([lt, lt, lt, lr, lr, lr]), cfg.lr_exposure)
         self.optimizer = Adam([(self.pose_delta, list(self.lrs[0])), (self.exposure, self.lrs[1])])
@@ -176,6 +160,8 @@ class _ViewState:
         self.active = self.n_valid > 0
         self.iterations = 0
         self.last_check = np.inf
+        self.lr_scale = 1.0        # 1, or plateau_lr_factor after the first plateau (fine phase)
+        self.lr_scale_set = 1.0    # the scale the optimiser's rates were last set with
 
 
 def _kernel(name: str):
@@ -213,23 +199,83 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
 
     The returned pose is the iterate with the lowest loss (mean per valid-depth pixel); ε is the
     weight-normalised loss there (see ``_final_residual``). A view with no valid depth, too little
-    coverage, or whose loss never became finite, has ε = inf (and c2w_init if never finite)."""
+    coverage, or whose loss never became finite, has ε = inf (and c2w_init if never finite).
+
+    ``cfg.mode``: "eager" (default-mode renderer, one host read per render), "capacity" (fixed-capacity
+    renderers, no host read inside the loop: lsw.slam.registration_step), "graph" ("capacity" with each
+    view's iteration captured as a CUDA graph, on its own stream with ``cfg.streams``) or "auto" (graph on
+    CUDA, eager on the CPU). A view whose fixed capacity overflowed is re-run eagerly."""
     import warp as wp  # noqa: PLC0415
 
-    l1_rgb, l1_depth = _kernel("l1_rgb"), _kernel("l1_depth")
     if cfg.iterations < 1:
         raise ValueError(f"registration: iterations must be >= 1, got {cfg.iterations}")
+    if cfg.mode not in ("auto", "eager", "capacity", "graph"):
+        raise ValueError(f"registration: mode must be 'auto', 'eager', 'capacity' or 'graph', got {cfg.mode!r}")
+    if not (float(cfg.lr_decay) > 0.0 and np.isfinite(float(cfg.lr_decay))):
+        raise ValueError(f"registration: lr_decay must be a finite number > 0, got {cfg.lr_decay}")
     device = wp.get_device(device)
+    mode = cfg.mode if cfg.mode != "auto" else ("graph" if device.is_cuda else "eager")
     renderer = _kernel("Renderer")(device, check_inputs=True)
+    if mode == "eager":
+        states = _localize_eager(views, cfg, device, renderer)
+    else:
+        from lsw.slam.registration_step import localize_views  # noqa: PLC0415
+        states = [None] * len(views)
+        redo = []
+        for k, (st, ok) in enumerate(localize_views(views, cfg, device, capture=(mode == "graph"),
+                                                    streams=cfg.streams)):
+            if ok:
+                states[k] = st
+            else:
+                redo.append(k)
+        if redo:
+            log.info("registration: %d view(s) overflowed the fixed render capacity; re-running eagerly",
+                     len(redo))
+            for k, st in zip(redo, _localize_eager([views[k] for k in redo], cfg, device, renderer)):
+                states[k] = st
+    results = []
+    for st in states:
+        best = float(st.best_loss.numpy()[0]) if st.n_valid > 0 else np.inf
+        if not np.isfinite(best) or best >= float(np.finfo(np.float32).max):
+            results.append((invert_pose(st.T_cw_init), float("inf"), st.iterations, np.zeros(6)))
+            continue
+        delta = st.best_pose_delta.numpy().astype(np.float64)
+        T_cw = se3_exp(delta) @ st.T_cw_init
+        eps = _final_residual(st, cfg, renderer)
+        results.append((invert_pose(T_cw), eps, st.iterations,
+                        st.best_exposure.numpy().astype(np.float64)))
+    return results
+
+
+def plateau_update(st, best: float, cfg: RegistrationConfig) -> bool:
+    """At a check (every ``check_every`` iterations): True when ``best`` improved less than
+    ``early_stop_rel`` since the last check. The first plateau of a view drops its learning-rate scale to
+    ``plateau_lr_factor`` (``st.lr_scale``) and returns False; the next one (or the first, with a factor of
+    1) means the view has converged: the caller stops it."""
+    stalled = np.isfinite(st.last_check) and best > st.last_check * (1.0 - cfg.early_stop_rel)
+    st.last_check = best
+    if not stalled:
+        return False
+    factor = float(cfg.plateau_lr_factor)
+    if st.lr_scale == 1.0 and 0.0 < factor < 1.0:
+        st.lr_scale = factor
+        st.last_check = np.inf
+        return False
+    return True
+
+
+def _localize_eager(views, cfg: RegistrationConfig, device, renderer) -> list:
+    """The eager loop: all views in lock step on one default-mode renderer; returns their _ViewStates."""
+    l1_rgb, l1_depth = _kernel("l1_rgb"), _kernel("l1_depth")
     states = [_ViewState(v, cfg, device, renderer) for v in views]
     decay = float(cfg.lr_decay)
     for it in range(cfg.iterations):
-        if decay != 1.0 and it > 0:
-            f = decay ** (it / max(cfg.iterations - 1, 1))
-            for st in states:
-                if st.active:
-                    st.optimizer.set_lr(0, list(st.lrs[0] * f))
-                    st.optimizer.set_lr(1, st.lrs[1] * f)
+        f = decay ** (it / max(cfg.iterations - 1, 1)) if decay != 1.0 else 1.0
+        for st in states:
+            if st.active and (it > 0 and (decay != 1.0 or st.lr_scale != st.lr_scale_set)):
+                st.optimizer.set_lr(0, list(st.lrs[0] * f * st.lr_scale))
+                st.optimizer.set_lr(1, st.lrs[1] * f * st.lr_scale)
+                st.lr_scale_set = st.lr_scale
         for st in states:
             if st.active:
                 try:
@@ -240,36 +286,21 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
                     st.active = False
         if cfg.check_every > 0 and cfg.early_stop_rel > 0 and (it + 1) % cfg.check_every == 0:
             for st in states:
-                if not st.active:
-                    continue
-                best = float(st.best_loss.numpy()[0])
-                if np.isfinite(st.last_check) and best > st.last_check * (1.0 - cfg.early_stop_rel):
+                if st.active and plateau_update(st, float(st.best_loss.numpy()[0]), cfg):
                     st.active = False
-                st.last_check = best
         if not any(st.active for st in states):
             break
-    results = []
-    for st in states:
-        best = float(st.best_loss.numpy()[0]) if st.n_valid > 0 else np.inf
-        if not np.isfinite(best) or best >= float(np.finfo(np.float32).max):
-            results.append((invert_pose(st.T_cw_init), float("inf"), st.iterations, np.zeros(6)))
-            continue
-        delta = st.best_pose_delta.numpy().astype(np.float64)
-        T_cw = se3_exp(delta) @ st.T_cw_init
-        eps = _final_residual(st, cfg)
-        results.append((invert_pose(T_cw), eps, st.iterations,
-                        st.best_exposure.numpy().astype(np.float64)))
-    return results
+    return states
 
 
-def _final_residual(st: _ViewState, cfg: RegistrationConfig) -> float:
+def _final_residual(st, cfg: RegistrationConfig, renderer) -> float:
     """ε at the best iterate: Σ w·(c_w·Σ_c|Î−I| + d_w·|D̂−D|) / Σ w (w the pixel weight), so that a view
     that drifted off the other submap does not look good; inf if the weight covers less than
     ``min_coverage`` of the valid-depth pixels. One render, no tape, read on the host."""
     import warp as wp  # noqa: PLC0415
 
     wp.copy(st.pose_delta, st.best_pose_delta)
-    out = st.renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
+    out = renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
     color, depth, alpha = out.color.numpy(), out.depth.numpy(), out.alpha.numpy()
     rgb, target = st.rgb_host, st.depth_host
     valid = target > 0

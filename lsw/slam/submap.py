@@ -96,13 +96,23 @@ def downscale_rgb(rgb: np.ndarray, factor: int) -> np.ndarray:
     return np.ascontiguousarray(r, dtype=np.float32)
 
 
-def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
-    """(H,W) → (H//f, W//f), nearest (the sample at the block's top-left + f//2)."""
+def downscale_depth(depth: np.ndarray, factor: int, max_spread: float = 0.05) -> np.ndarray:
+    """(H,W) → (H//f, W//f): the mean of each f×f block's valid (> 0) depths, so the sample sits at the
+    block centre like ``downscale_rgb``'s and the (c + 0.5)·s − 0.5 intrinsics; 0 (invalid) where the
+    block has no valid depth or straddles a discontinuity (max > (1 + max_spread) · min), so depths
+    across an edge are never averaged into a point that lies on neither surface."""
     if factor == 1:
         return depth
     h, w = (depth.shape[0] // factor) * factor, (depth.shape[1] // factor) * factor
-    o = factor // 2
-    return np.ascontiguousarray(depth[o:h:factor, o:w:factor], dtype=np.float32)
+    d = np.asarray(depth[:h, :w], dtype=np.float32).reshape(h // factor, factor, w // factor, factor)
+    valid = np.isfinite(d) & (d > 0)
+    dv = np.where(valid, d, 0.0)
+    count = valid.sum(axis=(1, 3))
+    mean = dv.sum(axis=(1, 3)) / np.maximum(count, 1)
+    lo = np.where(valid, d, np.inf).min(axis=(1, 3))
+    hi = np.where(valid, d, 0.0).max(axis=(1, 3))
+    ok = (count > 0) & (hi <= lo * (1.0 + max_spread))
+    return np.ascontiguousarray(np.where(ok, mean, 0.0), dtype=np.float32)
 
 
 def motion_from_first(first_c2w: np.ndarray, c2w: np.ndarray) -> tuple[float, float]:

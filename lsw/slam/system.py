@@ -258,7 +258,8 @@ class SLAM:
                 h, w = rgb.shape[:2]
                 s = w / self.intrinsics.width
                 it = self.intrinsics
-                cam = Camera(it.fx * s, it.fy * s, it.cx * s, it.cy * s, w, h, invert_pose(c2w))
+                cam = Camera(it.fx * s, it.fy * s, (it.cx + 0.5) * s - 0.5, (it.cy + 0.5) * s - 0.5, w, h,
+                             invert_pose(c2w))   # box-filtered image: pixel centres at integers
                 out = render(g, cam)
                 col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
                 dep = out.depth.numpy()
