@@ -430,3 +430,60 @@ def test_registration_rejects_bad_mode(device):
         localize_keyframes([], RegistrationConfig(mode="fast"), device=device)
     with pytest.raises(ValueError, match="lr_decay"):
         localize_keyframes([], RegistrationConfig(lr_decay=0.0), device=device)
+
+
+# ------------------------------------------------------------------------------ host-side helpers
+def test_visible_gaussians_keeps_the_view_and_its_margin():
+    from lsw.slam.registration import visible_gaussians
+    fx, w, h = 100.0, 64, 48
+    pin = (fx, fx, (w - 1) / 2, (h - 1) / 2)
+    # points at z = 2 m on a line x in [-4, 4] m: the image spans |x| <= 2·31.5/100 = 0.63 m
+    xs = np.linspace(-4.0, 4.0, 801)
+    host = {"means": np.stack([xs, np.zeros_like(xs), np.full_like(xs, 2.0)], 1).astype(np.float32),
+            "log_scales": np.full((len(xs), 3), np.log(1e-3), np.float32)}
+    host["means"][0] = [0.0, 0.0, -2.0]                        # behind the camera
+    host["log_scales"][-1] = np.log(1.2)                       # x = 4 m, 3σ = 3.6 m: reaches the image
+    keep = set(visible_gaussians(host, np.eye(4), pin, w, h, margin=0.25).tolist())
+    u = fx * xs / 2.0 + pin[2]
+    inside = np.flatnonzero((u >= -0.25 * w - 0.1) & (u <= w - 1 + 0.25 * w + 0.1))
+    assert set(inside.tolist()) - {0} <= keep
+    assert 0 not in keep and len(xs) - 1 in keep
+    assert not keep & set(np.flatnonzero(np.abs(xs) > 1.5).tolist()[:-1])
+    assert len(visible_gaussians(host, np.eye(4), pin, w, h, margin=1.0)) > len(keep)
+
+
+def test_downscale_depth_block_mean_and_edges():
+    from lsw.slam.submap import downscale_depth, downscale_rgb
+    d = np.array([[1.0, 1.02, 2.0, 2.0],
+                  [1.0, 1.02, 2.0, 5.0],
+                  [0.0, np.nan, 3.0, 0.0],
+                  [0.0, 4.0, np.inf, 3.0]], np.float32)
+    out = downscale_depth(d, 2)
+    assert out.shape == (2, 2) and out.dtype == np.float32
+    assert np.isclose(out[0, 0], 1.01)          # mean of the block
+    assert out[0, 1] == 0.0                     # 2 m next to 5 m: a discontinuity, not averaged
+    assert out[1, 0] == 4.0                     # the one valid depth (0, NaN are invalid)
+    assert out[1, 1] == 3.0                     # inf is invalid
+    rgb = np.arange(4 * 4 * 3, dtype=np.float32).reshape(4, 4, 3)
+    assert np.allclose(downscale_rgb(rgb, 2), rgb.reshape(2, 2, 2, 2, 3).mean(axis=(1, 3)))
+    assert downscale_depth(d, 1) is d
+
+
+def test_auto_image_downscale_and_cached_centre_tree(rng):
+    from lsw.slam.registration import _downscale_factor, information_matrix
+    from lsw.slam.submap import Submap
+    cfg = RegistrationConfig()
+    assert [_downscale_factor(cfg, w) for w in (64, 320, 321, 640, 1200)] == [1, 1, 2, 2, 4]
+    assert _downscale_factor(RegistrationConfig(image_downscale=3), 640) == 3
+    with pytest.raises(ValueError):
+        _downscale_factor(RegistrationConfig(image_downscale=-1), 640)
+    means = rng.uniform(-1, 1, (500, 3)).astype(np.float32)
+    s = Submap(id=0, gaussians={"means": means})
+    tree = s.centre_tree()
+    assert s.centre_tree() is tree and "_centre_tree" not in s.__getstate__()
+    info, n = information_matrix(means[:100], means, np.eye(4), 1e-3, tree_Q=tree)
+    assert n == 100 and np.allclose(info, information_matrix(means[:100], means, np.eye(4), 1e-3)[0])
+    with pytest.raises(ValueError, match="tree_Q"):
+        information_matrix(means[:100], means[:50], np.eye(4), 1e-3, tree_Q=tree)
+    s.gaussians = {"means": means[:400].copy()}                # new geometry: a new tree
+    assert s.centre_tree() is not tree and s.centre_tree().n == 400

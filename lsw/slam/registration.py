@@ -32,6 +32,7 @@ import numpy as np
 
 from lsw.geometry import invert_pose, rotation_angle_deg, se3_exp
 from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best
+from lsw.slam.submap import GAUSSIAN_KEYS
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,11 @@ class RegistrationConfig:
     alpha_power: float = 3.0           # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
     min_alpha: float = 0.0             # pixels with α ≤ min_alpha get weight 0
     min_coverage: float = 0.2          # a view fails if Σ weight < this × its valid-depth pixels
-    image_downscale: int = 1           # integer downscale of the keyframe images before localising
+    image_downscale: int = 0           # integer downscale of the keyframe images before localising;
+                                       # 0 = auto: the smallest factor giving a width <= max_image_width
+    max_image_width: int = 320         # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
+    cull_margin: float = 0.25          # render only the Gaussians within the view (expanded by this × the
+                                       # image size each side) at its initial pose; < 0: all of them
     check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
     mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
     streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
@@ -114,7 +119,7 @@ class RegistrationResult:
 
 # pure NumPy parts (pair selection, fusion, information), re-exported as part of this module's API
 from lsw.slam.registration_fusion import (  # noqa: E402,F401
-    fuse_estimates, information_matrix, select_keyframe_pairs)
+    fuse_estimates, information_matrix, select_keyframe_pairs, visible_gaussians)
 
 
 def _scaled_intrinsics(intrinsics, height: int, width: int):
@@ -250,8 +255,8 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
 def plateau_update(st, best: float, cfg: RegistrationConfig) -> bool:
     """At a check (every ``check_every`` iterations): True when ``best`` improved less than
     ``early_stop_rel`` since the last check. The first plateau of a view drops its learning-rate scale to
-    ``plateau_lr_factor`` (``st.lr_scale``) and returns False; the next one (or the first, with a factor of
-    1) means the view has converged: the caller stops it."""
+    ``plateau_lr_factor`` (``st.lr_scale``: the fine phase) and returns False; the next one (or the first,
+    with a factor of 1) means the view has converged: the caller stops it."""
     stalled = np.isfinite(st.last_check) and best > st.last_check * (1.0 - cfg.early_stop_rel)
     st.last_check = best
     if not stalled:
@@ -324,7 +329,7 @@ def localize_keyframe(gaussians, intrinsics, rgb, depth, c2w_init, cfg: Registra
     depth (H,W) float32 m (0 = invalid); c2w_init (4,4) in the Gaussians' frame.
     Returns (c2w (4,4) float64, ε: weight-normalised loss at c2w, inf on failure)."""
     g = _to_device_gaussians(gaussians, device)
-    rgb, depth = _downscale(rgb, depth, cfg.image_downscale)
+    rgb, depth = _downscale(rgb, depth, _downscale_factor(cfg, np.asarray(rgb).shape[1]))
     view = LocalizationView(g, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
                             np.asarray(c2w_init, dtype=np.float64))
     c2w, eps, _, _ = localize_keyframes([view], cfg, device=g.device)[0]
@@ -339,6 +344,16 @@ def _to_device_gaussians(g, device):
         return Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"],
                                     g["colors"], device=d, requires_grad=False)
     return g
+
+
+def _downscale_factor(cfg: RegistrationConfig, width: int) -> int:
+    """cfg.image_downscale, or for 0 (auto) the smallest factor giving a width <= cfg.max_image_width."""
+    f = int(cfg.image_downscale)
+    if f < 0:
+        raise ValueError(f"registration: image_downscale must be >= 0 (0 = auto), got {f}")
+    if f == 0:
+        f = max(1, -(-int(width) // max(int(cfg.max_image_width), 1)))
+    return f
 
 
 def _downscale(rgb, depth, factor: int):
@@ -379,23 +394,32 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
     pairs = select_keyframe_pairs(P.descriptors, Q.descriptors, kfP_in_Q, kfQ, cfg.top_k,
                                   cfg.pose_rotation_weight)
     hostP, hostQ = P.host_gaussians(), Q.host_gaussians()
-    gP = _to_device_gaussians(P.gaussians if not isinstance(P.gaussians, dict) and
-                              P.gaussians.device == dev else hostP, dev)
-    gQ = _to_device_gaussians(Q.gaussians if not isinstance(Q.gaussians, dict) and
-                              Q.gaussians.device == dev else hostQ, dev)
+    full = {}
+
+    def gaussians_for(S, host, name, c2w, pinhole, shape):
+        """The device Gaussians one view renders: the culled subset (cfg.cull_margin ≥ 0), else all."""
+        if cfg.cull_margin >= 0:
+            idx = visible_gaussians(host, c2w, pinhole, shape[1], shape[0], cfg.cull_margin)
+            if 0 < len(idx) < len(host["means"]):
+                return _to_device_gaussians({k: np.ascontiguousarray(host[k][idx]) for k in GAUSSIAN_KEYS}, dev)
+        if name not in full:
+            on_dev = not isinstance(S.gaussians, dict) and S.gaussians is not None and S.gaussians.device == dev
+            full[name] = _to_device_gaussians(S.gaussians if on_dev else host, dev)
+        return full[name]
 
     views, meta = [], []
     T_QP_init = invert_pose(T_PQ_init)
-    for a in sorted({p[0] for p in pairs}):     # P's keyframes localised in Q
-        rgb, depth = _downscale(P.keyframe_rgb[a], P.keyframe_depth[a], cfg.image_downscale)
-        views.append(LocalizationView(gQ, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
-                                      T_PQ_init @ kfP[a]))
-        meta.append(("PQ", a, kfP[a]))
-    for b in sorted({p[1] for p in pairs}):     # Q's keyframes localised in P
-        rgb, depth = _downscale(Q.keyframe_rgb[b], Q.keyframe_depth[b], cfg.image_downscale)
-        views.append(LocalizationView(gP, _scaled_intrinsics(intrinsics, *depth.shape), rgb, depth,
-                                      T_QP_init @ kfQ[b]))
-        meta.append(("QP", b, kfQ[b]))
+    for direction, S, T_init, kfs, idx, target, host_t, name in (
+            ("PQ", P, T_PQ_init, kfP, sorted({p[0] for p in pairs}), Q, hostQ, "Q"),   # P's keyframes in Q
+            ("QP", Q, T_QP_init, kfQ, sorted({p[1] for p in pairs}), P, hostP, "P")):  # Q's keyframes in P
+        for a in idx:
+            factor = _downscale_factor(cfg, np.asarray(S.keyframe_rgb[a]).shape[1])
+            rgb, depth = _downscale(S.keyframe_rgb[a], S.keyframe_depth[a], factor)
+            pinhole = _scaled_intrinsics(intrinsics, *depth.shape)
+            c2w0 = T_init @ kfs[a]
+            views.append(LocalizationView(gaussians_for(target, host_t, name, c2w0, pinhole, depth.shape),
+                                          pinhole, rgb, depth, c2w0))
+            meta.append((direction, a, kfs[a]))
     located = localize_keyframes(views, cfg, device=dev)
 
     estimates, Ts, eps, dirs = [], [], [], []
@@ -434,7 +458,8 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
     spread_m = max(float(np.linalg.norm(T_PQ[:3, 3] - est["T_PQ"][:3, 3]))
                    for est, u in zip(estimates, used) if u)
     info, n_corr = information_matrix(hostP["means"], hostQ["means"], T_PQ, cfg.correspondence_distance,
-                                      frame="P", max_points=cfg.information_max_points)
+                                      frame="P", max_points=cfg.information_max_points,
+                                      tree_Q=Q.centre_tree() if hasattr(Q, "centre_tree") else None)
     if not np.all(np.isfinite(T_PQ)):
         reasons.append("non-finite transform")
     if n_corr < cfg.min_correspondences:

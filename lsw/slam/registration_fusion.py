@@ -52,7 +52,7 @@ def _is_pq(d) -> bool:
 
 
 def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str = "P",
-                       max_points: int = 0, seed: int = 0) -> tuple[np.ndarray, int]:
+                       max_points: int = 0, seed: int = 0, tree_Q=None) -> tuple[np.ndarray, int]:
     """Information (6,6) float64, translation first, and the correspondence count.
 
     points_P (N,3) in P's frame, points_Q (M,3) in Q's frame; each P point is moved by T_PQ and
@@ -61,7 +61,7 @@ def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str
     in P's frame (``frame="P"``: for Edge(i=Q, j=P, T_PQ), whose residual perturbs T_PQ on the right)
     or the matched Q point in Q's frame (``frame="Q"``, Open3D's choice: for Edge(i=P, j=Q, T_PQ⁻¹)).
     ``max_points`` > 0 subsamples P (fixed seed) and scales I by N / max_points (the count stays
-    that of the subsample)."""
+    that of the subsample). ``tree_Q``: a prebuilt scipy cKDTree of points_Q (e.g. Submap.centre_tree())."""
     from scipy.spatial import cKDTree  # noqa: PLC0415 (scipy is a core dependency; import on use)
 
     P = np.asarray(points_P, dtype=np.float64).reshape(-1, 3)
@@ -79,7 +79,10 @@ def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str
         scale = len(P) / float(max_points)
         P = P[idx]
     Pq = P @ T[:3, :3].T + T[:3, 3]
-    dist, nn = cKDTree(Q).query(Pq, k=1, distance_upper_bound=float(max_distance))
+    tree = tree_Q if tree_Q is not None else cKDTree(Q)
+    if tree.n != len(Q):
+        raise ValueError(f"information_matrix: tree_Q holds {tree.n} points, points_Q has {len(Q)}")
+    dist, nn = tree.query(Pq, k=1, distance_upper_bound=float(max_distance))
     good = np.isfinite(dist)
     n = int(good.sum())
     if n == 0:
@@ -94,6 +97,31 @@ def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str
     info[3:, :3] = skew(sx)
     info[3:, 3:] = np.trace(xxT) * np.eye(3) - xxT      # −Σ[x]×[x]× = Σ(|x|² I − x xᵀ)
     return info * scale, n
+
+
+def visible_gaussians(host: dict, c2w: np.ndarray, pinhole, width: int, height: int,
+                      margin: float = 0.25) -> np.ndarray:
+    """Indices of the Gaussians a localisation view can touch: those in front of the camera c2w (4,4)
+    whose 3σ footprint (largest scale) reaches the image expanded by ``margin`` × its size on every side,
+    so poses within roughly ±margin·FOV of c2w still see every Gaussian they need.
+    host: Gaussian dict (means (N,3), log_scales (N,3)); pinhole (fx, fy, cx, cy) for width × height."""
+    means = np.asarray(host["means"], dtype=np.float32).reshape(-1, 3)
+    if len(means) == 0:
+        return np.zeros(0, np.int64)
+    fx, fy, cx, cy = (float(v) for v in pinhole)
+    T_cw = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
+    pc = means @ T_cw[:3, :3].T.astype(np.float32) + T_cw[:3, 3].astype(np.float32)
+    z = pc[:, 2]
+    radius = 3.0 * np.exp(np.asarray(host["log_scales"], dtype=np.float32).reshape(-1, 3).max(axis=1))
+    front = z > 1e-3
+    zs = np.where(front, z, 1.0)
+    u = fx * pc[:, 0] / zs + cx
+    v = fy * pc[:, 1] / zs + cy
+    ru, rv = fx * radius / zs, fy * radius / zs
+    mu, mv = margin * width, margin * height
+    keep = (front & (u + ru >= -mu) & (u - ru <= width - 1 + mu)
+            & (v + rv >= -mv) & (v - rv <= height - 1 + mv))
+    return np.flatnonzero(keep)
 
 
 def select_keyframe_pairs(desc_P, desc_Q, c2w_P, c2w_Q, k: int = 2,

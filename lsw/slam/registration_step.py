@@ -5,7 +5,7 @@ Why: localising one keyframe is up to ``iterations`` Adam steps of ~40 small lau
 alpha weight, exposure, two L1 losses, keep-best, backward, Adam). Run eagerly, every render also
 reads the intersection count back to the host (one sync). Here each view owns
 
-* a fixed-capacity ``Renderer`` (capacity = 2 × the count of its initial render + head-room, so the
+* a fixed-capacity ``Renderer`` (capacity = 1.5 × the count of its initial render + head-room, so the
   render makes no host read; an overflow in any iteration is seen in ``status_max`` at the next check
   and the view is re-run on the eager path),
 * fixed image / parameter / Adam buffers, and
@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 wp.set_module_options({"enable_backward": False})
 
-_CAPACITY_FACTOR = 2.0        # capacity = factor × initial intersection count + head-room
+_CAPACITY_FACTOR = 1.5        # capacity = factor × initial intersection count + head-room
 _CAPACITY_HEADROOM = 65536
 _CAPACITY_STEP = 16384         # capacities are rounded up to a multiple of this
 

@@ -59,6 +59,25 @@ class Submap:
             return self.gaussians
         return self.gaussians.numpy()
 
+    def centre_tree(self):
+        """scipy cKDTree of the Gaussian means (submap-local frame), cached while the host arrays stay the
+        same (finished submaps; rebuilt after the geometry changes). Not saved in checkpoints."""
+        from scipy.spatial import cKDTree  # noqa: PLC0415
+        means = self.host_gaussians()["means"]
+        key = (id(means), means.shape[0]) if self.finished else None
+        cached = self.__dict__.get("_centre_tree")
+        if key is not None and cached is not None and cached[0] == key:
+            return cached[1]
+        tree = cKDTree(np.asarray(means, dtype=np.float64).reshape(-1, 3))
+        if key is not None:
+            self.__dict__["_centre_tree"] = (key, tree)
+        return tree
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_centre_tree", None)
+        return state
+
     def add_keyframe(self, frame_id: int, c2w: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> None:
         if self.first_c2w is None:
             self.first_c2w = np.array(c2w, dtype=np.float64)
@@ -91,28 +110,41 @@ def downscale_rgb(rgb: np.ndarray, factor: int) -> np.ndarray:
     """(H,W,3) → (H//f, W//f, 3) box average."""
     if factor == 1:
         return rgb
-    h, w = (rgb.shape[0] // factor) * factor, (rgb.shape[1] // factor) * factor
-    r = rgb[:h, :w].reshape(h // factor, factor, w // factor, factor, -1).mean(axis=(1, 3))
-    return np.ascontiguousarray(r, dtype=np.float32)
+    f = int(factor)
+    h, w = (rgb.shape[0] // f) * f, (rgb.shape[1] // f) * f
+    acc = np.zeros((h // f, w // f) + rgb.shape[2:], np.float32)
+    for dy in range(f):              # f² strided slices: much faster than a reduction over small axes
+        for dx in range(f):
+            acc += rgb[dy:h:f, dx:w:f]
+    acc *= 1.0 / (f * f)
+    return acc
 
 
 def downscale_depth(depth: np.ndarray, factor: int, max_spread: float = 0.05) -> np.ndarray:
-    """(H,W) → (H//f, W//f): the mean of each f×f block's valid (> 0) depths, so the sample sits at the
-    block centre like ``downscale_rgb``'s and the (c + 0.5)·s − 0.5 intrinsics; 0 (invalid) where the
+    """(H,W) → (H//f, W//f): the mean of each f×f block's valid (finite, > 0) depths, so the sample sits at
+    the block centre like ``downscale_rgb``'s and the (c + 0.5)·s − 0.5 intrinsics; 0 (invalid) where the
     block has no valid depth or straddles a discontinuity (max > (1 + max_spread) · min), so depths
     across an edge are never averaged into a point that lies on neither surface."""
     if factor == 1:
         return depth
-    h, w = (depth.shape[0] // factor) * factor, (depth.shape[1] // factor) * factor
-    d = np.asarray(depth[:h, :w], dtype=np.float32).reshape(h // factor, factor, w // factor, factor)
-    valid = np.isfinite(d) & (d > 0)
-    dv = np.where(valid, d, 0.0)
-    count = valid.sum(axis=(1, 3))
-    mean = dv.sum(axis=(1, 3)) / np.maximum(count, 1)
-    lo = np.where(valid, d, np.inf).min(axis=(1, 3))
-    hi = np.where(valid, d, 0.0).max(axis=(1, 3))
+    f = int(factor)
+    h, w = (depth.shape[0] // f) * f, (depth.shape[1] // f) * f
+    shape = (h // f, w // f)
+    total = np.zeros(shape, np.float32)
+    count = np.zeros(shape, np.float32)
+    lo = np.full(shape, np.inf, np.float32)
+    hi = np.zeros(shape, np.float32)
+    for dy in range(f):
+        for dx in range(f):
+            d = np.asarray(depth[dy:h:f, dx:w:f], dtype=np.float32)
+            valid = (d > 0) & (d < np.inf)          # False for NaN
+            dv = np.where(valid, d, 0.0)
+            total += dv
+            count += valid
+            np.maximum(hi, dv, out=hi)
+            np.minimum(lo, np.where(valid, d, np.inf), out=lo)
     ok = (count > 0) & (hi <= lo * (1.0 + max_spread))
-    return np.ascontiguousarray(np.where(ok, mean, 0.0), dtype=np.float32)
+    return np.where(ok, total / np.maximum(count, 1.0), 0.0).astype(np.float32)
 
 
 def motion_from_first(first_c2w: np.ndarray, c2w: np.ndarray) -> tuple[float, float]:
