@@ -303,10 +303,15 @@ def _git_state() -> dict:
             return subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True, timeout=10).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return None
+    import hashlib
     status = git("status", "--porcelain", "--", "lsw")
+    # sha1 of the measured sources, read when the run starts (a copied tree's .git may be stale)
+    sources = {name: hashlib.sha1((REPO / "lsw" / "slam" / name).read_bytes()).hexdigest()
+               for name in ("registration.py", "registration_step.py", "registration_fusion.py")
+               if (REPO / "lsw" / "slam" / name).is_file()}
     return {"commit": git("rev-parse", "HEAD"),
             "dirty_lsw_files": status.splitlines() if status else [],
-            "registration_py_sha1": git("hash-object", "lsw/slam/registration.py")}
+            "source_sha1": sources}
 
 
 def _fmt(x, spec):
@@ -339,6 +344,7 @@ def print_table(result: dict) -> None:
 def run(args) -> dict:
     import warp as wp
 
+    git_state = _git_state()      # at the start: what is measured
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -443,7 +449,7 @@ def run(args) -> dict:
         "command": [sys.executable, *sys.argv] if args.argv is None else ["main", *args.argv],
         "device": device, "device_name": dev.name, "device_tag": device_tag(dev.name, device),
         "warp_version": wp.__version__, "python": platform.python_version(), "platform": platform.platform(),
-        "cpu_count": os.cpu_count(), "git": _git_state(),
+        "cpu_count": os.cpu_count(), "git": git_state,
         "scene": {"dir": str(scene), "size": size, "seed": args.seed, "frames": len(ds), "generated": generated,
                   "generate_s": gen_s},
         "input_image_size": [int(ds.intrinsics.width), int(ds.intrinsics.height)],

@@ -433,25 +433,6 @@ def test_registration_rejects_bad_mode(device):
 
 
 # ------------------------------------------------------------------------------ host-side helpers
-def test_visible_gaussians_keeps_the_view_and_its_margin():
-    from lsw.slam.registration import visible_gaussians
-    fx, w, h = 100.0, 64, 48
-    pin = (fx, fx, (w - 1) / 2, (h - 1) / 2)
-    # points at z = 2 m on a line x in [-4, 4] m: the image spans |x| <= 2·31.5/100 = 0.63 m
-    xs = np.linspace(-4.0, 4.0, 801)
-    host = {"means": np.stack([xs, np.zeros_like(xs), np.full_like(xs, 2.0)], 1).astype(np.float32),
-            "log_scales": np.full((len(xs), 3), np.log(1e-3), np.float32)}
-    host["means"][0] = [0.0, 0.0, -2.0]                        # behind the camera
-    host["log_scales"][-1] = np.log(1.2)                       # x = 4 m, 3σ = 3.6 m: reaches the image
-    keep = set(visible_gaussians(host, np.eye(4), pin, w, h, margin=0.25).tolist())
-    u = fx * xs / 2.0 + pin[2]
-    inside = np.flatnonzero((u >= -0.25 * w - 0.1) & (u <= w - 1 + 0.25 * w + 0.1))
-    assert set(inside.tolist()) - {0} <= keep
-    assert 0 not in keep and len(xs) - 1 in keep
-    assert not keep & set(np.flatnonzero(np.abs(xs) > 1.5).tolist()[:-1])
-    assert len(visible_gaussians(host, np.eye(4), pin, w, h, margin=1.0)) > len(keep)
-
-
 def test_downscale_depth_block_mean_and_edges():
     from lsw.slam.submap import downscale_depth, downscale_rgb
     d = np.array([[1.0, 1.02, 2.0, 2.0],

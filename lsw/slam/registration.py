@@ -32,7 +32,6 @@ import numpy as np
 
 from lsw.geometry import invert_pose, rotation_angle_deg, se3_exp
 from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best
-from lsw.slam.submap import GAUSSIAN_KEYS
 
 log = logging.getLogger(__name__)
 
@@ -67,8 +66,6 @@ class RegistrationConfig:
     image_downscale: int = 0           # integer downscale of the keyframe images before localising;
                                        # 0 = auto: the smallest factor giving a width <= max_image_width
     max_image_width: int = 320         # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
-    cull_margin: float = 0.25          # render only the Gaussians within the view (expanded by this × the
-                                       # image size each side) at its initial pose; < 0: all of them
     check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
     mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
     streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
@@ -119,7 +116,7 @@ class RegistrationResult:
 
 # pure NumPy parts (pair selection, fusion, information), re-exported as part of this module's API
 from lsw.slam.registration_fusion import (  # noqa: E402,F401
-    fuse_estimates, information_matrix, select_keyframe_pairs, visible_gaussians)
+    fuse_estimates, information_matrix, select_keyframe_pairs)
 
 
 def _scaled_intrinsics(intrinsics, height: int, width: int):
@@ -396,12 +393,8 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
     hostP, hostQ = P.host_gaussians(), Q.host_gaussians()
     full = {}
 
-    def gaussians_for(S, host, name, c2w, pinhole, shape):
-        """The device Gaussians one view renders: the culled subset (cfg.cull_margin ≥ 0), else all."""
-        if cfg.cull_margin >= 0:
-            idx = visible_gaussians(host, c2w, pinhole, shape[1], shape[0], cfg.cull_margin)
-            if 0 < len(idx) < len(host["means"]):
-                return _to_device_gaussians({k: np.ascontiguousarray(host[k][idx]) for k in GAUSSIAN_KEYS}, dev)
+    def gaussians_for(S, host, name):
+        """The device Gaussians of submap S (uploaded once per registration; reused when resident)."""
         if name not in full:
             on_dev = not isinstance(S.gaussians, dict) and S.gaussians is not None and S.gaussians.device == dev
             full[name] = _to_device_gaussians(S.gaussians if on_dev else host, dev)
@@ -417,8 +410,7 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
             rgb, depth = _downscale(S.keyframe_rgb[a], S.keyframe_depth[a], factor)
             pinhole = _scaled_intrinsics(intrinsics, *depth.shape)
             c2w0 = T_init @ kfs[a]
-            views.append(LocalizationView(gaussians_for(target, host_t, name, c2w0, pinhole, depth.shape),
-                                          pinhole, rgb, depth, c2w0))
+            views.append(LocalizationView(gaussians_for(target, host_t, name), pinhole, rgb, depth, c2w0))
             meta.append((direction, a, kfs[a]))
     located = localize_keyframes(views, cfg, device=dev)
 

@@ -99,31 +99,6 @@ def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str
     return info * scale, n
 
 
-def visible_gaussians(host: dict, c2w: np.ndarray, pinhole, width: int, height: int,
-                      margin: float = 0.25) -> np.ndarray:
-    """Indices of the Gaussians a localisation view can touch: those in front of the camera c2w (4,4)
-    whose 3σ footprint (largest scale) reaches the image expanded by ``margin`` × its size on every side,
-    so poses within roughly ±margin·FOV of c2w still see every Gaussian they need.
-    host: Gaussian dict (means (N,3), log_scales (N,3)); pinhole (fx, fy, cx, cy) for width × height."""
-    means = np.asarray(host["means"], dtype=np.float32).reshape(-1, 3)
-    if len(means) == 0:
-        return np.zeros(0, np.int64)
-    fx, fy, cx, cy = (float(v) for v in pinhole)
-    T_cw = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
-    pc = means @ T_cw[:3, :3].T.astype(np.float32) + T_cw[:3, 3].astype(np.float32)
-    z = pc[:, 2]
-    radius = 3.0 * np.exp(np.asarray(host["log_scales"], dtype=np.float32).reshape(-1, 3).max(axis=1))
-    front = z > 1e-3
-    zs = np.where(front, z, 1.0)
-    u = fx * pc[:, 0] / zs + cx
-    v = fy * pc[:, 1] / zs + cy
-    ru, rv = fx * radius / zs, fy * radius / zs
-    mu, mv = margin * width, margin * height
-    keep = (front & (u + ru >= -mu) & (u - ru <= width - 1 + mu)
-            & (v + rv >= -mv) & (v - rv <= height - 1 + mv))
-    return np.flatnonzero(keep)
-
-
 def select_keyframe_pairs(desc_P, desc_Q, c2w_P, c2w_Q, k: int = 2,
                           rotation_weight: float = 0.5) -> list:
     """Top-k keyframe pairs [(a in P, b in Q, score)], best first.
