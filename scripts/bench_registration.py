@@ -446,7 +446,7 @@ def run(args) -> dict:
     return {
         "benchmark": "registration",
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "command": [sys.executable, *sys.argv] if args.argv is None else ["main", *args.argv],
+        "command": ["python", *sys.argv] if args.argv is None else ["main", *args.argv],   # no machine paths
         "device": device, "device_name": dev.name, "device_tag": device_tag(dev.name, device),
         "warp_version": wp.__version__, "python": platform.python_version(), "platform": platform.platform(),
         "cpu_count": os.cpu_count(), "git": git_state,
