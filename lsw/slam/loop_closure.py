@@ -269,7 +269,8 @@ class LoopCloser:
         c = self.cfg
         info, n = information_matrix(newer.host_gaussians()["means"], older.host_gaussians()["means"],
                                      np.eye(4), c.odometry_correspondence_distance, frame="P",
-                                     max_points=c.information_max_points, seed=c.seed)
+                                     max_points=c.information_max_points, seed=c.seed,
+                                     tree_Q=older.centre_tree())
         if n < c.odometry_min_correspondences or not np.all(np.isfinite(info)):
             log.info("loop closure: odometry edge %d-%d has %d centre correspondences; using %.3g·I",
                      older.id, newer.id, n, c.odometry_fallback_information)

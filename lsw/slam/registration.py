@@ -451,7 +451,7 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
                    for est, u in zip(estimates, used) if u)
     info, n_corr = information_matrix(hostP["means"], hostQ["means"], T_PQ, cfg.correspondence_distance,
                                       frame="P", max_points=cfg.information_max_points,
-                                      tree_Q=Q.centre_tree() if hasattr(Q, "centre_tree") else None)
+                                      tree_Q=Q.centre_tree())
     if not np.all(np.isfinite(T_PQ)):
         reasons.append("non-finite transform")
     if n_corr < cfg.min_correspondences:

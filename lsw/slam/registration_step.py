@@ -113,10 +113,7 @@ class ViewStep:
         self.lr_pose_base = wp.array(np.array([lt, lt, lt, lr, lr, lr], np.float32), dtype=float, device=d)
         self.lr_expo_base = float(cfg.lr_exposure)
         self.optimizer = Adam([(self.pose_delta, [lt, lt, lt, lr, lr, lr]), (self.exposure, self.lr_expo_base)])
-        decay = float(cfg.lr_decay)
-        if not (decay > 0.0 and math.isfinite(decay)):
-            raise ValueError(f"registration: lr_decay must be a finite number > 0, got {decay}")
-        self.log_decay = math.log(decay)
+        self.log_decay = math.log(float(cfg.lr_decay))   # checked > 0 by registration.localize_keyframes
         self.denom = float(max(int(cfg.iterations) - 1, 1))
         self.inv_n = 1.0 / max(self.n_valid, 1)
         self.renderer = None      # fixed-capacity lsw.kernels.Renderer (set by localize_views)

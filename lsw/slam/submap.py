@@ -64,13 +64,12 @@ class Submap:
         same (finished submaps; rebuilt after the geometry changes). Not saved in checkpoints."""
         from scipy.spatial import cKDTree  # noqa: PLC0415
         means = self.host_gaussians()["means"]
-        key = (id(means), means.shape[0]) if self.finished else None
         cached = self.__dict__.get("_centre_tree")
-        if key is not None and cached is not None and cached[0] == key:
+        if self.finished and cached is not None and cached[0] is means:   # the cache holds the array itself
             return cached[1]
         tree = cKDTree(np.asarray(means, dtype=np.float64).reshape(-1, 3))
-        if key is not None:
-            self.__dict__["_centre_tree"] = (key, tree)
+        if self.finished:
+            self.__dict__["_centre_tree"] = (means, tree)
         return tree
 
     def __getstate__(self):
@@ -88,7 +87,7 @@ class Submap:
 
     def finish(self, max_side: int = 640) -> None:
         """Move the Gaussians to the host; downsample keyframe images whose long side > max_side
-        (integer factor: rgb box filter, depth nearest so that invalid zeros stay zeros)."""
+        (integer factor: ``downscale_rgb`` / ``downscale_depth``)."""
         self.gaussians = self.host_gaussians()
         if not self.keyframe_rgb:
             return

@@ -256,10 +256,8 @@ class SLAM:
                                      host["colors"], device=self.device)
             for kf, c2w, rgb, depth in zip(sm.keyframe_ids, sm.keyframe_c2w, sm.keyframe_rgb, sm.keyframe_depth):
                 h, w = rgb.shape[:2]
-                s = w / self.intrinsics.width
-                it = self.intrinsics
-                cam = Camera(it.fx * s, it.fy * s, (it.cx + 0.5) * s - 0.5, (it.cy + 0.5) * s - 0.5, w, h,
-                             invert_pose(c2w))   # box-filtered image: pixel centres at integers
+                k = downscaled_intrinsics(self.intrinsics, max(1, round(self.intrinsics.width / w)))
+                cam = Camera(k.fx, k.fy, k.cx, k.cy, w, h, invert_pose(c2w))
                 out = render(g, cam)
                 col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
                 dep = out.depth.numpy()
