@@ -310,14 +310,15 @@ def _loop_pair(device, T_PQ):
     return P, Q
 
 
-def test_register_submaps_recovers_known_transform(device):
+@pytest.mark.parametrize("method", ["gauss_newton", "adam"])
+def test_register_submaps_recovers_known_transform(device, method):
     from lsw.io.types import Intrinsics
     from lsw.slam.registration import register_submaps
 
     T_PQ = make_pose(so3_exp(np.radians([1.5, -2.0, 1.0])), [0.03, -0.02, 0.025])   # 4.4 cm, 2.7°
     P, Q = _loop_pair(device, T_PQ)
     intr = Intrinsics(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H)
-    cfg = RegistrationConfig.preset("synthetic", iterations=200)
+    cfg = RegistrationConfig.preset("synthetic", iterations=200, method=method)
     res = register_submaps(P, Q, intr, cfg, device=device)
     E = invert_pose(T_PQ) @ res.T_PQ
     assert np.linalg.norm(E[:3, 3]) <= 0.01, (np.linalg.norm(E[:3, 3]), res.estimates)
@@ -348,16 +349,20 @@ def test_register_submaps_rejects_unrelated_keyframes(device, rng, caplog):
     P.keyframe_rgb = [rng.random(im.shape).astype(np.float32) for im in P.keyframe_rgb]   # another place
     P.keyframe_depth = [rng.uniform(0.5, 4.0, d.shape).astype(np.float32) for d in P.keyframe_depth]
     intr = Intrinsics(_FX, _FX, (_W - 1) / 2, (_H - 1) / 2, _W, _H)
-    res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", iterations=10), device=device)
-    assert not res.success and "no fit of P" in res.message and "Q's keyframes" not in res.message
-    # a keyframe without valid depth cannot be localised: (init, inf)
-    c2w0 = Q.keyframe_c2w[0]
-    c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], np.zeros((_H, _W), np.float32),
-                                 c2w0, RegistrationConfig(iterations=2), device=device)
-    assert eps == np.inf and np.allclose(c2w, c2w0)
+    for method in ("gauss_newton", "adam"):
+        res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", iterations=10, method=method),
+                               device=device)
+        assert not res.success and "no fit of P" in res.message and "Q's keyframes" not in res.message
+        # a keyframe without valid depth cannot be localised: (init, inf)
+        c2w0 = Q.keyframe_c2w[0]
+        c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0],
+                                     np.zeros((_H, _W), np.float32), c2w0,
+                                     RegistrationConfig(iterations=2, method=method), device=device)
+        assert eps == np.inf and np.allclose(c2w, c2w0)
     # a diverging optimisation (infinite step) stops and keeps its best iterate, the initial pose
     c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], Q.keyframe_depth[0], c2w0,
-                                 RegistrationConfig(iterations=5, lr_translation=1e38), device=device)
+                                 RegistrationConfig(iterations=5, lr_translation=1e38, method="adam"),
+                                 device=device)
     assert np.isfinite(eps) and np.allclose(c2w, c2w0, atol=1e-6)
     assert "view stopped at iteration" in caplog.text
 
@@ -377,7 +382,7 @@ def test_registration_capacity_and_graph_modes_match_eager(device):
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {}
     for mode in ("eager", "capacity", "graph"):
-        cfg = RegistrationConfig.preset("synthetic", iterations=60, mode=mode, check_every=20)
+        cfg = RegistrationConfig.preset("synthetic", iterations=60, mode=mode, check_every=20, method="adam")
         runs[mode] = register_submaps(P, Q, intr, cfg, device=device)
     e, c, g = runs["eager"], runs["capacity"], runs["graph"]
     assert [x["iterations"] for x in c.estimates] == [x["iterations"] for x in e.estimates]
@@ -394,7 +399,7 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
     import lsw.slam.registration_step as step
     from lsw.slam.registration import register_submaps
     P, Q, intr, _ = _mode_pair(device)
-    cfg = dict(iterations=20, check_every=10)
+    cfg = dict(iterations=20, check_every=10, method="adam")
     eager = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="eager", **cfg),
                              device=device)
     monkeypatch.setattr(step, "_CAPACITY_FACTOR", 0.01)     # far too small: every view overflows
@@ -405,6 +410,28 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
                                device=device)
     assert "overflowed the fixed render capacity" in caplog.text
     assert np.allclose(res.T_PQ, eager.T_PQ, atol=1e-6)
+
+
+def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, monkeypatch):
+    """Fixed-capacity renders (the CUDA default, here on the CPU) give the eager results; a capacity that
+    is far too small is raised and the overflowed evaluations are redone."""
+    import lsw.slam.registration_gn as gn
+    from lsw.slam.registration import register_submaps
+    P, Q, intr, T_PQ = _mode_pair(device)
+    runs = {mode: register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode=mode), device=device)
+            for mode in ("eager", "capacity")}
+    monkeypatch.setattr(gn, "_CAPACITY_FACTOR", 0.01)
+    monkeypatch.setattr(gn, "_CAPACITY_HEADROOM", 16)
+    runs["overflow"] = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity"),
+                                        device=device)
+    e = runs["eager"]
+    E = invert_pose(T_PQ) @ e.T_PQ
+    assert e.success and np.linalg.norm(E[:3, 3]) < 0.01 and rotation_angle_deg(E[:3, :3]) < 0.5
+    for name in ("capacity", "overflow"):
+        r = runs[name]
+        assert np.allclose(r.T_PQ, e.T_PQ, atol=1e-5) and abs(r.residual - e.residual) < 1e-6, name
+    assert ([x["iterations"] for x in runs["overflow"].estimates]
+            > [x["iterations"] for x in e.estimates])          # the redone evaluations are counted
 
 
 def test_plateau_update_drops_rate_then_stops():
@@ -427,9 +454,67 @@ def test_plateau_update_drops_rate_then_stops():
 def test_registration_rejects_bad_mode(device):
     from lsw.slam.registration import localize_keyframes
     with pytest.raises(ValueError, match="mode"):
-        localize_keyframes([], RegistrationConfig(mode="fast"), device=device)
+        localize_keyframes([], RegistrationConfig(mode="fast", method="adam"), device=device)
     with pytest.raises(ValueError, match="lr_decay"):
-        localize_keyframes([], RegistrationConfig(lr_decay=0.0), device=device)
+        localize_keyframes([], RegistrationConfig(lr_decay=0.0, method="adam"), device=device)
+    with pytest.raises(ValueError, match="method"):
+        localize_keyframes([], RegistrationConfig(method="newton"), device=device)
+    with pytest.raises(ValueError, match="gn_iterations"):
+        localize_keyframes([], RegistrationConfig(gn_iterations=0), device=device)
+
+
+def test_dense_align_gradient_matches_finite_differences(device):
+    """The Gauss–Newton gradient g (lsw.kernels.dense_align, plain least squares) is the derivative of
+    the cost it reports, within the linearisation of the render (direct-alignment Jacobians)."""
+    import warp as wp
+
+    from lsw.kernels import Camera, Gaussians, Renderer
+    from lsw.kernels.dense_align import N_OUT, launch_align, unpack_normal_equations
+    g = _scene_gaussians(0.06, 0.0)
+    G = Gaussians.from_numpy(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"],
+                             device=device)
+    c2w = _look([0.05, -0.05, 0.05], -15, -12)
+    rgb, depth = _render_keyframe(g, c2w, device)
+    obs_rgb = wp.array(rgb, dtype=wp.vec3, device=device)
+    obs_depth = wp.array(depth, dtype=float, device=device)
+    pin = (_FX, _FX, (_W - 1) / 2, (_H - 1) / 2)
+    renderer = Renderer(device)
+    sums = wp.zeros(N_OUT, dtype=wp.float64, device=device)
+    expo = np.array([0.05, -0.03, 0.02, 0.01, 0.0, -0.02])
+
+    def evaluate(T_cw, ex):
+        out = renderer(G, Camera(*pin, _W, _H, T_cw))
+        launch_align(out.color, out.depth, out.alpha, obs_rgb, obs_depth,
+                     wp.array(np.asarray(ex, np.float32), dtype=float, device=device), pin, sums,
+                     huber_color=0.0, huber_depth=0.0)
+        return unpack_normal_equations(sums.numpy())
+
+    T_base = se3_exp([0.01, -0.005, 0.008, 0.004, -0.006, 0.003]) @ invert_pose(c2w)   # r ≠ 0
+    H, grad, cost, wsum, n_color, n_depth, l1 = evaluate(T_base, expo)
+    assert n_color > 0.8 * (_W - 2) * (_H - 2) and n_depth > 0.5 * n_color and wsum > 0
+    # the L1 sums give the registration's ε exactly as the host-side render_residual computes it
+    from lsw.slam.registration import render_residual
+    out = renderer(G, Camera(*pin, _W, _H, T_base))
+    eps = render_residual(out.color.numpy(), out.depth.numpy(), out.alpha.numpy(), rgb, depth,
+                          int((depth > 0).sum()), expo, RegistrationConfig())
+    assert abs(l1 / wsum - eps) <= 1e-4 * eps, (l1 / wsum, eps)
+    assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > 0
+    h = 1e-3
+    for k in range(12):
+        d = np.eye(12)[k] * h
+        cp = evaluate(se3_exp(d[:6]) @ T_base, expo + d[6:])[2]
+        cm = evaluate(se3_exp(-d[:6]) @ T_base, expo - d[6:])[2]
+        fd = (cp - cm) / (2 * h)
+        tol = 1e-3 * abs(grad[k]) + 1e-6 if k >= 6 else 0.15 * abs(grad[k]) + 0.02 * np.abs(grad[:6]).max()
+        assert abs(fd - grad[k]) <= tol, (k, fd, grad[k])
+
+
+def test_pyramid_factors():
+    from lsw.slam.registration_gn import pyramid_factors
+    assert pyramid_factors(320, 3, 40) == [4, 2, 1]
+    assert pyramid_factors(64, 3, 40) == [1]
+    assert pyramid_factors(160, 1, 40) == [1]
+    assert pyramid_factors(640, 5, 60) == [8, 4, 2, 1]
 
 
 # ------------------------------------------------------------------------------ host-side helpers

@@ -384,6 +384,26 @@ class Renderer:
                                      f"contains {what}")
         return int(status[project.STATUS_COUNT])
 
+    def set_capacity(self, capacity: int | None) -> None:
+        """Switch to the fixed-capacity mode with ``capacity`` intersections (see the class docstring), or
+        back to the default exact-count mode (None). Buffers only grow."""
+        if capacity is not None and (int(capacity) != capacity or capacity <= 0):
+            raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
+        self.capacity = int(capacity) if capacity is not None else None
+        if self.capacity:
+            self._grow_m(self.capacity)
+
+    @property
+    def status(self) -> wp.array:
+        """(8,) int device array of the last call's status; copy it to the host (e.g. asynchronously into
+        a pinned array) and pass that to ``check_status``."""
+        return self._status
+
+    def check_status(self, status) -> int:
+        """For a host copy (8,) of ``status``: raise ValueError on non-finite inputs (if check_inputs) and
+        return that call's intersection count (exact iff ≤ ``capacity`` in fixed-capacity mode)."""
+        return self._check_status(np.asarray(status))
+
     def read_status(self) -> int:
         """Copy back the last call's status (one device sync): raises ValueError on non-finite inputs (if
         check_inputs) and returns that call's number of (tile, Gaussian) intersections. In fixed-capacity mode

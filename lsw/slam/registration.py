@@ -52,7 +52,19 @@ class RegistrationConfig:
     ScanNet, ScanNet++); Replica/synthetic use lr_rotation 0.003, lr_translation 0.001
     (``RegistrationConfig.preset("synthetic")``)."""
     top_k: int = 2                     # keyframe pairs per loop (k)
-    iterations: int = 150              # Adam iterations per keyframe localisation (at most)
+    method: str = "gauss_newton"       # "gauss_newton": LM on the dense-alignment normal equations, coarse
+                                       # to fine (lsw.slam.registration_gn); "adam": the paper's gradient
+                                       # descent through the rasteriser's adjoint (iterations, lr_*, mode)
+    gn_levels: int = 3                 # gauss_newton: pyramid levels (factor 2 each)
+    gn_min_width: int = 40             # ... the coarsest level is at least this wide (pixels)
+    gn_iterations: int = 10            # ... evaluations (renders) per level, at most
+    gn_huber_color: float = 0.005      # ... Huber thresholds of the colour (0-1) and depth (m) residuals at
+    gn_huber_depth: float = 0.002      # full resolution (× the downscale factor on coarser levels): small,
+                                       # so the robust cost is close to the paper's L1 loss
+    gn_max_depth_step: float = 0.05    # ... no depth residual across a step > this × depth between neighbours
+    gn_damping: float = 1e-4           # ... initial Levenberg-Marquardt damping (× diag H)
+    gn_tol: float = 1e-4               # ... a level ends when a kept step is below this (m and rad)
+    iterations: int = 150              # adam: iterations per keyframe localisation (at most)
     lr_rotation: float = 0.015         # pose_delta rotation part (rad)
     lr_translation: float = 0.005      # pose_delta translation part (m, camera frame)
     lr_exposure: float = 0.01          # exposure a (log gain) and b (offset); paper 0.1, see LR_PRESETS
@@ -68,6 +80,7 @@ class RegistrationConfig:
     max_image_width: int = 320         # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
     check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
     mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
+                                       # (both methods; lsw.slam.registration_step / registration_gn)
     streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
     early_stop_rel: float = 0.0005     # a view's plateau: its best loss improved < this fraction in N its
     plateau_lr_factor: float = 0.1     # at the first plateau the learning rates drop by this factor and the
@@ -142,6 +155,7 @@ class LocalizationView:
     rgb: np.ndarray
     depth: np.ndarray
     c2w_init: np.ndarray
+    levels: dict | None = None     # optional {factor: (rgb, depth)}: rgb/depth downscaled by factor (cache)
 
 
 class _ViewState:
@@ -209,10 +223,15 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     CUDA, eager on the CPU). A view whose fixed capacity overflowed is re-run eagerly."""
     import warp as wp  # noqa: PLC0415
 
-    if cfg.iterations < 1:
-        raise ValueError(f"registration: iterations must be >= 1, got {cfg.iterations}")
+    if cfg.method not in ("gauss_newton", "adam"):
+        raise ValueError(f"registration: method must be 'gauss_newton' or 'adam', got {cfg.method!r}")
     if cfg.mode not in ("auto", "eager", "capacity", "graph"):
         raise ValueError(f"registration: mode must be 'auto', 'eager', 'capacity' or 'graph', got {cfg.mode!r}")
+    if cfg.method == "gauss_newton":
+        from lsw.slam.registration_gn import localize_views_gn  # noqa: PLC0415
+        return localize_views_gn(views, cfg, device)
+    if cfg.iterations < 1:
+        raise ValueError(f"registration: iterations must be >= 1, got {cfg.iterations}")
     if not (float(cfg.lr_decay) > 0.0 and np.isfinite(float(cfg.lr_decay))):
         raise ValueError(f"registration: lr_decay must be a finite number > 0, got {cfg.lr_decay}")
     device = wp.get_device(device)
@@ -296,24 +315,30 @@ def _localize_eager(views, cfg: RegistrationConfig, device, renderer) -> list:
 
 
 def _final_residual(st, cfg: RegistrationConfig, renderer) -> float:
-    """ε at the best iterate: Σ w·(c_w·Σ_c|Î−I| + d_w·|D̂−D|) / Σ w (w the pixel weight), so that a view
-    that drifted off the other submap does not look good; inf if the weight covers less than
-    ``min_coverage`` of the valid-depth pixels. One render, no tape, read on the host."""
+    """ε at the best iterate of an Adam-path view (``render_residual``): one render, no tape."""
     import warp as wp  # noqa: PLC0415
 
     wp.copy(st.pose_delta, st.best_pose_delta)
     out = renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
-    color, depth, alpha = out.color.numpy(), out.depth.numpy(), out.alpha.numpy()
-    rgb, target = st.rgb_host, st.depth_host
+    ex = st.best_exposure.numpy().astype(np.float64) if cfg.optimize_exposure else None
+    return render_residual(out.color.numpy(), out.depth.numpy(), out.alpha.numpy(), st.rgb_host,
+                           st.depth_host, st.n_valid, ex, cfg)
+
+
+def render_residual(color, depth, alpha, rgb, target, n_valid: int, exposure, cfg: RegistrationConfig) -> float:
+    """ε of a render (host arrays: color (H,W,3), depth, alpha (H,W)) against a keyframe (rgb (H,W,3),
+    target depth (H,W), n_valid of its depths > 0): Σ w·(c_w·Σ_c|Î−I| + d_w·|D̂−D|) / Σ w (w = α^p, 0
+    without valid depth), so that a view that drifted off the other submap does not look good; inf if
+    the weight covers less than ``min_coverage`` of the valid-depth pixels. exposure (6,) or None."""
     valid = target > 0
     a = np.clip(alpha, 0.0, 1.0)
     w = np.where(valid & (a > cfg.min_alpha), a ** cfg.alpha_power if cfg.alpha_power > 0 else 1.0, 0.0)
-    if cfg.optimize_exposure:
-        ex = st.best_exposure.numpy().astype(np.float64)
+    if exposure is not None:
+        ex = np.asarray(exposure, dtype=np.float64)
         color = np.exp(ex[:3]) * color + ex[3:]
     err = cfg.color_weight * np.abs(color - rgb).sum(-1) + cfg.depth_weight * np.abs(depth - target)
     wsum = float(w.sum())
-    if wsum <= 0 or wsum < cfg.min_coverage * st.n_valid:
+    if wsum <= 0 or wsum < cfg.min_coverage * n_valid:
         return float("inf")
     return float((w * err).sum() / wsum)
 
@@ -407,10 +432,16 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
             ("QP", Q, T_QP_init, kfQ, sorted({p[1] for p in pairs}), P, hostP, "P")):  # Q's keyframes in P
         for a in idx:
             factor = _downscale_factor(cfg, np.asarray(S.keyframe_rgb[a]).shape[1])
-            rgb, depth = _downscale(S.keyframe_rgb[a], S.keyframe_depth[a], factor)
+            rgb, depth = S.keyframe_images(a, factor)
             pinhole = _scaled_intrinsics(intrinsics, *depth.shape)
             c2w0 = T_init @ kfs[a]
-            views.append(LocalizationView(gaussians_for(target, host_t, name), pinhole, rgb, depth, c2w0))
+            levels = None
+            if cfg.method == "gauss_newton":
+                from lsw.slam.registration_gn import pyramid_factors  # noqa: PLC0415
+                levels = {f: S.keyframe_images(a, factor * f)
+                          for f in pyramid_factors(depth.shape[1], cfg.gn_levels, cfg.gn_min_width) if f > 1}
+            views.append(LocalizationView(gaussians_for(target, host_t, name), pinhole, rgb, depth, c2w0,
+                                          levels))
             meta.append((direction, a, kfs[a]))
     located = localize_keyframes(views, cfg, device=dev)
 

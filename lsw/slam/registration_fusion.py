@@ -82,7 +82,7 @@ def information_matrix(points_P, points_Q, T_PQ, max_distance: float, frame: str
     tree = tree_Q if tree_Q is not None else cKDTree(Q)
     if tree.n != len(Q):
         raise ValueError(f"information_matrix: tree_Q holds {tree.n} points, points_Q has {len(Q)}")
-    dist, nn = tree.query(Pq, k=1, distance_upper_bound=float(max_distance))
+    dist, nn = tree.query(Pq, k=1, distance_upper_bound=float(max_distance), workers=-1)
     good = np.isfinite(dist)
     n = int(good.sum())
     if n == 0:

@@ -66,6 +66,16 @@ def _bookkeep(loss: wp.array(dtype=float), delta: wp.array(dtype=float), expo: w
         status_max[k] = wp.max(status_max[k], status[k])
 
 
+def checked_view_images(view) -> tuple:
+    """(rgb (H,W,3) float32, depth (H,W) float32 with non-finite / non-positive → 0) of a
+    LocalizationView; ValueError when their shapes do not match."""
+    rgb = np.ascontiguousarray(view.rgb, dtype=np.float32)
+    depth = np.ascontiguousarray(view.depth, dtype=np.float32)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
+        raise ValueError(f"registration: keyframe rgb {rgb.shape} / depth {depth.shape} do not match")
+    return rgb, np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
 def load_view_buffers(obj, view, device) -> None:
     """Set the per-view attributes both localisation paths share on ``obj``: the checked host images
     (rgb_host (H,W,3), depth_host (H,W), invalid depth → 0), n_valid, camera (Camera at T_cw_init),
@@ -73,11 +83,7 @@ def load_view_buffers(obj, view, device) -> None:
     exposure (6, grad), loss (1, grad), best_pose_delta (6), best_exposure (6)."""
     from lsw.geometry import invert_pose
     from lsw.kernels import Camera
-    rgb = np.ascontiguousarray(view.rgb, dtype=np.float32)
-    depth = np.ascontiguousarray(view.depth, dtype=np.float32)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
-        raise ValueError(f"registration: keyframe rgb {rgb.shape} / depth {depth.shape} do not match")
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    rgb, depth = checked_view_images(view)
     h, w = depth.shape
     fx, fy, cx, cy = view.pinhole
     obj.T_cw_init = invert_pose(view.c2w_init)

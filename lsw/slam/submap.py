@@ -72,9 +72,26 @@ class Submap:
             self.__dict__["_centre_tree"] = (means, tree)
         return tree
 
+    def keyframe_images(self, index: int, factor: int) -> tuple:
+        """(rgb, depth) of keyframe ``index`` downscaled by ``factor`` (``downscale_rgb`` /
+        ``downscale_depth``), cached while the stored images stay the same objects. Not saved in
+        checkpoints."""
+        rgb, depth = self.keyframe_rgb[index], self.keyframe_depth[index]
+        if int(factor) == 1:
+            return rgb, depth
+        cache = self.__dict__.setdefault("_keyframe_cache", {})
+        hit = cache.get((index, int(factor)))
+        if hit is not None and hit[0] is rgb and hit[1] is depth:   # the cache holds the source arrays
+            return hit[2], hit[3]
+        out = (downscale_rgb(np.asarray(rgb, dtype=np.float32), int(factor)),
+               downscale_depth(np.asarray(depth, dtype=np.float32), int(factor)))
+        cache[(index, int(factor))] = (rgb, depth) + out
+        return out
+
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_centre_tree", None)
+        state.pop("_keyframe_cache", None)
         return state
 
     def add_keyframe(self, frame_id: int, c2w: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> None:

@@ -1,0 +1,227 @@
+"""Gauss–Newton normal equations of dense RGB-D alignment against a rendered view (keyframe localisation).
+
+A rendered view (colour C, accumulated depth D = Σ T_i α_i z_i, alpha A) of fixed Gaussians at camera
+pose T_cw is compared with an observed keyframe (colour O, depth O_d, 0 = invalid). The parameters are a
+left perturbation of the camera δ = (ρ, φ) (T_cw' = exp(δ)·T_cw, translation first, camera frame) and the
+exposure of lsw.kernels.exposure (out_c = exp(a_c)·C_c + b_c), 12 in all: [ρ, φ, a_rgb, b_rgb].
+
+Residuals per pixel (u, v): colour r_c = exp(a_c)·C_c − O_c + b_c (3) and depth r_d = D − O_d (1). Their
+pose Jacobians linearise the render about T_cw (the direct-alignment model of dense visual odometry):
+the surface point seen at the pixel, p = (u − cx, v − cy, ·)·z̄ with z̄ = D / A, moves to
+p + ρ + φ × p, so the image content moves by Δu = ∂π/∂p · (ρ + φ × p) and
+
+    ∂r_c/∂δ = −exp(a_c)·∇C_c · ∂π/∂p · [I | −[p]×]
+    ∂r_d/∂δ = (A·e_z − ∇D · ∂π/∂p) · [I | −[p]×]
+
+(∇ by central differences). Residuals are robustified with Huber weights (IRLS) and weighted by the
+pixel weight A^p of the L1 registration loss (lsw.slam.registration), times the colour / depth weights.
+Pixels on the image border, without valid observed depth, with A ≤ min_alpha, and depth residuals
+across a depth step (|ΔD| > max_depth_step · z̄ between the two neighbours) are left out.
+
+``launch_align`` accumulates, on the device and with no host read, H (12,12) and g (12,) (δ = −H⁻¹g is
+the Gauss–Newton step), the robust cost Σ s·ρ(r), and the registration's L1 loss and weight sum (their
+ratio is ε), all float64, over a fixed number of grid-stride threads that each issue one atomic add per
+output; ``unpack_normal_equations`` unpacks a host copy.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+_REDUCE_THREADS = 1024      # grid-stride threads; each sums a strided subset of the pixels
+N_OUT = 98                  # outputs: see _OUT_* below
+_OUT_HPP, _OUT_GP, _OUT_HPA, _OUT_HPB = 0, 36, 42, 60
+_OUT_HAA, _OUT_HAB, _OUT_HBB, _OUT_GA, _OUT_GB = 78, 81, 84, 87, 90
+_OUT_COST, _OUT_WSUM, _OUT_NCOLOR, _OUT_NDEPTH, _OUT_L1 = 93, 94, 95, 96, 97
+
+
+@wp.func
+def huber_weight(r: float, k: float):
+    """IRLS weight ρ'(r)/r of the Huber function with threshold k (k ≤ 0: plain least squares)."""
+    a = wp.abs(r)
+    if k <= 0.0 or a <= k:
+        return 1.0
+    return k / a
+
+
+@wp.func
+def huber_cost(r: float, k: float):
+    a = wp.abs(r)
+    if k <= 0.0 or a <= k:
+        return 0.5 * r * r
+    return k * (a - 0.5 * k)
+
+
+@wp.func
+def pose_row(q: wp.vec3, p: wp.vec3):
+    """q · [I | −[p]×] for a row q (1,3) of ∂r/∂p: (q, p × q)."""
+    c = wp.cross(p, q)
+    return wp.spatial_vector(q[0], q[1], q[2], c[0], c[1], c[2])
+
+
+@wp.kernel
+def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
+                  alpha: wp.array2d(dtype=float), obs_rgb: wp.array2d(dtype=wp.vec3),
+                  obs_depth: wp.array2d(dtype=float), exposure: wp.array(dtype=float),
+                  fx: float, fy: float, cx: float, cy: float,
+                  color_weight: float, depth_weight: float, alpha_power: float, min_alpha: float,
+                  huber_color: float, huber_depth: float, max_depth_step: float, n_threads: int,
+                  out: wp.array(dtype=wp.float64)):
+    t = wp.tid()
+    gain = wp.vec3(wp.exp(exposure[0]), wp.exp(exposure[1]), wp.exp(exposure[2]))
+    bias = wp.vec3(exposure[3], exposure[4], exposure[5])
+    h = depth.shape[0]
+    w = depth.shape[1]
+    n = h * w
+    Hpp = wp.spatial_matrix()
+    gp = wp.spatial_vector()
+    hpa0 = wp.spatial_vector()
+    hpa1 = wp.spatial_vector()
+    hpa2 = wp.spatial_vector()
+    hpb0 = wp.spatial_vector()
+    hpb1 = wp.spatial_vector()
+    hpb2 = wp.spatial_vector()
+    haa = wp.vec3()
+    hab = wp.vec3()
+    hbb = wp.vec3()
+    ga = wp.vec3()
+    gb = wp.vec3()
+    cost = float(0.0)
+    wsum = float(0.0)
+    ncol = float(0.0)
+    ndep = float(0.0)
+    l1 = float(0.0)
+    k = t
+    while k < n:
+        i = k // w
+        j = k - i * w
+        k += n_threads
+        od = obs_depth[i, j]
+        a = wp.clamp(alpha[i, j], 0.0, 1.0)
+        if od <= 0.0 or a <= min_alpha:
+            continue
+        s = float(1.0)
+        if alpha_power > 0.0:
+            s = wp.pow(a, alpha_power)
+        d = depth[i, j]
+        c = color[i, j]
+        o = obs_rgb[i, j]
+        # the registration's L1 loss (ε): every pixel with valid observed depth and alpha > min_alpha
+        wsum += s
+        l1 += s * (color_weight * (wp.abs(gain[0] * c[0] + bias[0] - o[0]) + wp.abs(gain[1] * c[1] + bias[1] - o[1])
+                                   + wp.abs(gain[2] * c[2] + bias[2] - o[2])) + depth_weight * wp.abs(d - od))
+        if i == 0 or j == 0 or i == h - 1 or j == w - 1 or a < 1.0e-3:
+            continue
+        z = d / a
+        if z <= 1.0e-4:
+            continue
+        p = wp.vec3((float(j) - cx) * z / fx, (float(i) - cy) * z / fy, z)
+        du = wp.vec3(fx / z, 0.0, -fx * p[0] / (z * z))     # ∂u/∂p
+        dv = wp.vec3(0.0, fy / z, -fy * p[1] / (z * z))     # ∂v/∂p
+        gx = (color[i, j + 1] - color[i, j - 1]) * 0.5
+        gy = (color[i + 1, j] - color[i - 1, j]) * 0.5
+        if color_weight > 0.0:
+            ncol += 1.0
+            for ch in range(3):
+                r = gain[ch] * c[ch] + bias[ch] - o[ch]
+                wr = s * color_weight * huber_weight(r, huber_color)
+                cost += s * color_weight * huber_cost(r, huber_color)
+                J = pose_row(-gain[ch] * (gx[ch] * du + gy[ch] * dv), p)
+                ka = gain[ch] * c[ch]
+                Hpp += wr * wp.outer(J, J)
+                gp += (wr * r) * J
+                if ch == 0:
+                    hpa0 += (wr * ka) * J
+                    hpb0 += wr * J
+                elif ch == 1:
+                    hpa1 += (wr * ka) * J
+                    hpb1 += wr * J
+                else:
+                    hpa2 += (wr * ka) * J
+                    hpb2 += wr * J
+                e = wp.vec3(0.0)
+                e[ch] = wr
+                haa += (ka * ka) * e
+                hab += ka * e
+                hbb += e
+                ga += (r * ka) * e
+                gb += r * e
+        if depth_weight > 0.0:
+            dxm = depth[i, j - 1]
+            dxp = depth[i, j + 1]
+            dym = depth[i - 1, j]
+            dyp = depth[i + 1, j]
+            step = max_depth_step * z
+            if (wp.abs(dxp - d) <= step and wp.abs(d - dxm) <= step and wp.abs(dyp - d) <= step
+                    and wp.abs(d - dym) <= step):
+                ndep += 1.0
+                r = d - od
+                wr = s * depth_weight * huber_weight(r, huber_depth)
+                cost += s * depth_weight * huber_cost(r, huber_depth)
+                q = wp.vec3(0.0, 0.0, a) - ((dxp - dxm) * 0.5 * du + (dyp - dym) * 0.5 * dv)
+                J = pose_row(q, p)
+                Hpp += wr * wp.outer(J, J)
+                gp += (wr * r) * J
+    for r6 in range(6):
+        for c6 in range(6):
+            wp.atomic_add(out, _OUT_HPP + r6 * 6 + c6, wp.float64(Hpp[r6, c6]))
+        wp.atomic_add(out, _OUT_GP + r6, wp.float64(gp[r6]))
+        wp.atomic_add(out, _OUT_HPA + r6, wp.float64(hpa0[r6]))
+        wp.atomic_add(out, _OUT_HPA + 6 + r6, wp.float64(hpa1[r6]))
+        wp.atomic_add(out, _OUT_HPA + 12 + r6, wp.float64(hpa2[r6]))
+        wp.atomic_add(out, _OUT_HPB + r6, wp.float64(hpb0[r6]))
+        wp.atomic_add(out, _OUT_HPB + 6 + r6, wp.float64(hpb1[r6]))
+        wp.atomic_add(out, _OUT_HPB + 12 + r6, wp.float64(hpb2[r6]))
+    for ch in range(3):
+        wp.atomic_add(out, _OUT_HAA + ch, wp.float64(haa[ch]))
+        wp.atomic_add(out, _OUT_HAB + ch, wp.float64(hab[ch]))
+        wp.atomic_add(out, _OUT_HBB + ch, wp.float64(hbb[ch]))
+        wp.atomic_add(out, _OUT_GA + ch, wp.float64(ga[ch]))
+        wp.atomic_add(out, _OUT_GB + ch, wp.float64(gb[ch]))
+    wp.atomic_add(out, _OUT_COST, wp.float64(cost))
+    wp.atomic_add(out, _OUT_WSUM, wp.float64(wsum))
+    wp.atomic_add(out, _OUT_NCOLOR, wp.float64(ncol))
+    wp.atomic_add(out, _OUT_NDEPTH, wp.float64(ndep))
+    wp.atomic_add(out, _OUT_L1, wp.float64(l1))
+
+
+def launch_align(color, depth, alpha, obs_rgb, obs_depth, exposure, pinhole, out, *, color_weight=1.0,
+                 depth_weight=1.0, alpha_power=3.0, min_alpha=0.0, huber_color=0.05, huber_depth=0.02,
+                 max_depth_step=0.05, stream=None) -> None:
+    """Zero ``out`` (N_OUT,) float64 and accumulate the sums into it (no host read: capturable).
+    color/depth/alpha: a render (H,W); obs_rgb (H,W) vec3, obs_depth (H,W) float m; exposure (6,) float
+    device array (a_rgb, b_rgb); pinhole (fx, fy, cx, cy) of the (H,W) image."""
+    fx, fy, cx, cy = (float(v) for v in pinhole)
+    out.zero_()
+    n_threads = min(_REDUCE_THREADS, max(1, depth.shape[0] * depth.shape[1]))
+    wp.launch(_align_kernel, dim=n_threads, device=out.device, stream=stream,
+              inputs=[color, depth, alpha, obs_rgb, obs_depth, exposure, fx, fy, cx, cy,
+                      float(color_weight), float(depth_weight), float(alpha_power), float(min_alpha),
+                      float(huber_color), float(huber_depth), float(max_depth_step), n_threads, out])
+
+
+def unpack_normal_equations(sums: np.ndarray):
+    """(H (12,12), g (12,), cost, weight_sum, n_color, n_depth, l1) from the N_OUT sums (host float64).
+    Parameter order: [ρ (3), φ (3), a_rgb (3), b_rgb (3)]. weight_sum = Σ A^p and l1 = Σ A^p·(c_w·Σ_c|r_c|
+    + d_w·|r_d|) over every pixel with valid observed depth and A > min_alpha (borders and depth steps
+    included): l1 / weight_sum is the registration's ε."""
+    s = np.asarray(sums, dtype=np.float64)
+    H = np.zeros((12, 12))
+    g = np.zeros(12)
+    H[:6, :6] = s[_OUT_HPP:_OUT_HPP + 36].reshape(6, 6)
+    g[:6] = s[_OUT_GP:_OUT_GP + 6]
+    hpa = s[_OUT_HPA:_OUT_HPA + 18].reshape(3, 6)
+    hpb = s[_OUT_HPB:_OUT_HPB + 18].reshape(3, 6)
+    for ch in range(3):
+        ia, ib = 6 + ch, 9 + ch
+        H[:6, ia] = H[ia, :6] = hpa[ch]
+        H[:6, ib] = H[ib, :6] = hpb[ch]
+        H[ia, ia] = s[_OUT_HAA + ch]
+        H[ia, ib] = H[ib, ia] = s[_OUT_HAB + ch]
+        H[ib, ib] = s[_OUT_HBB + ch]
+        g[ia] = s[_OUT_GA + ch]
+        g[ib] = s[_OUT_GB + ch]
+    return (H, g, float(s[_OUT_COST]), float(s[_OUT_WSUM]), float(s[_OUT_NCOLOR]), float(s[_OUT_NDEPTH]),
+            float(s[_OUT_L1]))
