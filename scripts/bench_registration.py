@@ -2,7 +2,9 @@
 """3DGS submap registration benchmark (LoopSplat issue: a true loop's relative pose within 1 cm / 0.5°,
 ≤ 0.2 s per edge on an H100) in isolation from tracking; writes JSON.
 
-Scene: the synthetic loop scene (lsw.io.synthetic; generated, or reused with --scene DIR). Two submaps
+Scene: the synthetic loop scene (lsw.io.synthetic; generated, or reused with --scene DIR), or any
+sequence with ground truth that lsw reads (--scene DIR, e.g. the 7-Scenes frames with --map-preset tum
+--preset real). Two submaps
 are built from ground-truth poses with the real mapper (lsw.slam.mapping.Mapper, the map preset's
 mapping config, a keyframe every ``mapping.keyframe_every`` frames) and finished like the SLAM system
 does (Submap.finish, descriptors from lsw.slam.loop_detection.PlaceRecognizer):
@@ -306,9 +308,10 @@ def _git_state() -> dict:
     import hashlib
     status = git("status", "--porcelain", "--", "lsw")
     # sha1 of the measured sources, read when the run starts (a copied tree's .git may be stale)
-    sources = {name: hashlib.sha1((REPO / "lsw" / "slam" / name).read_bytes()).hexdigest()
-               for name in ("registration.py", "registration_step.py", "registration_fusion.py")
-               if (REPO / "lsw" / "slam" / name).is_file()}
+    names = ("slam/registration.py", "slam/registration_step.py", "slam/registration_fusion.py",
+             "slam/registration_gn.py", "kernels/dense_align.py", "kernels/rasterize.py")
+    sources = {name: hashlib.sha1((REPO / "lsw" / name).read_bytes()).hexdigest()
+               for name in names if (REPO / "lsw" / name).is_file()}
     return {"commit": git("rev-parse", "HEAD"),
             "dirty_lsw_files": status.splitlines() if status else [],
             "source_sha1": sources}
@@ -371,7 +374,9 @@ def run(args) -> dict:
     # scene
     scene = Path(args.scene) if args.scene else Path(f"/tmp/lsw_synthetic_{args.size}_seed{args.seed}")
     generated, gen_s = False, 0.0
-    if not (scene / "groundtruth.txt").is_file():
+    if not scene.exists() or (scene.is_dir() and not any(scene.iterdir())):
+        # only a missing or empty folder is generated into: any other --scene is a dataset to read
+        # (lsw.io.datasets.open_dataset: e.g. a 7-Scenes or TUM folder), never overwritten
         t0 = time.perf_counter()
         generate_sequence(scene, size=args.size, seed=args.seed, device=device, overwrite=True)
         gen_s, generated = time.perf_counter() - t0, True
@@ -481,8 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--size", default="small", choices=["tiny", "small", "bench"],
                     help="synthetic scene size to generate (default small)")
     ap.add_argument("--scene", default=None,
-                    help="scene folder: reused if it holds a sequence, else generated there "
-                         "(default /tmp/lsw_synthetic_<size>_seed<seed>)")
+                    help="sequence folder: any dataset lsw reads (synthetic, TUM, 7-Scenes, ...); a missing or "
+                         "empty folder gets the synthetic --size scene (default /tmp/lsw_synthetic_<size>_seed<seed>)")
     ap.add_argument("--out", default=None, help="JSON output (default bench_results/registration_<device>.json)")
     ap.add_argument("--config", action="append", default=None, metavar="NAME:key=value,…",
                     help="a registration config to measure (repeatable; default 'default:')")

@@ -5,11 +5,16 @@ For a loop between submaps P and Q (each in its own submap-local frame, see lsw.
 1. ``select_keyframe_pairs``: the top-k (k = 2) keyframe pairs by descriptor cosine similarity
    (distinct keyframes first; nearest poses when a submap has no descriptors).
 2. ``localize_keyframes``: each selected keyframe of P is localised in Q — Q's Gaussians, fixed, are
-   rendered at the keyframe's pose through ``pose_delta`` (T_cw' = se3_exp(δ)·T_cw) and δ plus a
-   per-view exposure (out = exp(a)⊙colour + b, lsw.kernels.exposure) are optimised with Adam on
-   L1 colour + L1 depth — and each selected keyframe of Q is localised in P. All views run in
-   lock step, on the device, with no host round trip inside the loop (the best iterate is kept by a
-   device kernel; the loss is read only at ``check_every`` intervals, or once at the end).
+   rendered at the keyframe's pose (T_cw' = se3_exp(δ)·T_cw) and δ plus a per-view exposure
+   (out = exp(a)⊙colour + b, lsw.kernels.exposure) are fitted to the keyframe's colour and depth —
+   and each selected keyframe of Q is localised in P. ``method="gauss_newton"`` (default,
+   lsw.slam.registration_gn): Levenberg–Marquardt on the dense-alignment normal equations of the
+   render, coarse to fine, with a Huber cost close to the L1 loss (3× faster than Adam on an H100
+   and as accurate on the benchmarks: README "Registration benchmark"). ``method="adam"``: the
+   paper's Adam on L1 colour + L1 depth through the rasteriser's adjoint; all views in lock step on
+   the device with no host round trip inside the loop (the best iterate is kept by a device kernel;
+   the loss is read only at ``check_every`` intervals, or once at the end). Both report ε, the
+   weight-normalised L1 loss at the final pose.
 3. ``fuse_estimates``: T_P→Q from each view (T_i^q · T_i⁻¹, or the inverse for a Q→P view), rotation
    by weighted chordal L2 averaging (weights 1/ε), translation by the weighted mean.
 4. ``information_matrix``: Σ GᵀG over Gaussian-centre correspondences (Open3D's

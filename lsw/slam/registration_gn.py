@@ -258,14 +258,13 @@ def localize_views_gn(views, cfg, device) -> list:
     device = wp.get_device(device)
     n_params = 12 if cfg.optimize_exposure else 6
     states = [_View(v, cfg, device, n_params) for v in views]
-    widths = {st.depth.shape[1] for st in states}
-    if len(widths) > 1:
-        raise ValueError(f"registration: keyframe images of different widths {sorted(widths)}")
-    factors = pyramid_factors(widths.pop(), cfg.gn_levels, cfg.gn_min_width) if states else []
-    for factor in factors:
-        for st in states:
-            if not st.failed:
-                st.start_level(factor)
+    factors = [pyramid_factors(st.depth.shape[1], cfg.gn_levels, cfg.gn_min_width) for st in states]
+    n_levels = max((len(f) for f in factors), default=0)
+    for level in range(n_levels):          # aligned at the finest level (a narrower image has fewer)
+        for st, fs in zip(states, factors):
+            k = level - (n_levels - len(fs))
+            if k >= 0 and not st.failed:
+                st.start_level(fs[k])
         while True:
             launched = [st for st in states if st.active and not st.failed and st.propose()]
             if not launched:
@@ -277,7 +276,7 @@ def localize_views_gn(views, cfg, device) -> list:
     results = []
     for st in states:
         st.graph = None
-        if st.failed or not factors:
+        if st.failed:
             results.append((invert_pose(st.T_cw_init), float("inf"), st.evaluations, np.zeros(6)))
         else:   # the finest level is the view's own image: cur[3] is ε at the final pose
             results.append((invert_pose(st.T_cw), float(st.cur[3]), st.evaluations, st.expo))
