@@ -393,6 +393,11 @@ def run(args) -> dict:
     gt = ds.gt_poses
     if gt is None:
         raise ValueError(f"{scene}: the dataset has no ground-truth poses")
+    from lsw.geometry import project_to_so3
+    gt = np.array(gt, dtype=np.float64)   # real datasets store rounded rotations: the mapper needs rigid poses
+    for T in gt:
+        if np.all(np.isfinite(T)):
+            T[:3, :3] = project_to_so3(T[:3, :3])
 
     # map config and the front end's pieces (preprocess, mapper), no tracking, no loop closer
     overrides = list(args.overrides or [])
