@@ -432,6 +432,8 @@ def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, 
         assert np.allclose(r.T_PQ, e.T_PQ, atol=1e-5) and abs(r.residual - e.residual) < 1e-6, name
     assert ([x["iterations"] for x in runs["overflow"].estimates]
             > [x["iterations"] for x in e.estimates])          # the redone evaluations are counted
+    one = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", gn_iterations=1), device=device)
+    assert [x["iterations"] for x in one.estimates] == [1] * len(one.estimates)   # 64 px wide: one level
 
 
 def test_plateau_update_drops_rate_then_stops():

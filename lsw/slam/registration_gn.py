@@ -126,6 +126,7 @@ class _View:
             self.failed = True
             return
         self.cur, self.lam, self.left = cur, float(self.cfg.gn_damping), int(self.cfg.gn_iterations) - 1
+        self.active = self.left > 0
         if self.use_capacity:
             self.renderer.set_capacity(_capacity_for(self._count))
 
