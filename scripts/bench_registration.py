@@ -308,8 +308,9 @@ def _git_state() -> dict:
     import hashlib
     status = git("status", "--porcelain", "--", "lsw")
     # sha1 of the measured sources, read when the run starts (a copied tree's .git may be stale)
-    names = ("slam/registration.py", "slam/registration_step.py", "slam/registration_fusion.py",
-             "slam/registration_gn.py", "kernels/dense_align.py", "kernels/rasterize.py")
+    names = ("slam/registration.py", "slam/registration_adam.py", "slam/registration_step.py",
+             "slam/registration_fusion.py", "slam/registration_gn.py", "kernels/dense_align.py",
+             "kernels/rasterize.py")
     sources = {name: hashlib.sha1((REPO / "lsw" / name).read_bytes()).hexdigest()
                for name in names if (REPO / "lsw" / name).is_file()}
     return {"commit": git("rev-parse", "HEAD"),
