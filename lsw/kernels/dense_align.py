@@ -31,6 +31,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 _REDUCE_THREADS = 1024      # grid-stride threads; each sums a strided subset of the pixels
+mat36 = wp.types.matrix(shape=(3, 6), dtype=float)
 N_OUT = 98                  # outputs: see _OUT_* below
 _OUT_HPP, _OUT_GP, _OUT_HPA, _OUT_HPB = 0, 36, 42, 60
 _OUT_HAA, _OUT_HAB, _OUT_HBB, _OUT_GA, _OUT_GB = 78, 81, 84, 87, 90
@@ -77,12 +78,8 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
     n = h * w
     Hpp = wp.spatial_matrix()
     gp = wp.spatial_vector()
-    hpa0 = wp.spatial_vector()
-    hpa1 = wp.spatial_vector()
-    hpa2 = wp.spatial_vector()
-    hpb0 = wp.spatial_vector()
-    hpb1 = wp.spatial_vector()
-    hpb2 = wp.spatial_vector()
+    hpa = mat36()         # row c: Σ w·∂r_c/∂a_c·∂r_c/∂δ (pose × exposure gain of channel c)
+    hpb = mat36()         # row c: Σ w·∂r_c/∂δ (pose × exposure offset of channel c)
     haa = wp.vec3()
     hab = wp.vec3()
     hbb = wp.vec3()
@@ -132,17 +129,10 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
                 ka = gain[ch] * c[ch]
                 Hpp += wr * wp.outer(J, J)
                 gp += (wr * r) * J
-                if ch == 0:
-                    hpa0 += (wr * ka) * J
-                    hpb0 += wr * J
-                elif ch == 1:
-                    hpa1 += (wr * ka) * J
-                    hpb1 += wr * J
-                else:
-                    hpa2 += (wr * ka) * J
-                    hpb2 += wr * J
                 e = wp.vec3(0.0)
                 e[ch] = wr
+                hpa += wp.outer(ka * e, J)
+                hpb += wp.outer(e, J)
                 haa += (ka * ka) * e
                 hab += ka * e
                 hbb += e
@@ -168,13 +158,10 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
         for c6 in range(6):
             wp.atomic_add(out, _OUT_HPP + r6 * 6 + c6, wp.float64(Hpp[r6, c6]))
         wp.atomic_add(out, _OUT_GP + r6, wp.float64(gp[r6]))
-        wp.atomic_add(out, _OUT_HPA + r6, wp.float64(hpa0[r6]))
-        wp.atomic_add(out, _OUT_HPA + 6 + r6, wp.float64(hpa1[r6]))
-        wp.atomic_add(out, _OUT_HPA + 12 + r6, wp.float64(hpa2[r6]))
-        wp.atomic_add(out, _OUT_HPB + r6, wp.float64(hpb0[r6]))
-        wp.atomic_add(out, _OUT_HPB + 6 + r6, wp.float64(hpb1[r6]))
-        wp.atomic_add(out, _OUT_HPB + 12 + r6, wp.float64(hpb2[r6]))
     for ch in range(3):
+        for r6 in range(6):
+            wp.atomic_add(out, _OUT_HPA + ch * 6 + r6, wp.float64(hpa[ch, r6]))
+            wp.atomic_add(out, _OUT_HPB + ch * 6 + r6, wp.float64(hpb[ch, r6]))
         wp.atomic_add(out, _OUT_HAA + ch, wp.float64(haa[ch]))
         wp.atomic_add(out, _OUT_HAB + ch, wp.float64(hab[ch]))
         wp.atomic_add(out, _OUT_HBB + ch, wp.float64(hbb[ch]))

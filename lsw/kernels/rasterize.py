@@ -127,6 +127,13 @@ def _check_pose_delta(pose_delta, device):
         raise ValueError(f"pose_delta: on device {pose_delta.device}, Gaussians are on {device}")
 
 
+def _checked_capacity(capacity) -> int | None:
+    """``capacity`` as an int (None stays None); ValueError unless it is a positive integer."""
+    if capacity is not None and (int(capacity) != capacity or capacity <= 0):
+        raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
+    return int(capacity) if capacity is not None else None
+
+
 class Renderer:
     """Reusable renderer for one device. ``check_inputs``: raise ValueError if a parameter (or pose_delta) is
     non-finite; the check is fused into the projection kernel and read back with the intersection count, so
@@ -150,9 +157,7 @@ class Renderer:
 
     def __init__(self, device=None, check_inputs: bool = True, tile_major: bool | None = None,
                  capacity: int | None = None, staged: bool = True, rank_keys: bool | None = None):
-        if capacity is not None and (int(capacity) != capacity or capacity <= 0):
-            raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
-        self.capacity = int(capacity) if capacity is not None else None
+        self.capacity = _checked_capacity(capacity)
         self.rank_keys = rank_keys
         self.device = wp.get_device(device)
         self.check_inputs = check_inputs
@@ -387,9 +392,7 @@ class Renderer:
     def set_capacity(self, capacity: int | None) -> None:
         """Switch to the fixed-capacity mode with ``capacity`` intersections (see the class docstring), or
         back to the default exact-count mode (None). Buffers only grow."""
-        if capacity is not None and (int(capacity) != capacity or capacity <= 0):
-            raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
-        self.capacity = int(capacity) if capacity is not None else None
+        self.capacity = _checked_capacity(capacity)
         if self.capacity:
             self._grow_m(self.capacity)
 

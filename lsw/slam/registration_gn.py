@@ -64,7 +64,8 @@ class _View:
         self.rgb, self.depth = checked_view_images(view)
         self.n_valid = int((self.depth > 0).sum())
         self.T_cw_init = invert_pose(np.asarray(view.c2w_init, dtype=np.float64))
-        self.T_cw = self.T_cw_init.copy()
+        self.T_level = self.T_cw_init.copy()   # the pose is exp(delta)·T_level (see T_cw)
+        self.delta = np.zeros(6)
         self.expo = np.zeros(6)
         self.evaluations = 0
         self.failed = self.n_valid == 0
@@ -83,6 +84,11 @@ class _View:
         self.expo_dev = wp.zeros(6, dtype=float, device=device)
         self.delta_host = wp.zeros(6, dtype=float, device="cpu", pinned=cuda)
         self.expo_host = wp.zeros(6, dtype=float, device="cpu", pinned=cuda)
+
+    @property
+    def T_cw(self) -> np.ndarray:
+        """The current pose (4,4) world → camera: exp(delta)·T_level."""
+        return se3_exp(self.delta) @ self.T_level
 
     def _scope(self):
         import warp as wp  # noqa: PLC0415
@@ -108,9 +114,8 @@ class _View:
         self.pinhole = (fx / factor, fy / factor, (cx + 0.5) / factor - 0.5, (cy + 0.5) / factor - 0.5)
         h, w = depth.shape
         self.level_valid = int((depth > 0).sum())
-        self.T_level = self.T_cw.copy()
+        self.T_level, self.delta = self.T_cw, np.zeros(6)
         self.camera = Camera(*self.pinhole, w, h, self.T_level)
-        self.delta = np.zeros(6)
         self.graph = None
         self.eager_capacity_evals = 0
         d = self.device
@@ -215,8 +220,7 @@ class _View:
                     self.active = False
                     return False
         self.step = step
-        self.T_new = se3_exp(step[:6]) @ self.T_cw
-        self.delta_new = se3_log(self.T_new @ invert_pose(self.T_level))
+        self.delta_new = se3_log(se3_exp(step[:6]) @ self.T_cw @ invert_pose(self.T_level))
         self.expo_new = self.expo.copy()
         self.expo_new[:self.n_params - 6] += step[6:]
         self.launch(self.delta_new, self.expo_new)
@@ -236,7 +240,7 @@ class _View:
                       "none" if new is None else f"{new[2]:.6g}", np.linalg.norm(self.step[:3]),
                       np.linalg.norm(self.step[3:6]), self.lam)
         if new is not None and new[2] <= c0:
-            self.T_cw, self.delta, self.expo, self.cur = self.T_new, self.delta_new, self.expo_new, new
+            self.delta, self.expo, self.cur = self.delta_new, self.expo_new, new
             self.lam = max(self.lam * 0.25, 1e-9)
             if np.linalg.norm(self.step[:3]) < self.cfg.gn_tol and np.linalg.norm(self.step[3:6]) < self.cfg.gn_tol:
                 self.active = False
