@@ -41,12 +41,12 @@ def main(argv=None) -> int:
     wp.init()
     from bench_kernels import make_scene
     from lsw.geometry import invert_pose, make_pose, se3_exp, so3_exp
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians, render
-    from lsw.slam.mapping import Mapper
+    from lsw.slam.frontend.mapping import Mapper
     from lsw.slam.submap import Submap
-    from lsw.slam.tracking import Tracker
+    from lsw.slam.frontend.tracking import Tracker
 
     device = wp.get_device(args.device)
     w, h = (int(x) for x in args.size.lower().split("x"))

@@ -7,7 +7,7 @@
 Each case runs in its own subprocess (so ru_maxrss is that case's peak resident memory): read the file,
 optimise ``--repeat`` times (seconds = the fastest optimisation, file reading excluded and reported apart),
 then once more under tracemalloc (peak Python/NumPy heap). The objective is χ² = Σ eᵀΩe (no ½) in the θ
-convention (see lsw.slam.pgo) and is compared with the best θ reference of ../shared/data/g2o/SOURCES.md.
+convention (see lsw.slam.pgo.solver) and is compared with the best θ reference of ../shared/data/g2o/SOURCES.md.
 Targets: objective ≤ (1 + 1e-3) × reference; sphere2500 in ≤ 1 s and ≤ 0.5 GB.
 """
 from __future__ import annotations
@@ -35,8 +35,8 @@ CASES = {
 
 def run_case(name: str, data: Path, repeat: int) -> dict:
     sys.path.insert(0, str(REPO))
-    from lsw.io.g2o import read_g2o
-    from lsw.slam.pgo import optimize_pose_graph, pose_graph_objective
+    from lsw.slam.pgo.g2o import read_g2o
+    from lsw.slam.pgo.solver import optimize_pose_graph, pose_graph_objective
 
     init, ref = CASES[name]
     t0 = time.perf_counter()

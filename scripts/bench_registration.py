@@ -5,9 +5,9 @@
 Scene: the synthetic loop scene (lsw.io.synthetic; generated, or reused with --scene DIR), or any
 sequence with ground truth that lsw reads (--scene DIR, e.g. the 7-Scenes frames with --map-preset tum
 --preset real). Two submaps
-are built from ground-truth poses with the real mapper (lsw.slam.mapping.Mapper, the map preset's
+are built from ground-truth poses with the real mapper (lsw.slam.frontend.mapping.Mapper, the map preset's
 mapping config, a keyframe every ``mapping.keyframe_every`` frames) and finished like the SLAM system
-does (Submap.finish, descriptors from lsw.slam.loop_detection.PlaceRecognizer):
+does (Submap.finish, descriptors from lsw.slam.loop.detection.PlaceRecognizer):
 
   * Q: the first --keyframes keyframes of the trajectory (frames 0, e, 2e, …), in the world frame;
   * P: as many keyframes (same spacing) starting after the first third of the sequence and at least
@@ -17,7 +17,7 @@ does (Submap.finish, descriptors from lsw.slam.loop_detection.PlaceRecognizer):
     through the centroid of P's camera centres followed by a translation of --perturb-cm in a seeded
     random direction. (--keyframes is reduced when the sequence is too short for both windows.)
 
-So the truth is T_PQ* = T_err⁻¹ (x_Q = T_PQ x_P, lsw.slam.registration) and the initial guess is the
+So the truth is T_PQ* = T_err⁻¹ (x_Q = T_PQ x_P, lsw.slam.loop.registration.register) and the initial guess is the
 identity (both T_correction = I: "odometry says the frames agree"). Errors of an estimate T: rotation
 angle of T_err·T; translation ‖t − t*‖ (the T_PQ translation difference, as scripts/eval_loop_closure.py
 reports it); also the mean displacement of P's keyframe camera centres (``t_err_cm_at_cameras``).
@@ -100,7 +100,7 @@ def make_registration_config(preset: str, overrides: dict, spec: str = ""):
     """RegistrationConfig.preset(preset, **overrides) with the overrides checked against the fields of
     the RegistrationConfig this lsw has (so new fields pass through) and ints widened to floats (and 0/1
     to bools) where the field's preset value has that type."""
-    from lsw.slam.registration import RegistrationConfig
+    from lsw.slam.loop.registration.register import RegistrationConfig
 
     base = RegistrationConfig.preset(preset)
     if dataclasses.is_dataclass(base):
@@ -230,7 +230,7 @@ def run_one(P, Q, intr, cfg, device, T_true, centres_P, frames_P, frames_Q) -> d
     """One registration, timed with the device synchronised on both ends."""
     import warp as wp
 
-    from lsw.slam.registration import register_submaps
+    from lsw.slam.loop.registration.register import register_submaps
 
     wp.synchronize_device(device)
     t0 = time.perf_counter()
@@ -354,10 +354,10 @@ def run(args) -> dict:
     wp.init()
 
     from lsw.geometry import invert_pose
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence
-    from lsw.slam.loop_detection import PlaceRecognizer
+    from lsw.slam.loop.detection import PlaceRecognizer
     from lsw.slam.system import SLAM
 
     # configs first: a typo fails before minutes of mapping
@@ -524,7 +524,7 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else REPO / "bench_results" / f"registration_{result['device_tag']}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     from lsw.io.atomic import atomic_write_text
-    from lsw.report import jsonable
+    from lsw.eval.report import jsonable
 
     atomic_write_text(out, json.dumps(jsonable(result), indent=1, allow_nan=False) + "\n")
     print_table(result)

@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     wp.init()
     from lsw.cli.run import run_slam
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
 
     overrides = ["loop.enabled=false", f"run.downscale={args.downscale}"] + list(args.overrides)

@@ -49,10 +49,10 @@ def submap_drift(slam, gts) -> dict:
 def run(args) -> dict:
     import warp as wp
 
-    import lsw.slam.registration as registration
+    import lsw.slam.loop.registration.register as registration
     from lsw.cli.run import run_slam
     from lsw.geometry import invert_pose, rotation_angle_deg
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence
 

@@ -37,7 +37,7 @@ def scene(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def setup(scene):
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     return load_config("synthetic", overrides=LOOP), open_dataset(scene)
 

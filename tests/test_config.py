@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from lsw.io.config import PRESET_DIR, apply_overrides, load_config
+from lsw.config import PRESET_DIR, apply_overrides, load_config
 
 
 @pytest.mark.parametrize("name", ["base", "tum", "replica", "scannet", "scannetpp", "synthetic", "demo"])

@@ -30,7 +30,7 @@ def scene(tmp_path_factory):
 
 
 def run_api(scene, overrides=()):
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.slam.system import SLAM
     cfg = load_config("synthetic", overrides=LOOP + list(overrides))

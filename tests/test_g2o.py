@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from lsw.geometry import se3_exp
-from lsw.io.g2o import format_g2o, read_g2o, write_g2o
-from lsw.slam.pose_graph import Edge, PoseGraph
+from lsw.slam.pgo.g2o import format_g2o, read_g2o, write_g2o
+from lsw.slam.pgo.graph import Edge, PoseGraph
 
 INFO21 = "1 0 0 0 0 0 2 0 0 0 0 3 0 0 0 40 0 0 50 0 60"
 
@@ -126,7 +126,7 @@ def test_cli_pgo(shared_dir, tmp_path, capsys):
     assert "theta convention" in text and "iterations" in text
     g = read_g2o(out)
     assert g.num_nodes == 9 and len(g.edges) == 11
-    from lsw.slam.pgo import pose_graph_objective
+    from lsw.slam.pgo.solver import pose_graph_objective
     assert pose_graph_objective(g) <= 18.616 * (1 + 1e-3)
 
     bad = _write(tmp_path, V0 + f"EDGE_SE3:QUAT 0 5 1 0 0 0 0 0 1 {INFO21}\n", "bad.g2o")

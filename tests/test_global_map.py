@@ -6,7 +6,7 @@ import pytest
 
 from lsw.geometry import make_pose, quat_to_rotmat, so3_exp
 from lsw.io.types import Intrinsics
-from lsw.slam.global_map import extract_mesh, map_loss, merge_submaps, refine_global_map, write_global_map
+from lsw.eval.global_map import extract_mesh, map_loss, merge_submaps, refine_global_map, write_global_map
 from lsw.slam.submap import Submap
 
 INTR = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
@@ -92,7 +92,7 @@ def test_extract_mesh_of_a_plane(device):
 
 
 def test_refine_global_map_lowers_the_loss(device, rng):
-    from lsw.slam.global_map import render_views, to_device
+    from lsw.eval.global_map import render_views, to_device
     truth = _plane(z=2.0, half=1.5, step=0.05)
     kfs = []
     g_true = to_device(truth, device)
@@ -102,7 +102,7 @@ def test_refine_global_map_lowers_the_loss(device, rng):
     start = {k: v.copy() for k, v in truth.items()}
     start["colors"] = np.clip(start["colors"] + rng.normal(0, 0.15, start["colors"].shape), 0, 1).astype(np.float32)
     start["means"][:, 2] += rng.normal(0, 0.01, len(start["means"])).astype(np.float32)
-    from lsw.io.config import MappingConfig
+    from lsw.config import MappingConfig
     cfg = MappingConfig(lr_colors=0.01)
     before = map_loss(start, kfs, INTR, device, cfg)
     hist = []

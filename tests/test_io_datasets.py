@@ -545,7 +545,7 @@ def test_import_is_light():
     import subprocess
     import sys
 
-    code = ("import sys, lsw.io, lsw.io.datasets, lsw.io.types, lsw.metrics, lsw.io.trajectory, lsw.io.ply;"
+    code = ("import sys, lsw.io, lsw.io.datasets, lsw.io.types, lsw.eval.metrics, lsw.io.trajectory, lsw.io.ply;"
             "print(','.join(m for m in ('cv2', 'trimesh', 'yaml', 'skimage') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""

@@ -9,7 +9,7 @@ import pytest
 import warp as wp
 
 from lsw.geometry import invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.loop_closure import LoopCloser, LoopClosureConfig, apply_correction, world_means
+from lsw.slam.loop.closer import LoopCloser, LoopClosureConfig, apply_correction, world_means
 from lsw.slam.submap import Submap
 
 cv2 = pytest.importorskip("cv2")
@@ -17,9 +17,9 @@ cv2 = pytest.importorskip("cv2")
 
 def _pgo_or_skip():
     try:
-        from lsw.slam.pgo import optimize_pose_graph
-    except ImportError as exc:  # pragma: no cover - only while lsw.slam.pgo is being written
-        pytest.skip(f"lsw.slam.pgo is not available yet ({exc})")
+        from lsw.slam.pgo.solver import optimize_pose_graph
+    except ImportError as exc:  # pragma: no cover - only while lsw.slam.pgo.solver is being written
+        pytest.skip(f"lsw.slam.pgo.solver is not available yet ({exc})")
     return optimize_pose_graph
 
 
@@ -164,7 +164,7 @@ def make_chain(n_revisit_segments=(0,), step=None, seed=0):
 
 def kabsch_register(calls):
     """Stub registration: Kabsch on the Gaussians shared by P and Q (same GT point ids)."""
-    from lsw.slam.registration import information_matrix
+    from lsw.slam.loop.registration.register import information_matrix
 
     def register(P, Q, intrinsics, config):
         calls.append((P.id, Q.id))
@@ -292,7 +292,7 @@ def test_false_visual_candidate_rejected_by_overlap():
 
 
 def test_disabled_and_config_plumbing():
-    from lsw.io.config import Config
+    from lsw.config import Config
 
     cfg = Config()
     assert isinstance(cfg.loop.closure, LoopClosureConfig)

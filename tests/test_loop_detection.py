@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lsw.slam.loop_closure import LoopClosureConfig
-from lsw.slam.loop_detection import (PlaceRecognizer, build_vocabulary, cross_similarity_score,
+from lsw.slam.loop.closer import LoopClosureConfig
+from lsw.slam.loop.detection import (PlaceRecognizer, build_vocabulary, cross_similarity_score,
                                      overlap_ratio, select_candidates, self_similarity_score,
                                      thumbnail_descriptor, top_k_pairs)
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lsw.geometry import make_pose, se3_exp, so3_exp
-from lsw.metrics import (associate, ate, ate_tum_files, depth_l1, psnr, reconstruction_metrics, rpe, sample_mesh_points, ssim,
+from lsw.eval.metrics import (associate, ate, ate_tum_files, depth_l1, psnr, reconstruction_metrics, rpe, sample_mesh_points, ssim,
                          umeyama_alignment)
 
 

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from lsw.geometry import invert_pose, se3_exp, so3_exp, so3_log
-from lsw.io.g2o import read_g2o
-from lsw.slam import pgo
-from lsw.slam.pgo import optimize_pose_graph, pose_graph_objective
-from lsw.slam.pgo_init import chordal_initialization, spanning_tree_initialization
-from lsw.slam.pose_graph import Edge, PoseGraph
+from lsw.slam.pgo.g2o import read_g2o
+from lsw.slam.pgo import solver as pgo
+from lsw.slam.pgo.solver import optimize_pose_graph, pose_graph_objective
+from lsw.slam.pgo.initialisation import chordal_initialization, spanning_tree_initialization
+from lsw.slam.pgo.graph import Edge, PoseGraph
 
 # SOURCES.md: best reference χ² per convention (θ, g2o)
 REFERENCE = {

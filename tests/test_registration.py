@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.registration import (RegistrationConfig, fuse_estimates, information_matrix,
+from lsw.slam.loop.registration.register import (RegistrationConfig, fuse_estimates, information_matrix,
                                    select_keyframe_pairs)
 
 
@@ -313,7 +313,7 @@ def _loop_pair(device, T_PQ):
 @pytest.mark.parametrize("method", ["gauss_newton", "adam"])
 def test_register_submaps_recovers_known_transform(device, method):
     from lsw.io.types import Intrinsics
-    from lsw.slam.registration import register_submaps
+    from lsw.slam.loop.registration.register import register_submaps
 
     T_PQ = make_pose(so3_exp(np.radians([1.5, -2.0, 1.0])), [0.03, -0.02, 0.025])   # 4.4 cm, 2.7°
     P, Q = _loop_pair(device, T_PQ)
@@ -343,7 +343,7 @@ def test_register_submaps_recovers_known_transform(device, method):
 
 def test_register_submaps_rejects_unrelated_keyframes(device, rng, caplog):
     from lsw.io.types import Intrinsics
-    from lsw.slam.registration import localize_keyframe, register_submaps
+    from lsw.slam.loop.registration.register import localize_keyframe, register_submaps
 
     P, Q = _loop_pair(device, np.eye(4))
     P.keyframe_rgb = [rng.random(im.shape).astype(np.float32) for im in P.keyframe_rgb]   # another place
@@ -376,9 +376,9 @@ def _mode_pair(device):
 
 
 def test_registration_capacity_and_graph_modes_match_eager(device):
-    """The fixed-capacity loop (lsw.slam.registration_step) runs the same iterations as the eager one;
+    """The fixed-capacity loop (lsw.slam.loop.registration.adam_step) runs the same iterations as the eager one;
     the captured one (APIC on the CPU, CUDA graphs on a GPU) agrees to float rounding."""
-    from lsw.slam.registration import register_submaps
+    from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {}
     for mode in ("eager", "capacity", "graph"):
@@ -396,8 +396,8 @@ def test_registration_capacity_and_graph_modes_match_eager(device):
 def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, caplog):
     import logging
 
-    import lsw.slam.registration_step as step
-    from lsw.slam.registration import register_submaps
+    import lsw.slam.loop.registration.adam_step as step
+    from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, _ = _mode_pair(device)
     cfg = dict(iterations=20, check_every=10, method="adam")
     eager = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="eager", **cfg),
@@ -405,7 +405,7 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
     monkeypatch.setattr(step, "_CAPACITY_FACTOR", 0.01)     # far too small: every view overflows
     monkeypatch.setattr(step, "_CAPACITY_HEADROOM", 16)
     monkeypatch.setattr(step, "_CAPACITY_STEP", 16)
-    with caplog.at_level(logging.INFO, logger="lsw.slam.registration"):
+    with caplog.at_level(logging.INFO, logger="lsw.slam.loop.registration.register"):
         res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity", **cfg),
                                device=device)
     assert "overflowed the fixed render capacity" in caplog.text
@@ -415,8 +415,8 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
 def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, monkeypatch):
     """Fixed-capacity renders (the CUDA default, here on the CPU) give the eager results; a capacity that
     is far too small is raised and the overflowed evaluations are redone."""
-    import lsw.slam.registration_gn as gn
-    from lsw.slam.registration import register_submaps
+    import lsw.slam.loop.registration.gauss_newton as gn
+    from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {mode: register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode=mode), device=device)
             for mode in ("eager", "capacity")}
@@ -439,7 +439,7 @@ def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, 
 def test_plateau_update_drops_rate_then_stops():
     import types as _types
 
-    from lsw.slam.registration import plateau_update
+    from lsw.slam.loop.registration.register import plateau_update
     cfg = RegistrationConfig(early_stop_rel=0.01, plateau_lr_factor=0.1)
     st = _types.SimpleNamespace(last_check=np.inf, lr_scale=1.0)
     assert not plateau_update(st, 1.0, cfg)            # first check: nothing to compare with
@@ -454,7 +454,7 @@ def test_plateau_update_drops_rate_then_stops():
 
 
 def test_registration_rejects_bad_mode(device):
-    from lsw.slam.registration import localize_keyframes
+    from lsw.slam.loop.registration.register import localize_keyframes
     with pytest.raises(ValueError, match="mode"):
         localize_keyframes([], RegistrationConfig(mode="fast", method="adam"), device=device)
     with pytest.raises(ValueError, match="lr_decay"):
@@ -495,7 +495,7 @@ def test_dense_align_gradient_matches_finite_differences(device):
     H, grad, cost, wsum, n_color, n_depth, l1 = evaluate(T_base, expo)
     assert n_color > 0.8 * (_W - 2) * (_H - 2) and n_depth > 0.5 * n_color and wsum > 0
     # the L1 sums give the registration's ε exactly as the host-side render_residual computes it
-    from lsw.slam.registration import render_residual
+    from lsw.slam.loop.registration.register import render_residual
     out = renderer(G, Camera(*pin, _W, _H, T_base))
     eps = render_residual(out.color.numpy(), out.depth.numpy(), out.alpha.numpy(), rgb, depth,
                           int((depth > 0).sum()), expo, RegistrationConfig())
@@ -512,7 +512,7 @@ def test_dense_align_gradient_matches_finite_differences(device):
 
 
 def test_pyramid_factors():
-    from lsw.slam.registration_gn import pyramid_factors
+    from lsw.slam.loop.registration.gauss_newton import pyramid_factors
     assert pyramid_factors(320, 3, 40) == [4, 2, 1]
     assert pyramid_factors(64, 3, 40) == [1]
     assert pyramid_factors(160, 1, 40) == [1]
@@ -538,7 +538,7 @@ def test_downscale_depth_block_mean_and_edges():
 
 
 def test_auto_image_downscale_and_cached_centre_tree(rng):
-    from lsw.slam.registration import _downscale_factor, information_matrix
+    from lsw.slam.loop.registration.register import _downscale_factor, information_matrix
     from lsw.slam.submap import Submap
     cfg = RegistrationConfig()
     assert [_downscale_factor(cfg, w) for w in (64, 320, 321, 640, 1200)] == [1, 1, 2, 2, 4]

@@ -18,7 +18,7 @@ def tiny_run(tmp_path_factory):
     pytest.importorskip("lsw.kernels.rasterize")
     synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.cli.run import _prepare_out, run_slam
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     root = tmp_path_factory.mktemp("report")
     scene = synth.generate_sequence(root / "scene", size="tiny", seed=0)
@@ -39,7 +39,7 @@ def _check_self_contained(text: str):
 
 
 def test_report_with_slam_object(tiny_run):
-    from lsw.report import write_report
+    from lsw.eval.report import write_report
     scene, out, slam, gts = tiny_run
     p = write_report(out, slam=slam, gt_c2w=gts)
     text = p.read_text()
@@ -63,8 +63,8 @@ def test_report_with_slam_object(tiny_run):
 
 
 def test_report_from_files_with_loop_edges(tiny_run, tmp_path):
-    from lsw.report import loop_info_from_slam, update_metrics, write_report
-    from lsw.slam.loop_closure import LoopCandidate, LoopClosureReport, LoopEdgeRecord
+    from lsw.eval.report import loop_info_from_slam, update_metrics, write_report
+    from lsw.slam.loop.closer import LoopCandidate, LoopClosureReport, LoopEdgeRecord
     _, out, _, _ = tiny_run
     d = tmp_path / "copy"
     d.mkdir()

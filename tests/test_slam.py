@@ -9,8 +9,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from lsw.geometry import make_pose, so3_exp
-from lsw.io.config import load_config
-from lsw.slam.mapping import backproject, expansion_candidates, sample_new_gaussians
+from lsw.config import load_config
+from lsw.slam.frontend.mapping import backproject, expansion_candidates, sample_new_gaussians
 from lsw.slam.submap import Submap, downscale_depth, should_start_new_submap
 
 
@@ -131,7 +131,7 @@ def test_short_slam_run_writes_outputs(tmp_path, device):
 
 
 class _FakeCloser:
-    """Stands in for lsw.slam.loop_closure.LoopCloser: corrects submap 0 by a fixed transform."""
+    """Stands in for lsw.slam.loop.closer.LoopCloser: corrects submap 0 by a fixed transform."""
 
     def __init__(self, T):
         self.T, self.seen = T, []
@@ -144,7 +144,7 @@ class _FakeCloser:
 def test_loop_closer_hook_applies_corrections(tmp_path, device):
     pytest.importorskip("lsw.kernels.rasterize")
     synth = pytest.importorskip("lsw.io.synthetic")
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.slam.system import SLAM
     ds = open_dataset(synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0), max_frames=6)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.tracking import constant_motion, inlier_mask
+from lsw.slam.frontend.tracking import constant_motion, inlier_mask
 
 
 def test_constant_motion_extrapolates_one_step():
@@ -53,10 +53,10 @@ def _scene(rng, n=2500):
 def test_tracking_recovers_small_perturbation(device, rng):
     wp = pytest.importorskip("warp")
     kernels = pytest.importorskip("lsw.kernels.rasterize")
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Gaussians
-    from lsw.slam.tracking import Tracker
+    from lsw.slam.frontend.tracking import Tracker
 
     params = _scene(rng)
     g = Gaussians.from_numpy(**params, device=device)
@@ -86,7 +86,7 @@ def test_rgbd_odometry_on_real_frames(shared_dir):
     """The re-initialisation odometry (OpenCV 5 cv2.Odometry) on two real 7-Scenes frames 5 apart."""
     pytest.importorskip("cv2")
     from lsw.io.datasets import open_dataset
-    from lsw.slam.tracking import rgbd_odometry
+    from lsw.slam.frontend.tracking import rgbd_odometry
     root = shared_dir / "data" / "7scenes-redkitchen-150-199"
     if not root.is_dir():
         pytest.skip("7-Scenes frames not present")
@@ -107,11 +107,11 @@ def test_bad_init_triggers_odometry_reinit(device, rng):
     stays finite and ends nearer the truth than the bad initial guess."""
     pytest.importorskip("cv2")
     pytest.importorskip("lsw.kernels.rasterize")
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
     from lsw.kernels.rasterize import render
-    from lsw.slam.tracking import Tracker
+    from lsw.slam.frontend.tracking import Tracker
 
     g = Gaussians.from_numpy(**_scene(rng), device=device)
     intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
@@ -145,11 +145,11 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     render_mod = pytest.importorskip("lsw.kernels.rasterize")
     # one host thread per CPU render (a captured render always uses one): the same summation order
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
     from lsw.kernels.rasterize import render
-    from lsw.slam.tracking import Tracker
+    from lsw.slam.frontend.tracking import Tracker
 
     g = Gaussians.from_numpy(**_scene(rng), device=device, requires_grad=True)
     intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
@@ -210,11 +210,11 @@ def test_mapping_capacity_mode_matches_eager(device, rng, monkeypatch):
     keyframes."""
     render_mod = pytest.importorskip("lsw.kernels.rasterize")
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)   # as a captured render: one host thread
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
     from lsw.kernels.rasterize import render
-    from lsw.slam.mapping import Mapper
+    from lsw.slam.frontend.mapping import Mapper
     from lsw.slam.submap import Submap
 
     params = _scene(rng)
@@ -259,11 +259,11 @@ def test_camera_frame_copy_renders_like_world_frame(device, rng):
     """The tracker renders camera-frame copies of the Gaussians (μ' = Rμ + t, q' = q_R ⊗ q; padding rows
     behind the camera) with the identity camera: same image as the world-frame Gaussians at T_cw."""
     pytest.importorskip("lsw.kernels.rasterize")
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
     from lsw.kernels.rasterize import render
-    from lsw.slam.tracking_step import TrackingStep
+    from lsw.slam.frontend.tracking_step import TrackingStep
 
     p = _scene(rng)
     k = len(p["means"])

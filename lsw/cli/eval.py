@@ -11,9 +11,9 @@ the corrected world frame) and computes:
   depth L1 (accumulated rendered depth Σ T α z vs input depth over valid pixels, as the run's own
   ``keyframe_render``), each keyframe rendered from its own submap ("render_submaps") and from the
   merged global map ("render_global", after ``--refine-iterations`` if given);
-- a TSDF mesh (lsw.slam.global_map.extract_mesh) written to RUN_DIR/mesh.ply, and, when a reference
+- a TSDF mesh (lsw.eval.global_map.extract_mesh) written to RUN_DIR/mesh.ply, and, when a reference
   mesh exists (``--gt-mesh``, or mesh.ply in the dataset folder as the synthetic generator writes),
-  accuracy / completion / precision / recall / F1 (lsw.metrics.reconstruction_metrics) between
+  accuracy / completion / precision / recall / F1 (lsw.eval.metrics.reconstruction_metrics) between
   points sampled on both meshes; the reference points are culled to the keyframe views (inside a
   keyframe's image at its ground-truth pose, not behind the input depth by more than 5 cm) when
   the dataset has ground-truth poses.
@@ -108,7 +108,7 @@ def preprocess(frame, cfg):
 
 
 def _image_metrics(color, depth_acc, rgb, depth) -> dict:
-    from lsw.metrics import psnr, ssim
+    from lsw.eval.metrics import psnr, ssim
     color = np.clip(color, 0.0, 1.0)
     valid = depth > 0
     return {"psnr": psnr(color, rgb),
@@ -124,7 +124,7 @@ def _summary(rows: list) -> dict:
 
 
 def _render_acc(g, intr, c2w):
-    from lsw.slam.global_map import camera_for_image
+    from lsw.eval.global_map import camera_for_image
     from lsw.kernels.rasterize import render
     out = render(g, camera_for_image(intr, intr.width, intr.height, c2w))
     return out.color.numpy(), out.depth.numpy()
@@ -162,10 +162,10 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
     """Evaluate a run folder; returns (the "eval" dict merged into metrics.json, report views)."""
     import warp as wp
 
-    from lsw.io.config import Config, load_config
+    from lsw.config import Config, load_config
     from lsw.io.trajectory import read_tum_trajectory
-    from lsw.report import read_metrics, update_metrics, write_gt_trajectory
-    from lsw.slam import global_map as gm
+    from lsw.eval.report import read_metrics, update_metrics, write_gt_trajectory
+    from lsw.eval import global_map as gm
     from lsw.slam.submap import Submap
     from lsw.slam.system import downscaled_intrinsics
 
@@ -202,7 +202,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
         dataset = metrics["dataset_path"]
     if dataset is not None:
         from lsw.io.datasets import open_dataset
-        from lsw.metrics import associate
+        from lsw.eval.metrics import associate
         if not Path(dataset).is_dir():
             raise FileNotFoundError(f"--dataset {dataset}: no such folder")
         ds = open_dataset(dataset)
@@ -223,7 +223,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
                     gt_rows[a] = gt_all[b]
         rows = [i for i, g in enumerate(gt_rows) if g is not None]
         if len(rows) >= 2:
-            from lsw.metrics import ate, rpe
+            from lsw.eval.metrics import ate, rpe
             E, G = est[rows], np.stack([gt_rows[i] for i in rows])
             strip = lambda d: {k: v for k, v in d.items() if k != "T_align"}  # noqa: E731
             ev["trajectory"] = {"ate": strip(ate(E, G)), "ate_sim3": strip(ate(E, G, sim3=True)),
@@ -330,7 +330,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
 def reconstruction(v, f, ref_path, ds, assoc, kf_table, kf_images, intr, threshold, n_points) -> dict:
     """reconstruction_metrics between points sampled on the TSDF mesh and on the reference mesh
     (culled to the keyframe views at their ground-truth poses when the dataset has them)."""
-    from lsw.metrics import reconstruction_metrics, sample_mesh_points
+    from lsw.eval.metrics import reconstruction_metrics, sample_mesh_points
     pred = sample_mesh_points((v, f), n_points, seed=0)
     ref = sample_mesh_points(ref_path, n_points, seed=1)
     culled = False
@@ -417,7 +417,7 @@ def _pick_views(views: list, n: int) -> list:
 
 def format_eval(ev: dict) -> str:
     """Readable table of the "eval" results."""
-    from lsw.report import metrics_rows
+    from lsw.eval.report import metrics_rows
     rows = [(k, v) for s, k, v in metrics_rows({"eval": ev}) if s == "eval"]
     rows += [(f"time: {k}", f"{v:.2f} s") for k, v in (ev.get("timing") or {}).items()]
     if not rows:
@@ -434,7 +434,7 @@ def run(args) -> int:
     print(f"lsw eval: {args.run_dir}" + (f" against {ev['dataset']}" if ev.get("dataset") else ""))
     print(format_eval(ev))
     if not args.no_report:
-        from lsw.report import write_report
+        from lsw.eval.report import write_report
         p = write_report(args.run_dir, views=views)
         print(f"  report: {p}")
     return 0

@@ -28,8 +28,8 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    from lsw.io.g2o import read_g2o, write_g2o
-    from lsw.slam.pgo import optimize_pose_graph, pose_graph_objective
+    from lsw.slam.pgo.g2o import read_g2o, write_g2o
+    from lsw.slam.pgo.solver import optimize_pose_graph, pose_graph_objective
 
     if args.max_iterations < 1:
         raise ValueError(f"--max-iterations must be >= 1, got {args.max_iterations}")

@@ -92,7 +92,7 @@ def _nan_to_none(x):
 
 
 def _ate(est, gt):
-    from lsw.metrics import ate
+    from lsw.eval.metrics import ate
     r = ate(est, gt)
     return {k: float(r[k]) if k != "n" else int(r[k]) for k in ("rmse", "mean", "median", "max", "n")}
 
@@ -169,7 +169,7 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     if out is not None:
         write_outputs(Path(out), slam, gts, metrics, cfg)
         if cfg.run.plot:
-            from lsw.report import write_report
+            from lsw.eval.report import write_report
             write_report(Path(out), slam=slam, gt_c2w=gts)
     if stopped:
         raise RunInterrupted(ckpt.path if ckpt is not None else None, len(slam.results), interrupt.signum)
@@ -223,7 +223,7 @@ def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
 
 def write_outputs(out: Path, slam, gts, metrics, cfg) -> None:
     from lsw.io.atomic import atomic_open, atomic_write_bytes
-    from lsw.io.config import dump_config
+    from lsw.config import dump_config
     from lsw.io.trajectory import write_tum_trajectory
     ts, est = slam.trajectory()
     write_tum_trajectory(out / "trajectory.txt", ts, est)
@@ -270,7 +270,7 @@ def plot_trajectory(est: np.ndarray, gts) -> bytes:
     a, b = sorted(np.argsort(spread)[1:])
     if have_gt:
         try:
-            from lsw.metrics import ate
+            from lsw.eval.metrics import ate
             T = ate(est, ref)["T_align"]
             est = np.einsum("ij,njk->nik", T, est)
         except Exception as exc:
@@ -318,7 +318,7 @@ def _quiet_warp():
 
 def run(args) -> int:
     _quiet_warp()
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     if args.resume is not None:
         return _resume(args)
@@ -384,7 +384,7 @@ def _resume(args) -> int:
 
 def run_demo(args) -> int:
     _quiet_warp()
-    from lsw.io.config import load_config
+    from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence
     cfg = load_config("demo", overrides=args.overrides)

@@ -1,7 +1,7 @@
 """Files in and out: dataset loaders, trajectory / Gaussian PLY / mesh writers, atomic writes.
 
 Submodules are imported on first attribute access so ``import lsw.io`` stays cheap (no cv2, no
-trimesh). ``lsw.io.synthetic``, ``lsw.io.config`` and ``lsw.io.g2o`` are owned elsewhere.
+trimesh). ``lsw.io.synthetic``, ``lsw.config`` and ``lsw.slam.pgo.g2o`` are owned elsewhere.
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ p + ρ + φ × p, so the image content moves by Δu = ∂π/∂p · (ρ + φ × 
     ∂r_d/∂δ = (A·e_z − ∇D · ∂π/∂p) · [I | −[p]×]
 
 (∇ by central differences). Residuals are robustified with Huber weights (IRLS) and weighted by the
-pixel weight A^p of the L1 registration loss (lsw.slam.registration), times the colour / depth weights.
+pixel weight A^p of the L1 registration loss (lsw.slam.loop.registration.register), times the colour / depth weights.
 Pixels on the image border, without valid observed depth, with A ≤ min_alpha, and depth residuals
 across a depth step (|ΔD| > max_depth_step · z̄ between the two neighbours) are left out.
 

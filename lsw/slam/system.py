@@ -26,9 +26,9 @@ import numpy as np
 import warp as wp
 
 from lsw.geometry import project_to_so3
-from lsw.slam.mapping import Mapper
+from lsw.slam.frontend.mapping import Mapper
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
-from lsw.slam.tracking import Tracker, constant_motion
+from lsw.slam.frontend.tracking import Tracker, constant_motion
 
 log = logging.getLogger(__name__)
 
@@ -84,11 +84,11 @@ class SLAM:
         if not self.cfg.loop.enabled:
             return None
         try:
-            mod = importlib.import_module("lsw.slam.loop_closure")
+            mod = importlib.import_module("lsw.slam.loop.closer")
         except ModuleNotFoundError as exc:
-            if exc.name != "lsw.slam.loop_closure":
+            if exc.name != "lsw.slam.loop.closer":
                 raise
-            log.warning("loop.enabled but lsw.slam.loop_closure is not available; running the front end only")
+            log.warning("loop.enabled but lsw.slam.loop.closer is not available; running the front end only")
             return None
         return mod.LoopCloser(self.cfg, self.intrinsics, self.device)
 
@@ -241,9 +241,9 @@ class SLAM:
     # ------------------------------------------------------------------------------ evaluation
     def evaluate_keyframes(self) -> list[dict]:
         """Render every stored keyframe from its submap; per keyframe: id, psnr, ssim, depth_l1 (m)
-        (lsw.metrics; depth_l1 of the accumulated render depth Σ T_i α_i z_i against the input depth).
+        (lsw.eval.metrics; depth_l1 of the accumulated render depth Σ T_i α_i z_i against the input depth).
         Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
-        from lsw import metrics
+        from lsw.eval import metrics
         from lsw.kernels import Camera, Gaussians
         from lsw.kernels.rasterize import render
         from lsw.geometry import invert_pose

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from lsw.slam.pose_graph import PoseGraph
+from lsw.slam.pgo.graph import PoseGraph
 
 log = logging.getLogger(__name__)
 
@@ -417,7 +417,7 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
     robust: line processes on loop edges (``is_loop``), then prune ``l < edge_prune_threshold`` and re-solve
     the kept edges by plain least squares; ``mu`` overrides :func:`line_process_weight`.
     fixed_node: its pose stays as given (gauge). init: "file" (graph.poses), "chordal" (chordal rotation
-    relaxation + linear translations, :func:`lsw.slam.pgo_init.chordal_initialization`) or "tree"
+    relaxation + linear translations, :func:`lsw.slam.pgo.initialisation.chordal_initialization`) or "tree"
     (compose measurements along a spanning tree that prefers odometry edges).
     Termination of each LM run: relative cost decrease < rel_tol, predicted decrease < rel_tol·cost,
     |δ| < step_tol·(|t| + step_tol), or max_iterations (robust=True: this budget applies to the
@@ -434,7 +434,7 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
     E = len(graph.edges)
     if E:
         _warn_if_disconnected(graph, fixed_node)
-    from lsw.slam import pgo_init
+    from lsw.slam.pgo import initialisation as pgo_init
     if init == "file":
         P = graph.poses.copy()
     elif init == "chordal":

@@ -145,7 +145,7 @@ class PlaceRecognizer:
 
     def __init__(self, config=None):
         if config is None:
-            from lsw.slam.loop_closure import LoopClosureConfig
+            from lsw.slam.loop.closer import LoopClosureConfig
             config = LoopClosureConfig()
         self.cfg = config
         self._keys: list[tuple[int, int]] = []          # (submap_id, kf_index) per keyframe, in order

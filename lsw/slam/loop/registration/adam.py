@@ -6,7 +6,7 @@ with Adam on L1 colour + L1 depth, all views in lock step, on the device, with n
 the loop (the best iterate is kept by a device kernel; the loss is read only at ``check_every``
 intervals, or once at the end). ``mode``: "eager" (one default-mode renderer shared by the views, one
 host read per render: here), "capacity" / "graph" (fixed-capacity renderers, CUDA graphs:
-lsw.slam.registration_step; a view whose capacity overflowed is re-run eagerly), "auto" (graph on CUDA,
+lsw.slam.loop.registration.adam_step; a view whose capacity overflowed is re-run eagerly), "auto" (graph on CUDA,
 eager on the CPU). The learning rates drop by ``plateau_lr_factor`` at a view's first plateau and the
 view stops at its second (``plateau_update``).
 """
@@ -19,7 +19,7 @@ import numpy as np
 from lsw.geometry import invert_pose, se3_exp
 from lsw.kernels.exposure import alpha_weight, apply_exposure, keep_best
 
-log = logging.getLogger("lsw.slam.registration")   # this module's messages are the registration's
+log = logging.getLogger("lsw.slam.loop.registration.register")   # this module's messages are the registration's
 
 
 class _ViewState:
@@ -29,7 +29,7 @@ class _ViewState:
         import warp as wp  # noqa: PLC0415
 
         from lsw.kernels.adam import Adam  # noqa: PLC0415
-        from lsw.slam.registration_step import load_view_buffers  # noqa: PLC0415
+        from lsw.slam.loop.registration.adam_step import load_view_buffers  # noqa: PLC0415
         load_view_buffers(self, view, device)
         self.best_loss = wp.array([np.finfo(np.float32).max], dtype=float, device=device)
         lt, lr = cfg.lr_translation, cfg.lr_rotation
@@ -67,7 +67,7 @@ def _iterate(st: _ViewState, cfg, l1_rgb, l1_depth) -> None:
 
 def localize_views_adam(views, cfg, device=None) -> list:
     """[(c2w (4,4) float64, ε, iterations, exposure (6,))] per view: the contract of
-    lsw.slam.registration.localize_keyframes. The pose is the iterate with the lowest loss (mean per
+    lsw.slam.loop.registration.register.localize_keyframes. The pose is the iterate with the lowest loss (mean per
     valid-depth pixel); ε is the weight-normalised loss there (``_final_residual``)."""
     import warp as wp  # noqa: PLC0415
 
@@ -82,7 +82,7 @@ def localize_views_adam(views, cfg, device=None) -> list:
     if mode == "eager":
         states = _localize_eager(views, cfg, device, renderer)
     else:
-        from lsw.slam.registration_step import localize_views  # noqa: PLC0415
+        from lsw.slam.loop.registration.adam_step import localize_views  # noqa: PLC0415
         states = [None] * len(views)
         redo = []
         for k, (st, ok) in enumerate(localize_views(views, cfg, device, capture=(mode == "graph"),
@@ -160,7 +160,7 @@ def _final_residual(st, cfg, renderer) -> float:
     """ε at the best iterate of an Adam-path view (``render_residual``): one render, no tape."""
     import warp as wp  # noqa: PLC0415
 
-    from lsw.slam.registration import render_residual  # noqa: PLC0415
+    from lsw.slam.loop.registration.register import render_residual  # noqa: PLC0415
     wp.copy(st.pose_delta, st.best_pose_delta)
     out = renderer(st.gaussians, st.camera, background=(0.0, 0.0, 0.0), pose_delta=st.pose_delta)
     ex = st.best_exposure.numpy().astype(np.float64) if cfg.optimize_exposure else None

@@ -8,10 +8,10 @@ For a loop between submaps P and Q (each in its own submap-local frame, see lsw.
    rendered at the keyframe's pose (T_cw' = se3_exp(δ)·T_cw) and δ plus a per-view exposure
    (out = exp(a)⊙colour + b, lsw.kernels.exposure) are fitted to the keyframe's colour and depth —
    and each selected keyframe of Q is localised in P. ``method="gauss_newton"`` (default,
-   lsw.slam.registration_gn): Levenberg–Marquardt on the dense-alignment normal equations of the
+   lsw.slam.loop.registration.gauss_newton): Levenberg–Marquardt on the dense-alignment normal equations of the
    render, coarse to fine, with a Huber cost close to the L1 loss (3× faster than Adam on an H100
    and as accurate on the benchmarks: README "Registration benchmark"). ``method="adam"``
-   (lsw.slam.registration_adam): the paper's Adam on L1 colour + L1 depth through the rasteriser's
+   (lsw.slam.loop.registration.adam): the paper's Adam on L1 colour + L1 depth through the rasteriser's
    adjoint. Both report ε, the weight-normalised L1 loss at the final pose.
 3. ``fuse_estimates``: T_P→Q from each view (T_i^q · T_i⁻¹, or the inverse for a Q→P view), rotation
    by weighted chordal L2 averaging (weights 1/ε), translation by the weighted mean.
@@ -21,7 +21,7 @@ For a loop between submaps P and Q (each in its own submap-local frame, see lsw.
 Frames: ``T_PQ`` maps P-local coordinates to Q-local coordinates (x_Q = T_PQ x_P). With submap
 corrections as PGO nodes (world ← local), a consistent correction pair satisfies T_c^Q T_PQ = T_c^P,
 so the pose-graph loop edge is ``Edge(i=Q.id, j=P.id, T_ij=T_PQ, information=result.information)``
-(lsw.slam.pgo: Z ≈ T_i⁻¹ T_j, residual a right perturbation of Z in node j's frame, so the
+(lsw.slam.pgo.solver: Z ≈ T_i⁻¹ T_j, residual a right perturbation of Z in node j's frame, so the
 information is computed with P's points in P's frame, ``frame="P"``).
 """
 from __future__ import annotations
@@ -55,7 +55,7 @@ class RegistrationConfig:
     (``RegistrationConfig.preset("synthetic")``)."""
     top_k: int = 2                     # keyframe pairs per loop (k)
     method: str = "gauss_newton"       # "gauss_newton": LM on the dense-alignment normal equations, coarse
-                                       # to fine (lsw.slam.registration_gn); "adam": the paper's gradient
+                                       # to fine (lsw.slam.loop.registration.gauss_newton); "adam": the paper's gradient
                                        # descent through the rasteriser's adjoint (iterations, lr_*, mode)
     gn_levels: int = 3                 # gauss_newton: pyramid levels (factor 2 each)
     gn_min_width: int = 40             # ... the coarsest level is at least this wide (pixels)
@@ -82,7 +82,7 @@ class RegistrationConfig:
     max_image_width: int = 320         # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
     check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
     mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
-                                       # (both methods; lsw.slam.registration_step / registration_gn)
+                                       # (both methods; lsw.slam.loop.registration.adam_step / registration_gn)
     streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
     early_stop_rel: float = 0.0005     # a view's plateau: its best loss improved < this fraction in N its
     plateau_lr_factor: float = 0.1     # at the first plateau the learning rates drop by this factor and the
@@ -131,8 +131,8 @@ class RegistrationResult:
 
 # the Adam path's plateau schedule and the pure NumPy parts (pair selection, fusion, information),
 # re-exported as part of this module's API
-from lsw.slam.registration_adam import plateau_update  # noqa: E402,F401
-from lsw.slam.registration_fusion import (  # noqa: E402,F401
+from lsw.slam.loop.registration.adam import plateau_update  # noqa: E402,F401
+from lsw.slam.loop.registration.fusion import (  # noqa: E402,F401
     fuse_estimates, information_matrix, select_keyframe_pairs)
 
 
@@ -177,7 +177,7 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     ε is the weight-normalised L1 loss at the returned pose (``render_residual``). A view with no valid
     depth, too little coverage, or whose loss never became finite, has ε = inf (and c2w_init).
 
-    ``cfg.method``: "gauss_newton" (lsw.slam.registration_gn) or "adam" (lsw.slam.registration_adam).
+    ``cfg.method``: "gauss_newton" (lsw.slam.loop.registration.gauss_newton) or "adam" (lsw.slam.loop.registration.adam).
     ``cfg.mode`` for both: "eager" (default-mode renders, one host read each), "capacity" (fixed-capacity
     renders, no host read of their own), "graph" ("capacity" captured as CUDA graphs, on one stream per
     view with ``cfg.streams``) or "auto" (graph on CUDA, eager on the CPU)."""
@@ -186,9 +186,9 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     if cfg.mode not in ("auto", "eager", "capacity", "graph"):
         raise ValueError(f"registration: mode must be 'auto', 'eager', 'capacity' or 'graph', got {cfg.mode!r}")
     if cfg.method == "gauss_newton":
-        from lsw.slam.registration_gn import localize_views_gn  # noqa: PLC0415
+        from lsw.slam.loop.registration.gauss_newton import localize_views_gn  # noqa: PLC0415
         return localize_views_gn(views, cfg, device)
-    from lsw.slam.registration_adam import localize_views_adam  # noqa: PLC0415
+    from lsw.slam.loop.registration.adam import localize_views_adam  # noqa: PLC0415
     return localize_views_adam(views, cfg, device)
 
 
@@ -304,7 +304,7 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
             c2w0 = T_init @ kfs[a]
             levels = None
             if cfg.method == "gauss_newton":
-                from lsw.slam.registration_gn import pyramid_factors  # noqa: PLC0415
+                from lsw.slam.loop.registration.gauss_newton import pyramid_factors  # noqa: PLC0415
                 levels = {f: S.keyframe_images(a, factor * f)
                           for f in pyramid_factors(depth.shape[1], cfg.gn_levels, cfg.gn_min_width) if f > 1}
             views.append(LocalizationView(gaussians_for(target, host_t, name), pinhole, rgb, depth, c2w0,

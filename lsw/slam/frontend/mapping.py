@@ -11,7 +11,7 @@ L = λcolor((1−λssim)·L1 + λssim·(1−SSIM)) + λdepth·L1_depth + λreg·
 in Gaussian-SLAM). A fresh Adam (Gaussian-SLAM's per-group learning rates) per keyframe; no
 densification; after the update, Gaussians with opacity < o_thre are pruned.
 
-Execution: every update iteration is ``lsw.slam.mapping_step.MappingStep.iteration`` (keyframes in device
+Execution: every update iteration is ``lsw.slam.frontend.mapping_step.MappingStep.iteration`` (keyframes in device
 stacks, selected by an on-device schedule), run eagerly or replayed from a CUDA graph — see ``Mapper``.
 """
 from __future__ import annotations
@@ -106,7 +106,7 @@ class Mapper:
 
     ``mode`` (default "graph" on CUDA when ``mapping.cuda_graph`` is on, else "eager"; "graph" on the CPU
     only when asked for, with Warp's APIC capture): all modes run the
-    same iteration (``lsw.slam.mapping_step``). "capacity" uses a fixed-capacity ``Renderer`` (1.5 × the
+    same iteration (``lsw.slam.frontend.mapping_step``). "capacity" uses a fixed-capacity ``Renderer`` (1.5 × the
     largest intersection count seen in this submap, rounded up) and reads the status every ``CHECK_EVERY``
     iterations: on overflow the rest of the update runs eagerly and the capacity grows (the iterations since
     the last check ran with an incomplete intersection list; logged). "graph" = "capacity" with iterations
@@ -128,7 +128,7 @@ class Mapper:
         self.mode = mode
         self._renderer = None  # default-mode lsw.kernels.Renderer (buffers reused)
         self._fixed = None     # fixed-capacity Renderer ("capacity" / "graph")
-        self._step = None      # lsw.slam.mapping_step.MappingStep (keyframe stacks, fixed buffers)
+        self._step = None      # lsw.slam.frontend.mapping_step.MappingStep (keyframe stacks, fixed buffers)
         self._max_count = 0    # largest intersection count seen in the active submap
         self.n_captures = 0
         self.n_overflows = 0
@@ -207,7 +207,7 @@ class Mapper:
         schedule = [n_kf - 1 if (it < n_newest or n_kf == 1) else int(self.rng.integers(n_kf))
                     for it in range(iterations)]
         if self._step is None:
-            from lsw.slam.mapping_step import MappingStep
+            from lsw.slam.frontend.mapping_step import MappingStep
             self._step = MappingStep(cfg, self.intr, self.device)
         step = self._step
         step.load(submap, schedule, iterations)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from lsw.geometry import quat_to_rotmat, rotmat_to_quat
-from lsw.slam.pose_graph import Edge, PoseGraph
+from lsw.slam.pgo.graph import Edge, PoseGraph
 
 log = logging.getLogger(__name__)
 

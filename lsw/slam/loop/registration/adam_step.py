@@ -28,7 +28,7 @@ import math
 import numpy as np
 import warp as wp
 
-from lsw.slam.tracking_step import _round_up
+from lsw.slam.frontend.tracking_step import _round_up
 
 log = logging.getLogger(__name__)
 
@@ -207,7 +207,7 @@ def localize_views(views, cfg, device, capture: bool, streams: bool):
     graphs when ``capture``. Returns [(ViewStep, ok)] where ok is False for a view whose fixed capacity
     overflowed (the caller re-runs it eagerly); best loss / δ / exposure are in the ViewStep buffers."""
     from lsw.kernels import Renderer
-    from lsw.slam.registration_adam import plateau_update
+    from lsw.slam.loop.registration.adam import plateau_update
     dev = wp.get_device(device)
     states = [ViewStep(v, cfg, dev) for v in views]
     probe = Renderer(dev, check_inputs=True)

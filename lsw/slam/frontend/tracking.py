@@ -13,7 +13,7 @@ The best finite (loss, δ) over the iterations is kept on the device and read on
 
 Execution modes (``Tracker(mode=...)``; default "graph" on CUDA when ``tracking.cuda_graph`` is on, else
 "eager"; "graph" on the CPU, only when asked for, uses Warp's APIC capture/replay — the tests do). All
-three run the same iteration (``lsw.slam.tracking_step.TrackingStep.iteration``) on fixed device buffers
+three run the same iteration (``lsw.slam.frontend.tracking_step.TrackingStep.iteration``) on fixed device buffers
 (camera-frame copies of the Gaussians, frame images copied in place; see that module):
 
 * "eager": default-mode ``Renderer`` (one host read of the intersection count per render).
@@ -95,7 +95,7 @@ class Tracker:
         self._residuals: list[float] = []   # median depth residuals [m] of the last tracked frames (jump check)
         self._renderer = None         # default-mode lsw.kernels.Renderer (init render, eager iterations)
         self._fixed = None            # fixed-capacity Renderer of the "capacity"/"graph" modes
-        self._step = None             # lsw.slam.tracking_step.TrackingStep (fixed device buffers)
+        self._step = None             # lsw.slam.frontend.tracking_step.TrackingStep (fixed device buffers)
         self._graph = None            # captured iteration and the key it is valid for
         self._graph_key = None
         self._last_count = 0          # intersection count of the last initial render
@@ -209,7 +209,7 @@ class Tracker:
         if n == 0:
             return T_cw0, float("inf"), True
         if self._step is None:
-            from lsw.slam.tracking_step import TrackingStep
+            from lsw.slam.frontend.tracking_step import TrackingStep
             self._step = TrackingStep(self.cfg, self.intr, self.device, pad=self.mode != "eager")
         step = self._step
         grown = step.load_frame(gaussians, T_cw0, rgb_np, depth_np, mask_np)

@@ -1,7 +1,7 @@
 """The run report: one self-contained ``report.html`` in the run folder (opens offline: inline CSS,
 images embedded as base64 PNG, no scripts, no external links), plus the same plots as PNG files.
 
-    from lsw.report import write_report
+    from lsw.eval.report import write_report
     write_report(run_dir)                              # from the files of a run folder
     write_report(run_dir, slam=slam, gt_c2w=gts)       # at the end of ``lsw run`` (richer content)
 
@@ -93,7 +93,7 @@ def write_gt_trajectory(run_dir, timestamps, gt_c2w) -> Path | None:
 def read_gt_for(run_dir, timestamps) -> list:
     """Ground-truth c2w per estimated timestamp (None where RUN_DIR/trajectory_gt.txt has none)."""
     from lsw.io.trajectory import read_tum_trajectory
-    from lsw.metrics import associate
+    from lsw.eval.metrics import associate
     p = Path(run_dir) / GT_TRAJECTORY
     out = [None] * len(timestamps)
     if not p.is_file():
@@ -108,7 +108,7 @@ def read_gt_for(run_dir, timestamps) -> list:
 def aligned_errors(est_c2w, gt_c2w):
     """Rigid (Umeyama) alignment of the estimate to the ground truth over the rows that have one.
     Returns (rows (M,), est positions aligned (N,3), gt positions (M,3), errors (M,) m) or None."""
-    from lsw.metrics import ate
+    from lsw.eval.metrics import ate
     rows = np.array([i for i, g in enumerate(gt_c2w) if g is not None], dtype=np.int64)
     if len(rows) < 2:
         return None
@@ -149,8 +149,8 @@ def loop_info_from_slam(slam) -> dict:
 def views_from_slam(slam, max_views: int = 4) -> list:
     """Rendered vs input views of up to ``max_views`` keyframes spread over the run, each rendered
     from its own submap (local frame) with the images stored in the submap."""
-    from lsw.slam.global_map import render_views, to_device
-    from lsw.metrics import psnr
+    from lsw.eval.global_map import render_views, to_device
+    from lsw.eval.metrics import psnr
     items = [(sm, k) for sm in slam.submaps for k in range(len(sm.keyframe_ids)) if len(sm) > 0]
     if not items:
         return []
@@ -283,7 +283,7 @@ def write_report(run_dir, slam=None, gt_c2w=None, views=None, max_views: int = 4
     optionally depth, render_depth, psnr) to show instead of rendering from ``slam``.
     """
     from lsw.io.atomic import atomic_write_bytes, atomic_write_text
-    from lsw.report_plots import plot_ate_over_time, plot_timings, plot_trajectory_top, plot_views
+    from lsw.eval.plots import plot_ate_over_time, plot_timings, plot_trajectory_top, plot_views
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"RUN_DIR {run_dir}: no such folder")

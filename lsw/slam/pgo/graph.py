@@ -3,7 +3,7 @@
 An edge ``Edge(i, j, T_ij, information, is_loop)`` says ``T_ij ≈ T_i⁻¹ T_j`` (pose j expressed in the
 frame of pose i), with a 6×6 information matrix in **translation-first** order (rows/cols 0:3 are the
 translation residual, 3:6 the rotation residual). Odometry edges (``is_loop=False``) are trusted; loop
-edges may be switched off by the robust (line-process) solver in :mod:`lsw.slam.pgo`.
+edges may be switched off by the robust (line-process) solver in :mod:`lsw.slam.pgo.solver`.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Keyframe localisation by Levenberg–Marquardt on dense RGB-D alignment (``RegistrationConfig.method =
 "gauss_newton"``, the default).
 
-The same problem as the Adam path of lsw.slam.registration: find the camera pose of a keyframe in fixed
+The same problem as the Adam path of lsw.slam.loop.registration.register: find the camera pose of a keyframe in fixed
 Gaussians, plus the per-view exposure (out = exp(a)⊙colour + b), so that the render matches the
 keyframe's colour and depth. Instead of ~150 gradient steps through the rasteriser's adjoint, each
 iteration renders once (forward only) and solves the 12×12 normal equations of the linearised render
@@ -59,7 +59,7 @@ class _View:
 
         from lsw.kernels import Renderer  # noqa: PLC0415
         from lsw.kernels.dense_align import N_OUT  # noqa: PLC0415
-        from lsw.slam.registration_step import checked_view_images  # noqa: PLC0415
+        from lsw.slam.loop.registration.adam_step import checked_view_images  # noqa: PLC0415
         self.view, self.cfg, self.device, self.n_params = view, cfg, device, n_params
         self.rgb, self.depth = checked_view_images(view)
         self.n_valid = int((self.depth > 0).sum())
@@ -255,7 +255,7 @@ class _View:
 
 def localize_views_gn(views, cfg, device) -> list:
     """[(c2w (4,4) float64, ε, evaluations, exposure (6,))] per view: the contract of
-    lsw.slam.registration.localize_keyframes (ε = inf for a view that failed)."""
+    lsw.slam.loop.registration.register.localize_keyframes (ε = inf for a view that failed)."""
     import warp as wp  # noqa: PLC0415
 
     if cfg.gn_iterations < 1:

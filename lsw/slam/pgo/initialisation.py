@@ -1,7 +1,7 @@
 """Initial guesses for pose graph optimisation: chordal relaxation and spanning-tree composition.
 
 Both keep ``fixed_node`` at its given pose (the gauge of the optimiser) and use the measurement
-convention of :mod:`lsw.slam.pose_graph` (``T_ij ≈ T_i⁻¹ T_j``).
+convention of :mod:`lsw.slam.pgo.graph` (``T_ij ≈ T_i⁻¹ T_j``).
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from lsw.slam.pose_graph import PoseGraph
+from lsw.slam.pgo.graph import PoseGraph
 
 
 def _project_to_so3_batch(M: np.ndarray) -> np.ndarray:

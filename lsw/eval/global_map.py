@@ -7,7 +7,7 @@
   default: overlapping submaps were each optimised to explain their own keyframes, so dropping
   Gaussians changes the rendering near borders; refinement (below) repairs that.
 - :func:`refine_global_map` optimises the merged map on the keyframes (estimated, corrected poses)
-  with the mapping loss of ``lsw.slam.mapping.Mapper.optimise``:
+  with the mapping loss of ``lsw.slam.frontend.mapping.Mapper.optimise``:
   λc((1−λs)·mean L1 + λs·(1−SSIM)) + λd·mean L1_depth + λr·iso-reg, Adam with the mapping learning
   rates, a keyframe drawn uniformly per iteration. Only keyframes are used (memory bounded: at most
   ``max_cached_keyframes`` keyframe images stay on the device, the rest are uploaded when drawn).
@@ -148,7 +148,7 @@ def render_views(gaussians, intrinsics, c2w, width=None, height=None, alpha_min:
 def _mapping_cfg(cfg):
     if cfg is not None:
         return cfg
-    from lsw.io.config import MappingConfig
+    from lsw.config import MappingConfig
     return MappingConfig()
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
+PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
 
 @dataclass
@@ -34,7 +34,7 @@ class TrackingConfig:
     reinit_loss_ratio: float = 50.0    # init loss > ratio × running average → RGB-D odometry re-init
     reinit_with_odometry: bool = True
     first_pose_from_gt: bool = True    # first frame takes its ground-truth pose when it has one
-    cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.tracking)
+    cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.frontend.tracking)
     jump_residual_ratio: float = 4.0   # lsw: failure if the median depth residual > ratio × its running level (0: off)
 
 
@@ -64,7 +64,7 @@ class MappingConfig:
     lr_quats: float = 0.001
     lr_opacity: float = 0.05
     lr_colors: float = 0.0025
-    cuda_graph: bool = True            # CUDA: capture one iteration per update as a CUDA graph (lsw.slam.mapping)
+    cuda_graph: bool = True            # CUDA: capture one iteration per update as a CUDA graph (lsw.slam.frontend.mapping)
 
 
 @dataclass
@@ -78,8 +78,8 @@ class SubmapConfig:
 
 
 # The loop-closure and registration settings are defined next to the code that uses them.
-from lsw.slam.loop_closure import LoopClosureConfig  # noqa: E402
-from lsw.slam.registration import RegistrationConfig  # noqa: E402
+from lsw.slam.loop.closer import LoopClosureConfig  # noqa: E402
+from lsw.slam.loop.registration.register import RegistrationConfig  # noqa: E402
 
 
 @dataclass

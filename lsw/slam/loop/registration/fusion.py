@@ -1,6 +1,6 @@
 """NumPy parts of 3DGS registration (LoopSplat §3.2): keyframe-pair selection by descriptor similarity,
 weighted chordal fusion of the per-view estimates, and the information matrix from Gaussian-centre
-correspondences. Frames and conventions as in :mod:`lsw.slam.registration`."""
+correspondences. Frames and conventions as in :mod:`lsw.slam.loop.registration.register`."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,6 +1,6 @@
 """Loop closure over finished submaps: detect → register → pose graph → PGO → corrections (paper §3.3).
 
-Frames and the pose graph (the convention of lsw.slam.submap / lsw.slam.registration):
+Frames and the pose graph (the convention of lsw.slam.submap / lsw.slam.loop.registration.register):
 - Every submap's geometry stays in its submap-local frame = the front end's tracking frame, one
   continuous (drifting) odometry frame. ``Submap.T_correction`` (world ← local) is the correction:
   ``c2w_world = T_correction · c2w_local``.
@@ -12,11 +12,11 @@ Frames and the pose graph (the convention of lsw.slam.submap / lsw.slam.registra
   frame (the paper: odometry edges initialised with identity). Information: Σ GᵀG over Gaussian-centre
   correspondences (newer submap's centres within ``odometry_correspondence_distance`` of the older's,
   in the newer submap's frame — the PGO residual perturbs node j on the right; see
-  ``lsw.slam.registration.information_matrix``); fewer than ``odometry_min_correspondences`` → the
+  ``lsw.slam.loop.registration.register.information_matrix``); fewer than ``odometry_min_correspondences`` → the
   fixed default ``odometry_fallback_information · I₆`` (≈ 1 cm / 0.6° standard deviation at 1e4).
 - Loop edge of registration P → Q (P the newer submap): ``x_Q = T_PQ x_P`` in local coordinates. A
   consistent correction pair maps a point to the same world point, ``C_P x_P = C_Q T_PQ x_P``, so
-  ``C_Q⁻¹ C_P = T_PQ`` — with lsw.slam.pgo's ``Z ≈ T_i⁻¹ T_j`` that is ``Edge(i=Q, j=P, T_ij=T_PQ,
+  ``C_Q⁻¹ C_P = T_PQ`` — with lsw.slam.pgo.solver's ``Z ≈ T_i⁻¹ T_j`` that is ``Edge(i=Q, j=P, T_ij=T_PQ,
   is_loop=True)``.
 After a PGO each finished submap's ``T_correction`` is set to its node (and returned in
 ``LoopClosureReport.corrections``); the caller gives the active submap the newest finished submap's
@@ -54,7 +54,7 @@ class LoopClosureConfig:
     overlap_method: str = "coverage"      # "coverage" (LoopSplat code) | "reciprocal" (supplementary formula)
     overlap_max_points: int = 4000        # subsample of each submap's centres for the overlap ratio
     max_candidates: int = 0               # register at most this many candidates per query (0 = all)
-    # descriptors (lsw.slam.loop_detection.PlaceRecognizer)
+    # descriptors (lsw.slam.loop.detection.PlaceRecognizer)
     orb_features: int = 500
     orb_image_width: int = 320
     vocab_size: int = 256
@@ -67,7 +67,7 @@ class LoopClosureConfig:
     odometry_min_correspondences: int = 100
     odometry_fallback_information: float = 1.0e4
     information_max_points: int = 20000
-    # PGO (lsw.slam.pgo.optimize_pose_graph)
+    # PGO (lsw.slam.pgo.solver.optimize_pose_graph)
     pgo_robust: bool = True
     pgo_max_iterations: int = 100
     pgo_init: str = "file"
@@ -128,7 +128,7 @@ class LoopClosureReport:
     submap_id: int
     candidates: list = field(default_factory=list)
     pgo_ran: bool = False
-    pgo: object = None                    # lsw.slam.pgo.PGOResult
+    pgo: object = None                    # lsw.slam.pgo.solver.PGOResult
     corrections: dict = field(default_factory=dict)
     increments: dict = field(default_factory=dict)
     newest_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -189,8 +189,8 @@ class LoopCloser:
     ``config.loop.enabled``) or a :class:`LoopClosureConfig`. ``intrinsics``: the tracked camera's
     Intrinsics (registration renders keyframes with it). ``register_fn(P, Q, intrinsics, config[,
     device=])`` → RegistrationResult and ``pgo_fn(graph, robust=, fixed_node=, max_iterations=, init=,
-    ...)`` → PGOResult are injectable (defaults: lsw.slam.registration.register_submaps,
-    lsw.slam.pgo.optimize_pose_graph).
+    ...)`` → PGOResult are injectable (defaults: lsw.slam.loop.registration.register.register_submaps,
+    lsw.slam.pgo.solver.optimize_pose_graph).
     """
 
     def __init__(self, config=None, intrinsics=None, device=None, *, register_fn=None, pgo_fn=None,
@@ -220,12 +220,12 @@ class LoopCloser:
         self._register_fn = register_fn
         self._pgo_fn = pgo_fn
         if recognizer is None:
-            from lsw.slam.loop_detection import PlaceRecognizer
+            from lsw.slam.loop.detection import PlaceRecognizer
             recognizer = PlaceRecognizer(config)
         self.recognizer = recognizer
         self.submaps: list = []
         self._node: dict[int, int] = {}            # submap id → node index
-        self.odometry_edges: list = []             # lsw.slam.pose_graph.Edge (node indices)
+        self.odometry_edges: list = []             # lsw.slam.pgo.graph.Edge (node indices)
         self.loop_edges: list[LoopEdgeRecord] = []
         self._tried: set = set()                   # (P id, Q id) pairs already examined
         self.reports: list[LoopClosureReport] = []
@@ -235,7 +235,7 @@ class LoopCloser:
     def _register(self, P, Q):
         fn = self._register_fn
         if fn is None:
-            from lsw.slam.registration import register_submaps
+            from lsw.slam.loop.registration.register import register_submaps
             fn = self._register_fn = register_submaps
         try:
             takes_device = "device" in inspect.signature(fn).parameters
@@ -248,7 +248,7 @@ class LoopCloser:
     def _optimize(self, graph):
         fn = self._pgo_fn
         if fn is None:
-            from lsw.slam.pgo import optimize_pose_graph
+            from lsw.slam.pgo.solver import optimize_pose_graph
             fn = self._pgo_fn = optimize_pose_graph
         c = self.cfg
         kw = dict(robust=c.pgo_robust, fixed_node=0, max_iterations=c.pgo_max_iterations, init=c.pgo_init)
@@ -264,7 +264,7 @@ class LoopCloser:
     def _odometry_information(self, older, newer) -> np.ndarray:
         """Σ GᵀG of the newer submap's centres (its local frame) within the correspondence distance of
         the older's (both local frames are the tracking frame; see the module docstring)."""
-        from lsw.slam.registration import information_matrix
+        from lsw.slam.loop.registration.register import information_matrix
 
         c = self.cfg
         info, n = information_matrix(newer.host_gaussians()["means"], older.host_gaussians()["means"],
@@ -278,7 +278,7 @@ class LoopCloser:
         return info
 
     def _add_submap(self, submap) -> None:
-        from lsw.slam.pose_graph import Edge
+        from lsw.slam.pgo.graph import Edge
 
         if int(submap.id) in self._node:
             raise ValueError(f"LoopCloser: submap {submap.id} was already added")
@@ -311,7 +311,7 @@ class LoopCloser:
     def detect(self, query_id: int, others=None) -> list[LoopCandidate]:
         """Visual candidates of submap ``query_id`` among ``others`` (default: all earlier submaps),
         filtered by the geometric overlap of the Gaussian means under the current corrections."""
-        from lsw.slam.loop_detection import overlap_ratio
+        from lsw.slam.loop.detection import overlap_ratio
 
         c = self.cfg
         q = int(query_id)
@@ -373,7 +373,7 @@ class LoopCloser:
     # ----------------------------------------------------------------------------- PGO
     def build_graph(self):
         """PoseGraph over the finished submaps: nodes = current corrections, odometry + loop edges."""
-        from lsw.slam.pose_graph import Edge, PoseGraph
+        from lsw.slam.pgo.graph import Edge, PoseGraph
 
         poses = np.stack([np.asarray(s.T_correction, np.float64) for s in self.submaps])
         edges = list(self.odometry_edges)

@@ -1,0 +1,1 @@
+"""Evaluation: metrics, submap merge, TSDF mesh, keyframe rendering, the report and its plots."""

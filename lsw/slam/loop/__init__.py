@@ -1,0 +1,1 @@
+"""Loop closure: place recognition, submap registration, the loop closer."""

@@ -1,0 +1,1 @@
+"""Submap registration by keyframe localisation (Gauss-Newton or Adam) and fusion."""

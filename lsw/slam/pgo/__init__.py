@@ -1,0 +1,1 @@
+"""Pose graphs: the graph, the robust LM solver, initialisation, g2o reading and writing."""
