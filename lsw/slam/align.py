@@ -1,0 +1,184 @@
+"""Dense RGB-D alignment by Levenberg–Marquardt on the normal equations of a render — the one
+implementation that tracking (``tracking.method: gn``) and registration (``method: gauss_newton``) share.
+
+``AlignStep`` holds the device buffers of one evaluation at one image size and launches it (upload δ and
+the exposure, render at exp(δ)·T_cw of the camera it is given, sum the normal equations with
+``lsw.kernels.dense_align``, copy the sums to pinned host memory) — a step of ``lsw.slam.harness``, so
+the same evaluation runs eagerly, with a fixed capacity or as a replayed CUDA graph.
+
+``LevenbergMarquardt`` is the host side: from the sums of an evaluation it keeps (H, g, cost, ε), solves
+the damped step (H + λ·diag H) s = −g, and accepts a step when the weight-normalised robust cost did not
+rise (λ × 0.25) or rejects it (λ × 10); it stops after ``iterations`` evaluations, when a kept step
+moved less than ``tol`` (m and rad), or when λ exceeds 1e8.
+
+The parameters are a left perturbation of the camera (translation first, camera frame) and, with 12
+parameters, the affine exposure of ``lsw.kernels.exposure`` (out_c = exp(a_c)·C_c + b_c).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lsw.geometry import se3_exp, se3_log
+
+log = logging.getLogger(__name__)
+
+
+def pyramid_factors(width: int, levels: int, min_width: int) -> list:
+    """Downscale factors, coarsest first: 2^(L−1), …, 2, 1, dropping those below min_width pixels."""
+    out = [2 ** k for k in range(max(int(levels), 1)) if k == 0 or width // (2 ** k) >= min_width]
+    return out[::-1]
+
+
+def level_pinhole(pinhole, factor: int) -> tuple:
+    """(fx, fy, cx, cy) of an image block-downscaled by ``factor`` (pixel centres: (c + 0.5)/f − 0.5)."""
+    fx, fy, cx, cy = (float(v) for v in pinhole)
+    f = float(factor)
+    return fx / f, fy / f, (cx + 0.5) / f - 0.5, (cy + 0.5) / f - 0.5
+
+
+@dataclass
+class AlignWeights:
+    """Per-pixel weights of the alignment cost (see lsw.kernels.dense_align)."""
+    color_weight: float = 1.0
+    depth_weight: float = 1.0
+    alpha_power: float = 3.0         # pixel weight A^p
+    min_alpha: float = 0.0           # pixels with A ≤ this are left out
+    huber_color: float = 0.05        # Huber thresholds (multiplied by the pyramid factor)
+    huber_depth: float = 0.02        # m
+    max_depth_step: float = 0.05     # relative depth step that drops a depth residual
+
+
+class AlignStep:
+    """Device buffers of one dense-alignment evaluation at an image size (h, w): observed colour and
+    depth (copied in place), δ and exposure (pinned host → device), the sums (device → pinned host).
+
+    ``set_target(gaussians, camera)`` chooses what is rendered (a change of either changes the captured
+    launches: the harness key must change with them); ``iteration(renderer)`` launches one evaluation."""
+
+    def __init__(self, device, hw: tuple, weights: AlignWeights, factor: int = 1):
+        from lsw.kernels.dense_align import N_OUT  # noqa: PLC0415
+        self.device = wp.get_device(device)
+        d, cuda = self.device, self.device.is_cuda
+        self.hw = (int(hw[0]), int(hw[1]))
+        self.weights = weights
+        self.factor = int(factor)
+        self.obs_rgb = wp.zeros(self.hw, dtype=wp.vec3, device=d)
+        self.obs_depth = wp.zeros(self.hw, dtype=float, device=d)
+        self.sums = wp.zeros(N_OUT, dtype=wp.float64, device=d)
+        self.sums_host = wp.zeros(N_OUT, dtype=wp.float64, device="cpu", pinned=cuda)
+        self.delta_dev = wp.zeros(6, dtype=float, device=d)
+        self.expo_dev = wp.zeros(6, dtype=float, device=d)
+        self.delta_host = wp.zeros(6, dtype=float, device="cpu", pinned=cuda)
+        self.expo_host = wp.zeros(6, dtype=float, device="cpu", pinned=cuda)
+        self.inlier_dev = wp.zeros(1, dtype=float, device=d)     # tracking's depth inlier threshold [m], 0 = off
+        self.inlier_host = wp.zeros(1, dtype=float, device="cpu", pinned=cuda)
+        self.gaussians = None
+        self.camera = None
+        self.n_valid = 0
+        self.last_output = None
+
+    def set_images(self, rgb: np.ndarray, depth: np.ndarray) -> None:
+        """Copy the observed (h,w,3) colour and (h,w) depth [m, 0 = invalid] into the fixed buffers."""
+        if depth.shape != self.hw:
+            raise ValueError(f"align: image {depth.shape} does not match the step's size {self.hw}")
+        self.obs_rgb.assign(np.ascontiguousarray(rgb, np.float32))
+        self.obs_depth.assign(np.ascontiguousarray(depth, np.float32))
+        self.n_valid = int((depth > 0).sum())
+
+    def set_target(self, gaussians, camera) -> None:
+        self.gaussians, self.camera = gaussians, camera
+
+    def set_params(self, delta, expo, max_depth_residual: float | None = None) -> None:
+        """The δ (6,), exposure (6,) and (if given) depth inlier threshold [m, 0 = off] of the next launch
+        (written into pinned host memory; the launch copies them to the device)."""
+        self.delta_host.numpy()[:] = np.asarray(delta, dtype=np.float32)
+        self.expo_host.numpy()[:] = np.asarray(expo, dtype=np.float32)
+        if max_depth_residual is not None:
+            self.inlier_host.numpy()[0] = float(max_depth_residual)
+
+    def iteration(self, renderer) -> None:
+        from lsw.kernels.dense_align import launch_align  # noqa: PLC0415
+        w, f = self.weights, self.factor
+        wp.copy(self.delta_dev, self.delta_host)
+        wp.copy(self.expo_dev, self.expo_host)
+        wp.copy(self.inlier_dev, self.inlier_host)
+        cam = self.camera
+        out = renderer(self.gaussians, cam, background=(0.0, 0.0, 0.0), pose_delta=self.delta_dev)
+        launch_align(out.color, out.depth, out.alpha, self.obs_rgb, self.obs_depth, self.expo_dev,
+                     (cam.fx, cam.fy, cam.cx, cam.cy), self.sums, color_weight=w.color_weight,
+                     depth_weight=w.depth_weight, alpha_power=w.alpha_power, min_alpha=w.min_alpha,
+                     huber_color=w.huber_color * f, huber_depth=w.huber_depth * f,
+                     max_depth_step=w.max_depth_step, max_depth_residual=self.inlier_dev)
+        wp.copy(self.sums_host, self.sums)
+        self.last_output = out
+
+    def read(self, n_params: int, min_coverage: float = 0.0):
+        """(H, g, normalised robust cost, ε) of the last evaluation (call after a synchronisation), or None
+        when it is not finite or its weight covers less than ``min_coverage`` × the valid pixels."""
+        from lsw.kernels.dense_align import unpack_normal_equations  # noqa: PLC0415
+        H, g, cost, wsum, _, _, l1 = unpack_normal_equations(self.sums_host.numpy())
+        if not (np.isfinite(cost) and np.isfinite(l1) and np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+            return None
+        if wsum <= 0 or wsum < min_coverage * self.n_valid:
+            return None
+        return H[:n_params, :n_params], g[:n_params], cost / wsum, l1 / wsum
+
+
+class LevenbergMarquardt:
+    """Host side of one pyramid level (see the module docstring). The pose is exp(delta)·T_base, the
+    exposure ``expo`` (6,); ``n_params`` 6 (pose) or 12 (pose + exposure)."""
+
+    def __init__(self, n_params: int, damping: float, iterations: int, tol: float):
+        self.n_params, self.damping, self.iterations, self.tol = int(n_params), float(damping), int(iterations), tol
+        self.delta = np.zeros(6)
+        self.expo = np.zeros(6)
+        self.cur = None
+        self.active = False
+        self.evaluations = 0
+
+    def start(self, first, delta, expo) -> bool:
+        """Begin a level at (delta, expo) whose evaluation gave ``first`` ((H, g, cost, ε) or None)."""
+        self.delta, self.expo = np.array(delta, np.float64), np.array(expo, np.float64)
+        self.cur, self.lam = first, self.damping
+        self.left = self.iterations - 1
+        self.active = first is not None and self.left > 0
+        return first is not None
+
+    def propose(self):
+        """(delta, expo) of the damped step from the current normal equations, or None (stop)."""
+        H, g, _, _ = self.cur
+        scale = np.maximum(np.diag(H), 1e-12 * max(np.abs(np.diag(H)).max(), 1.0))
+        while True:
+            try:
+                step = -np.linalg.solve(H + self.lam * np.diag(scale), g)
+                break
+            except np.linalg.LinAlgError:
+                self.lam *= 10.0
+                if self.lam > 1e8:
+                    self.active = False
+                    return None
+        self.step = step
+        self.delta_new = se3_log(se3_exp(step[:6]) @ se3_exp(self.delta))
+        self.expo_new = self.expo.copy()
+        self.expo_new[:self.n_params - 6] += step[6:]
+        self.left -= 1
+        self.evaluations += 1
+        return self.delta_new, self.expo_new
+
+    def update(self, new) -> None:
+        """Keep or reject the proposed step given its evaluation ``new`` ((H, g, cost, ε) or None)."""
+        if new is not None and new[2] <= self.cur[2]:
+            self.delta, self.expo, self.cur = self.delta_new, self.expo_new, new
+            self.lam = max(self.lam * 0.25, 1e-9)
+            if np.linalg.norm(self.step[:3]) < self.tol and np.linalg.norm(self.step[3:6]) < self.tol:
+                self.active = False
+        else:
+            self.lam *= 10.0
+            if self.lam > 1e8:
+                self.active = False
+        if self.left <= 0:
+            self.active = False
