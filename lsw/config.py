@@ -1,17 +1,27 @@
-"""SLAM configuration: nested dataclasses built from YAML presets (``lsw/configs/*.yaml``).
+"""The one SLAM configuration module: every config dataclass, built from YAML presets
+(``lsw/configs/*.yaml``) and validated completely at load time.
 
-A preset may name a parent with ``inherit_from: base.yaml`` (resolved relative to the preset's folder,
-or a bare preset name such as ``tum``); the child's keys override the parent's recursively.
-Every key is validated against the dataclasses below: an unknown key or a value of the wrong type
-raises one ``ValueError`` naming the key and the file. Command-line overrides use dotted keys,
+A preset may name a parent with ``inherit_from: base.yaml``, or several (``inherit_from: [tum-paper.yaml,
+fast.yaml]``: merged in order, later ones win), each resolved relative to the preset's folder (or a
+bare preset name such as ``tum``); the child's keys override the parents' recursively.
+Every key is validated against the dataclasses below, and a bad one raises one ``ValueError`` naming
+the dotted key and the file (or ``--set`` for overrides): an unknown key, a value of the wrong type, a
+non-finite number, or a value outside the field's range or choices. The range/choice of each field is
+declared next to its default (``checked(default, check)``; bool fields need none) and one function,
+:func:`validate`, applies them: :func:`load_config`, :func:`apply_overrides` and :meth:`Config.validate`
+call it, so a bad value fails before the first frame. Command-line overrides use dotted keys,
 ``apply_overrides(cfg, ["mapping.iterations=50"])`` (values parsed with ``yaml.safe_load``).
 
     cfg = load_config("tum")                      # preset name, or a path to a YAML file
     cfg = load_config("my.yaml", overrides=["tracking.iterations=100"])
+    cfg.validate()                                # after changing fields in Python
+
+This module imports nothing from lsw.slam / lsw.kernels / lsw.eval (the layers above it use it).
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,65 +31,266 @@ import yaml
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
 
+# ------------------------------------------------------------------------------------ value checks
+
+class Check:
+    """A range or choice check of one config field: ``test(value) -> bool``; ``text`` completes the
+    error message "KEY must be <text>, got VALUE"."""
+
+    __slots__ = ("test", "text")
+
+    def __init__(self, test, text: str):
+        self.test = test
+        self.text = text
+
+    def __call__(self, value) -> bool:
+        return bool(self.test(value))
+
+    def __repr__(self) -> str:
+        return f"Check({self.text})"
+
+
+def at_least(lo) -> Check:
+    return Check(lambda v: v >= lo, f">= {lo}")
+
+
+def greater(lo) -> Check:
+    return Check(lambda v: v > lo, f"> {lo}")
+
+
+def between(lo, hi, *, open_lo: bool = False, open_hi: bool = False) -> Check:
+    """lo ≤ v ≤ hi (``open_lo`` / ``open_hi``: strict)."""
+    def test(v):
+        return (v > lo if open_lo else v >= lo) and (v < hi if open_hi else v <= hi)
+    return Check(test, f"in {'(' if open_lo else '['}{lo}, {hi}{')' if open_hi else ']'}")
+
+
+def one_of(*choices) -> Check:
+    return Check(lambda v: v in choices, "one of " + ", ".join(repr(c) for c in choices))
+
+
+POSITIVE = greater(0)                 # learning rates, distances that must not vanish
+NON_NEGATIVE = at_least(0)            # factors, thresholds, weights, counts (0 often = off / all)
+FRACTION = between(0, 1)
+
+
+def checked(default, check: Check):
+    """A dataclass field with ``default`` and the value check that :func:`validate` applies.
+    Float fields must also be finite (checked for every float field)."""
+    return field(default=default, metadata={"check": check})
+
+
+# ------------------------------------------------------------------------------------ dataclasses
+
 @dataclass
 class TrackingConfig:
     """Frame-to-model tracking (paper §3.1, supplementary Tab. "Per-dataset Hyperparameters")."""
-    iterations: int = 200              # iter_t
-    lambda_color: float = 0.6          # λ_c: colour vs depth weight in the tracking loss
-    lr_rotation: float = 0.002         # l_r (Adam, rotation part of the se(3) delta)
-    lr_translation: float = 0.01       # l_t (Adam, translation part)
-    lr_final_factor: float = 1.0       # exponential lr decay to this fraction at the last iteration (1: constant, as the paper)
-    inlier_factor: float = 50.0        # drop pixels whose depth error > factor × median error
-    inlier_refresh_every: int = 0      # recompute the inlier mask every N iterations (0: only at init)
-    reinit_loss_ratio: float = 50.0    # init loss > ratio × running average → RGB-D odometry re-init
+    iterations: int = checked(200, NON_NEGATIVE)            # iter_t
+    lambda_color: float = checked(0.6, FRACTION)           # λ_c: colour vs depth weight in the tracking loss
+    lr_rotation: float = checked(0.002, POSITIVE)          # l_r (Adam, rotation part of the se(3) delta)
+    lr_translation: float = checked(0.01, POSITIVE)        # l_t (Adam, translation part)
+    lr_final_factor: float = checked(1.0, POSITIVE)        # exponential lr decay to this fraction at the last
+                                                           # iteration (1: constant, as the paper)
+    inlier_factor: float = checked(50.0, POSITIVE)         # drop pixels whose depth error > factor × median error
+    inlier_refresh_every: int = checked(0, NON_NEGATIVE)   # recompute the inlier mask every N iterations (0: only at init)
+    reinit_loss_ratio: float = checked(50.0, POSITIVE)     # init loss > ratio × running average → RGB-D odometry re-init
     reinit_with_odometry: bool = True
     first_pose_from_gt: bool = True    # first frame takes its ground-truth pose when it has one
     cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.frontend.tracking)
-    jump_residual_ratio: float = 4.0   # lsw: failure if the median depth residual > ratio × its running level (0: off)
+    jump_residual_ratio: float = checked(4.0, NON_NEGATIVE)  # lsw: failure if the median depth residual > ratio ×
+                                                             # its running level (0: off)
+    # the Gauss-Newton tracker and its frustum culling / failure recovery (lsw options)
+    method: str = checked("adam", one_of("gn", "adam"))    # "adam": the paper's Adam through the rasteriser's adjoint
+                                                           # (iterations, lr_*); "gn": Gauss-Newton / LM, coarse to fine (gn_*)
+    gn_levels: int = checked(3, at_least(1))               # gn: pyramid levels (factor 2 each)
+    gn_min_width: int = checked(40, at_least(8))           # ... the coarsest level is at least this wide (pixels)
+    gn_iterations: int = checked(10, at_least(1))          # ... evaluations (renders) per pyramid level, at most
+    gn_tol: float = checked(1e-4, POSITIVE)                # ... a level ends when a step is below this (m and rad)
+    gn_damping: float = checked(1e-4, NON_NEGATIVE)        # ... initial Levenberg-Marquardt damping (× diag H)
+    gn_min_decrease: float = checked(1e-3, NON_NEGATIVE)   # ... or when a kept step lowers the cost by less (relative; 0: off)
+    gn_max_rejections: int = checked(2, NON_NEGATIVE)      # ... or after this many rejected steps in a row (0: off)
+    gn_huber_color: float = checked(0.05, NON_NEGATIVE)    # ... Huber threshold of the colour residual (0-1; 0: least squares)
+    gn_huber_depth: float = checked(0.02, NON_NEGATIVE)    # ... and of the depth residual (m)
+    gn_max_depth_step: float = checked(0.05, NON_NEGATIVE)  # ... no depth residual across a step > this × depth
+                                                            # between neighbours
+    gn_exposure: bool = False          # gn: also estimate a per-frame affine exposure
+    cull: bool = True                  # render only the Gaussians that can reach the predicted frustum
+    cull_margin: float = checked(0.1, NON_NEGATIVE)        # ... fraction of the image size added around the frustum
+    recovery: bool = True              # on a detected tracking failure re-localise, else start a new submap
+    fail_loss_ratio: float = checked(0.0, NON_NEGATIVE)    # gn: failure when the final loss > ratio × its running level (0: off)
 
 
 @dataclass
 class MappingConfig:
     """Keyframe mapping: submap expansion and optimisation (paper §3.1 + supplementary)."""
-    keyframe_every: int = 1            # a keyframe every N frames
-    iterations: int = 100              # iter_m per keyframe
-    new_submap_iterations: int = 100   # iterations for the first keyframe of a submap
-    newest_fraction: float = 0.4       # ≥ this share of iterations on the newest keyframe
-    alpha_threshold: float = 0.98      # α_thre: expand where rendered alpha < this
-    depth_error_factor: float = 40.0   # … or where depth error > factor × median
-    samples_per_keyframe: int = 30000  # M_k (-1 = all candidate pixels)
-    new_submap_samples: int = 100000   # points seeded into a fresh submap (-1 = all)
-    min_distance: float = 0.01         # ρ [m]: no new mean within this radius of an existing one
-    min_scale: float = 0.0005          # clamp of the nearest-neighbour initial scale [m]
-    max_scale: float = 0.1
-    opacity_init: float = 0.5
-    prune_opacity: float = 0.5         # o_thre
-    lambda_color: float = 1.0
-    lambda_depth: float = 1.0
-    lambda_reg: float = 1.0
-    lambda_ssim: float = 0.2
+    keyframe_every: int = checked(1, at_least(1))          # a keyframe every N frames
+    iterations: int = checked(100, NON_NEGATIVE)           # iter_m per keyframe
+    new_submap_iterations: int = checked(100, NON_NEGATIVE)  # iterations for the first keyframe of a submap
+    newest_fraction: float = checked(0.4, FRACTION)        # ≥ this share of iterations on the newest keyframe
+    alpha_threshold: float = checked(0.98, FRACTION)       # α_thre: expand where rendered alpha < this
+    depth_error_factor: float = checked(40.0, NON_NEGATIVE)  # … or where depth error > factor × median
+    samples_per_keyframe: int = checked(30000, at_least(-1))  # M_k (-1 = all candidate pixels)
+    new_submap_samples: int = checked(100000, at_least(-1))   # points seeded into a fresh submap (-1 = all)
+    min_distance: float = checked(0.01, NON_NEGATIVE)      # ρ [m]: no new mean within this radius of an existing one
+    min_scale: float = checked(0.0005, POSITIVE)           # clamp of the nearest-neighbour initial scale [m] (≤ max_scale)
+    max_scale: float = checked(0.1, POSITIVE)
+    opacity_init: float = checked(0.5, between(0, 1, open_lo=True, open_hi=True))
+    prune_opacity: float = checked(0.5, FRACTION)          # o_thre
+    lambda_color: float = checked(1.0, NON_NEGATIVE)
+    lambda_depth: float = checked(1.0, NON_NEGATIVE)
+    lambda_reg: float = checked(1.0, NON_NEGATIVE)
+    lambda_ssim: float = checked(0.2, FRACTION)
     # Gaussian-SLAM learning rates (VladimirYugay/Gaussian-SLAM src/entities/arguments.py)
-    lr_means: float = 0.0001
-    lr_log_scales: float = 0.005
-    lr_quats: float = 0.001
-    lr_opacity: float = 0.05
-    lr_colors: float = 0.0025
+    lr_means: float = checked(0.0001, POSITIVE)
+    lr_log_scales: float = checked(0.005, POSITIVE)
+    lr_quats: float = checked(0.001, POSITIVE)
+    lr_opacity: float = checked(0.05, POSITIVE)
+    lr_colors: float = checked(0.0025, POSITIVE)
     cuda_graph: bool = True            # CUDA: capture one iteration per update as a CUDA graph (lsw.slam.frontend.mapping)
+    # keyframe selection, early stop and overlap with tracking (lsw options)
+    keyframe_selection: str = checked("every", one_of("every", "motion"))  # "every": every keyframe_every frames;
+                                       # "motion": when the camera moved > keyframe_translation m or
+                                       # keyframe_rotation_deg from the last keyframe, or keyframe_every frames passed
+    keyframe_translation: float = checked(0.05, NON_NEGATIVE)   # [m]
+    keyframe_rotation_deg: float = checked(5.0, NON_NEGATIVE)   # [deg]
+    early_stop_window: int = checked(0, NON_NEGATIVE)      # 0 = off; N: stop when the loss over the last N iterations
+    early_stop_rel: float = checked(0.01, NON_NEGATIVE)    # ... fell by less than this fraction
+    overlap: bool = False              # CUDA: mapping runs on its own stream / worker, overlapping tracking
 
 
 @dataclass
 class SubmapConfig:
     """New-submap trigger: motion from the submap's first keyframe, or a fixed frame interval."""
-    trigger: str = "motion"            # "motion" | "interval"
-    translation_threshold: float = 0.5  # d_thre [m]
-    rotation_threshold_deg: float = 50.0  # θ_thre [deg]
-    interval: int = 50                 # frames per submap when trigger == "interval"
-    max_keyframe_side: int = 640       # finished submaps keep keyframe images downsampled to this
+    trigger: str = checked("motion", one_of("motion", "interval"))  # "motion" | "interval"
+    translation_threshold: float = checked(0.5, NON_NEGATIVE)    # d_thre [m]
+    rotation_threshold_deg: float = checked(50.0, NON_NEGATIVE)  # θ_thre [deg]
+    interval: int = checked(50, at_least(1))               # frames per submap when trigger == "interval"
+    max_keyframe_side: int = checked(640, NON_NEGATIVE)    # finished submaps keep keyframe images downsampled
+                                                           # to this (0 = keep them as they are)
 
 
-# The loop-closure and registration settings are defined next to the code that uses them.
-from lsw.slam.loop.closer import LoopClosureConfig  # noqa: E402
-from lsw.slam.loop.registration.register import RegistrationConfig  # noqa: E402
+_LOOP_PRESET_ALIASES = {"generic": "replica", "7scenes": "scannet"}   # dataset kinds without a preset
+_REGISTRATION_PRESET_ALIASES = {"real": "tum"}                         # TUM, ScanNet(++): the same rates
+
+
+def _preset_names() -> list:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+@dataclass
+class LoopClosureConfig:
+    """Loop detection + PGO settings (supplementary "Per-dataset Hyperparameters on Loop Closure";
+    defaults are the real-data values, see :meth:`preset` for the per-dataset ones)."""
+    online: bool = True                   # run on every finished submap (False: once, in finalize())
+    self_similarity_percentile: float = checked(50.0, between(0, 100))   # p (33 on ScanNet++)
+    cross_statistic: str = checked("max", one_of("max", "percentile"))
+                                          # s_cross: "max" (LoopSplat code) | "percentile" (paper text)
+    min_interval: int = checked(4, at_least(1))     # interval_min: |i − j| ≥ this (2 Replica, 4 TUM, 3 ScanNet,
+                                                    # 1 ScanNet++)
+    overlap_tau: float = checked(0.2, POSITIVE)     # τ₁ [m] (0.1 Replica/synthetic, 0.2 real)
+    overlap_min: float = checked(0.2, FRACTION)     # keep candidates with overlap ratio > this (0.1 Replica)
+    overlap_method: str = checked("coverage", one_of("coverage", "reciprocal"))
+                                          # "coverage" (LoopSplat code) | "reciprocal" (supplementary formula)
+    overlap_max_points: int = checked(4000, at_least(1))  # subsample of each submap's centres for the overlap ratio
+    max_candidates: int = checked(0, NON_NEGATIVE)  # register at most this many candidates per query (0 = all)
+    # descriptors (lsw.slam.loop.detection.PlaceRecognizer)
+    orb_features: int = checked(500, at_least(1))
+    orb_image_width: int = checked(320, at_least(1))
+    vocab_size: int = checked(256, at_least(1))
+    vocab_iterations: int = checked(8, NON_NEGATIVE)
+    bow_weight: float = checked(0.5, FRACTION)      # cosine = w·cos_BoW + (1 − w)·cos_thumbnail
+    thumb_width: int = checked(32, at_least(1))
+    thumb_height: int = checked(24, at_least(1))
+    # odometry edge information
+    odometry_correspondence_distance: float = checked(0.05, POSITIVE)
+    odometry_min_correspondences: int = checked(100, NON_NEGATIVE)
+    odometry_fallback_information: float = checked(1.0e4, POSITIVE)
+    information_max_points: int = checked(20000, NON_NEGATIVE)   # (0 = all)
+    # PGO (lsw.slam.pgo.solver.optimize_pose_graph)
+    pgo_robust: bool = True
+    pgo_max_iterations: int = checked(100, NON_NEGATIVE)
+    pgo_init: str = checked("file", one_of("file", "chordal", "tree", "spanning_tree"))
+    pgo_max_correspondence_distance: float = checked(0.03, POSITIVE)   # μ = preference · d² · mean Ω[2,2] (Open3D rule)
+    pgo_preference_loop_closure: float = checked(1.0, POSITIVE)
+    pgo_edge_prune_threshold: float = checked(0.25, FRACTION)
+    seed: int = checked(0, NON_NEGATIVE)
+
+    @classmethod
+    def preset(cls, kind: str, **overrides) -> "LoopClosureConfig":
+        """``loop.closure`` of the YAML preset ``kind`` (lsw/configs: "replica", "synthetic", "tum",
+        "scannet", "scannetpp", ...; the dataset kinds "generic" and "7scenes" read "replica" and
+        "scannet"), with ``overrides`` (field=value) applied."""
+        name = _LOOP_PRESET_ALIASES.get(kind, kind)
+        if name not in _preset_names():
+            raise ValueError(f"LoopClosureConfig.preset: unknown dataset kind {kind!r} "
+                             f"(one of {', '.join(sorted(_preset_names() + list(_LOOP_PRESET_ALIASES)))})")
+        return dataclasses.replace(load_config(name).loop.closure, **overrides)
+
+
+@dataclass
+class RegistrationConfig:
+    """3DGS registration settings. Learning-rate defaults are the paper's real-data values (TUM-RGBD,
+    ScanNet, ScanNet++); Replica/synthetic use lr_rotation 0.003, lr_translation 0.001
+    (``RegistrationConfig.preset("synthetic")``, the presets' ``loop.registration``)."""
+    top_k: int = checked(2, at_least(1))          # keyframe pairs per loop (k)
+    method: str = checked("gauss_newton", one_of("gauss_newton", "adam"))
+                                       # "gauss_newton": LM on the dense-alignment normal equations, coarse
+                                       # to fine (lsw.slam.loop.registration.gauss_newton); "adam": the paper's gradient
+                                       # descent through the rasteriser's adjoint (iterations, lr_*, mode)
+    gn_levels: int = checked(3, at_least(1))      # gauss_newton: pyramid levels (factor 2 each)
+    gn_min_width: int = checked(40, at_least(1))  # ... the coarsest level is at least this wide (pixels)
+    gn_iterations: int = checked(10, at_least(1))  # ... evaluations (renders) per level, at most
+    gn_huber_color: float = checked(0.005, NON_NEGATIVE)  # ... Huber thresholds of the colour (0-1) and depth (m) residuals at
+    gn_huber_depth: float = checked(0.002, NON_NEGATIVE)  # full resolution (× the downscale factor on coarser levels): small,
+                                       # so the robust cost is close to the paper's L1 loss
+    gn_max_depth_step: float = checked(0.05, NON_NEGATIVE)  # ... no depth residual across a step > this × depth
+                                                            # between neighbours
+    gn_damping: float = checked(1e-4, NON_NEGATIVE)  # ... initial Levenberg-Marquardt damping (× diag H)
+    gn_tol: float = checked(1e-4, NON_NEGATIVE)   # ... a level ends when a kept step is below this (m and rad)
+    iterations: int = checked(150, at_least(1))   # adam: iterations per keyframe localisation (at most)
+    lr_rotation: float = checked(0.015, POSITIVE)  # pose_delta rotation part (rad)
+    lr_translation: float = checked(0.005, POSITIVE)  # pose_delta translation part (m, camera frame)
+    # lr_exposure: the paper gives 0.1; with our Adam on (a, b) that makes b jump by ~0.1 per step and the
+    # exposure oscillation drags the pose (tests/test_registration.py scene: 1.2-1.6 cm per-view error and 3x
+    # the residual at 200 iterations vs 0.03-0.1 cm with 0.01), so the default here is 0.01.
+    lr_exposure: float = checked(0.01, POSITIVE)  # exposure a (log gain) and b (offset); paper 0.1, see above
+    optimize_exposure: bool = True
+    lr_decay: float = checked(1.0, POSITIVE)      # learning rates decay geometrically to lr·lr_decay at the end
+    color_weight: float = checked(1.0, NON_NEGATIVE)  # L = color_weight·L1(colour) + depth_weight·L1(depth)
+    depth_weight: float = checked(1.0, NON_NEGATIVE)
+    alpha_power: float = checked(3.0, NON_NEGATIVE)  # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
+    min_alpha: float = checked(0.0, between(0, 1, open_hi=True))  # pixels with α ≤ min_alpha get weight 0
+    min_coverage: float = checked(0.2, FRACTION)  # a view fails if Σ weight < this × its valid-depth pixels
+    image_downscale: int = checked(0, NON_NEGATIVE)  # integer downscale of the keyframe images before localising;
+                                       # 0 = auto: the smallest factor giving a width <= max_image_width
+    max_image_width: int = checked(320, at_least(1))  # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
+    check_every: int = checked(20, NON_NEGATIVE)  # read the best loss every N iterations (0 = never, no early stop)
+    mode: str = checked("auto", one_of("auto", "eager", "capacity", "graph"))
+                                       # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
+                                       # (both methods; lsw.slam.loop.registration.adam / gauss_newton)
+    streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
+    early_stop_rel: float = checked(0.0005, FRACTION)  # a view's plateau: its best loss improved < this fraction in N its
+    plateau_lr_factor: float = checked(0.1, between(0, 1, open_lo=True))
+                                       # at the first plateau the learning rates drop by this factor and the
+                                       # view goes on (fine phase); at the next one it stops (1 = stop at once)
+    max_residual: float = checked(0.5, POSITIVE)  # a view fits if its ε (weight-normalised loss) is ≤ this
+    correspondence_distance: float = checked(0.05, POSITIVE)   # information matrix: max distance of a correspondence (m)
+    information_max_points: int = checked(20000, NON_NEGATIVE)  # subsample P's centres for the information matrix (0 = all)
+    min_correspondences: int = checked(100, NON_NEGATIVE)  # success: at least this many centre correspondences
+    max_spread_deg: float = checked(5.0, NON_NEGATIVE)  # success: every used estimate within this of the fused rotation
+    max_spread_m: float = checked(0.10, NON_NEGATIVE)   # ... and within this of the fused translation
+    pose_rotation_weight: float = checked(0.5, NON_NEGATIVE)  # pair selection without descriptors: m per rad of view angle
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "RegistrationConfig":
+        """``loop.registration`` of the YAML preset ``name`` (lsw/configs: "synthetic", "replica",
+        "tum", ...; "real" reads "tum": the paper's TUM / ScanNet / ScanNet++ rates), with
+        ``overrides`` (field=value) applied."""
+        preset = _REGISTRATION_PRESET_ALIASES.get(name, name)
+        if preset not in _preset_names():
+            raise ValueError(f"RegistrationConfig.preset: unknown preset {name!r} "
+                             f"(known: {', '.join(sorted(_preset_names() + list(_REGISTRATION_PRESET_ALIASES)))})")
+        return dataclasses.replace(load_config(preset).loop.registration, **overrides)
 
 
 @dataclass
@@ -92,9 +303,9 @@ class LoopConfig:
 @dataclass
 class RunConfig:
     """Input handling and outputs."""
-    downscale: int = 1                 # integer image downscale before SLAM (rgb box filter, depth nearest)
-    max_depth: float = 0.0             # depth beyond this [m] is treated as invalid (0 = keep all)
-    seed: int = 0
+    downscale: int = checked(1, at_least(1))     # integer image downscale before SLAM (rgb box filter, depth nearest)
+    max_depth: float = checked(0.0, NON_NEGATIVE)  # depth beyond this [m] is treated as invalid (0 = keep all)
+    seed: int = checked(0, NON_NEGATIVE)
     save_ply: bool = True
     plot: bool = True
 
@@ -110,6 +321,45 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def validate(self, source: str = "config") -> "Config":
+        """Check every field (type, finiteness, range / choice, relations); returns self.
+        Raises one ValueError naming the first bad dotted key."""
+        return validate(self, source)
+
+
+# Checks that relate two fields of one dataclass: (class, field, other field): field <= other field.
+_RELATIONS = [
+    (MappingConfig, "min_scale", "max_scale"),
+]
+
+
+def validate(cfg, source: str = "config", prefix: str = ""):
+    """Validate a config dataclass instance (``Config`` or one of its sections) recursively: every
+    field's type, float fields finite, the field's declared :class:`Check` and the relations in
+    ``_RELATIONS``. Raises ``ValueError("<source>: <prefix><field> must be ..., got ...")``; returns cfg."""
+    cls = type(cfg)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}{f.name}"
+        typ = hints[f.name]
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, typ):
+                raise ValueError(f"{source}: {key} must be a {typ.__name__}, got {value!r}")
+            validate(value, source, key + ".")
+            continue
+        value = _check_value(value, typ, key, source)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{source}: {key} must be a finite number, got {value!r}")
+        check = f.metadata.get("check")
+        if check is not None and not check(value):
+            raise ValueError(f"{source}: {key} must be {check.text}, got {value!r}")
+    for rcls, name, other in _RELATIONS:
+        if rcls is cls and not getattr(cfg, name) <= getattr(cfg, other):
+            raise ValueError(f"{source}: {prefix}{name} must be <= {prefix}{other} ({getattr(cfg, other)!r}), "
+                             f"got {getattr(cfg, name)!r}")
+    return cfg
 
 
 # ----------------------------------------------------------------------------------------- loading
@@ -160,9 +410,13 @@ def _load_raw(path: Path, chain: tuple = ()) -> dict:
     parent = data.pop("inherit_from", None)
     if parent is None:
         return data
-    if not isinstance(parent, str):
-        raise ValueError(f"{path}: inherit_from must be a file name, got {type(parent).__name__}")
-    return _merge(_load_raw(_resolve_preset(parent, path.parent), chain + (path,)), data)
+    parents = [parent] if isinstance(parent, str) else parent
+    if not isinstance(parents, list) or not parents or not all(isinstance(p, str) for p in parents):
+        raise ValueError(f"{path}: inherit_from must be a file name or a list of file names, got {parent!r}")
+    merged: dict = {}
+    for p in parents:          # later parents override earlier ones, the file's own keys override all
+        merged = _merge(merged, _load_raw(_resolve_preset(p, path.parent), chain + (path,)))
+    return _merge(merged, data)
 
 
 def _check_value(value, typ, key: str, source: str):
@@ -225,29 +479,8 @@ def _build(cls, data: dict, source: str, prefix: str = ""):
     return cls(**kwargs)
 
 
-def _validate(cfg: Config, source: str) -> Config:
-    """Range checks that types alone cannot express."""
-    checks = [
-        (cfg.tracking.iterations >= 0, "tracking.iterations must be >= 0"),
-        (cfg.tracking.jump_residual_ratio >= 0, "tracking.jump_residual_ratio must be >= 0 (0: off)"),
-        (0.0 <= cfg.tracking.lambda_color <= 1.0, "tracking.lambda_color must be in [0, 1]"),
-        (cfg.mapping.keyframe_every >= 1, "mapping.keyframe_every must be >= 1"),
-        (cfg.mapping.iterations >= 0, "mapping.iterations must be >= 0"),
-        (0.0 <= cfg.mapping.newest_fraction <= 1.0, "mapping.newest_fraction must be in [0, 1]"),
-        (0.0 < cfg.mapping.min_scale <= cfg.mapping.max_scale, "mapping.min_scale must be in (0, max_scale]"),
-        (0.0 < cfg.mapping.opacity_init < 1.0, "mapping.opacity_init must be in (0, 1)"),
-        (cfg.submaps.trigger in ("motion", "interval"), "submaps.trigger must be 'motion' or 'interval'"),
-        (cfg.submaps.interval >= 1, "submaps.interval must be >= 1"),
-        (cfg.run.downscale >= 1, "run.downscale must be >= 1"),
-    ]
-    for ok, msg in checks:
-        if not ok:
-            raise ValueError(f"{source}: {msg}")
-    return cfg
-
-
 def config_from_dict(data: dict, source: str = "<dict>") -> Config:
-    return _validate(_build(Config, data, source), source)
+    return validate(_build(Config, data, source), source)
 
 
 def load_config(name_or_path="base", overrides=None) -> Config:
@@ -286,7 +519,7 @@ def apply_overrides(cfg: Config, overrides) -> Config:
         if parts[-1] not in node or isinstance(node[parts[-1]], dict):
             raise ValueError(f"--set {key}: unknown key {key!r}")
         node[parts[-1]] = value
-    return config_from_dict(data, "--set") if overrides else cfg
+    return config_from_dict(data, "--set") if overrides else validate(cfg, "config")
 
 
 def dump_config(cfg: Config) -> str:

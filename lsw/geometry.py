@@ -1,12 +1,15 @@
-"""Rigid-body maths on the host (NumPy, float64).
+"""Rigid-body and pinhole-camera maths on the host (NumPy, float64).
 
 Conventions (used across lsw):
 - Poses are 4x4 float64 homogeneous matrices. ``c2w`` maps camera to world, ``T_cw`` world to camera.
 - se(3) tangent vectors are 6-vectors ordered **translation first**: ``xi = (rho, phi)``, and
   ``se3_exp(xi)`` is the 4x4 matrix ``[[Exp(phi), V(phi) rho], [0, 1]]``.
 - Quaternions are ``(w, x, y, z)``; a quaternion does not need to be normalised on input.
+- Pinhole cameras: OpenCV axes, the centre of pixel (u, v) at image coordinates (u, v) exactly.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -184,3 +187,28 @@ def check_rigid(T: np.ndarray, name: str = "pose", tol: float = 1e-4) -> np.ndar
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix in degrees."""
     return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def scale_pinhole(fx: float, fy: float, cx: float, cy: float, width: int, height: int, scale) -> tuple:
+    """(fx, fy, cx, cy, width, height) of the image resampled by ``scale`` = output size / input size (a
+    float, or (sx, sy)); 1/f for a box downscale by the integer factor f.
+
+    The one intrinsics-scaling rule of lsw (``Intrinsics.scaled``, ``Camera.from_intrinsics``): with pixel
+    centres at integer coordinates, output pixel u' covers input pixels u'/s − ½ … u'/s + 1/s − ½, so
+    f' = f·s and c' = (c + ½)·s − ½ (for f = 2: input pixels 2u', 2u'+1, centre 2u' + ½). Size:
+    floor(W·s) × floor(H·s) (at least 1), the size ``lsw.slam.submap.downscale_rgb`` /
+    ``downscale_depth`` produce for s = 1/f (the last W mod f columns are dropped, which moves no pixel).
+    A scale of exactly 1 returns the values unchanged (bit for bit)."""
+    sx, sy = (scale, scale) if np.isscalar(scale) else scale
+    sx, sy = float(sx), float(sy)
+    if not (sx > 0 and sy > 0 and math.isfinite(sx) and math.isfinite(sy)):
+        raise ValueError(f"scale: must be finite and > 0, got {scale!r}")
+
+    def axis(f, c, n, s):
+        if s == 1.0:
+            return float(f), float(c), int(n)
+        return f * s, (c + 0.5) * s - 0.5, max(1, int(math.floor(n * s + 1e-6)))
+
+    fx, cx, width = axis(fx, cx, width, sx)
+    fy, cy, height = axis(fy, cy, height, sy)
+    return fx, fy, cx, cy, width, height

@@ -1,5 +1,8 @@
 #!/usr/bin/env python
 """Tracking / mapping optimisation time per frame / keyframe, eager vs CUDA graph, on a fixed scene; JSON.
+Tracking runs twice on the same frame: Adam (``--track-iters`` iterations, the paper's path) and
+Gauss–Newton (``tracking.method: gn`` with the ``--gn-preset`` settings); ``gn_speedup_vs_adam`` is
+the ratio of their median times.
 
 The scene is scripts/bench_kernels.py's random-Gaussian frustum scene (N Gaussians at 1–5 m). Observed
 images are rendered at a true pose; tracking starts from a pose ~2 cm / ~1° off and runs
@@ -34,6 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--keyframes", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=5, help="timed frames / keyframe updates per mode")
     ap.add_argument("--modes", default=None, help="comma list (default: eager,graph on CUDA, eager,capacity on CPU)")
+    ap.add_argument("--gn-preset", default="tum", help="preset whose tracking.gn_* settings the GN run uses")
     ap.add_argument("--out", default="bench_frontend_step.json")
     args = ap.parse_args(argv)
 
@@ -63,8 +67,9 @@ def main(argv=None) -> int:
         return (out.color.numpy().astype(np.float32),
                 np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32))
 
-    cfg = load_config("tum", overrides=[f"tracking.iterations={args.track_iters}",
+    cfg = load_config("tum-paper", overrides=[f"tracking.iterations={args.track_iters}",
                                         f"mapping.iterations={args.map_iters}"])
+    cfg_gn = load_config(args.gn_preset, overrides=["tracking.method=gn"])
     c2w_true = make_pose(so3_exp(np.array([0.01, -0.01, 0.005])), np.array([0.02, -0.01, 0.03]))
     rgb, depth = view(c2w_true)
     c2w_init = c2w_true @ se3_exp(np.array([0.015, -0.01, 0.01, 0.01, -0.01, 0.015]))
@@ -106,7 +111,22 @@ def main(argv=None) -> int:
             if r > 0:
                 mtimes.append(time.perf_counter() - t0)
         params[mode] = g.numpy()
+        # the same frame with the Gauss–Newton tracker (tracking.method: gn, its preset defaults)
+        tr_gn = Tracker(cfg_gn.tracking, intr, device, mode=mode)
+        tr_gn.track(g_true, rgb, depth, c2w_init)
+        sync()
+        gtimes = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            res_gn = tr_gn.track(g_true, rgb, depth, c2w_init)
+            sync()
+            gtimes.append(time.perf_counter() - t0)
+        err_gn = invert_pose(c2w_true) @ res_gn.c2w
         report["modes"][mode] = {
+            "gn_tracking_s_median": float(np.median(gtimes)), "gn_evaluations": int(res_gn.iterations),
+            "gn_tracking_translation_error_m": float(np.linalg.norm(err_gn[:3, 3])),
+            "gn_speedup_vs_adam": float(np.median(times) / np.median(gtimes)),
+            "gn_captures": tr_gn.n_captures, "gn_overflows": tr_gn.n_overflows,
             "tracking_s_median": float(np.median(times)), "tracking_ms_per_iteration":
                 float(np.median(times)) * 1e3 / max(args.track_iters, 1),
             "tracking_translation_error_m": float(np.linalg.norm(err[:3, 3])),

@@ -99,8 +99,8 @@ def parse_config_spec(spec: str) -> tuple[str, dict]:
 def make_registration_config(preset: str, overrides: dict, spec: str = ""):
     """RegistrationConfig.preset(preset, **overrides) with the overrides checked against the fields of
     the RegistrationConfig this lsw has (so new fields pass through) and ints widened to floats (and 0/1
-    to bools) where the field's preset value has that type."""
-    from lsw.slam.loop.registration.register import RegistrationConfig
+    to bools) where the field's preset value has that type; the result is validated (lsw.config.validate)."""
+    from lsw.config import RegistrationConfig, validate
 
     base = RegistrationConfig.preset(preset)
     if dataclasses.is_dataclass(base):
@@ -118,7 +118,7 @@ def make_registration_config(preset: str, overrides: dict, spec: str = ""):
             v = float(v)
         kw[k] = v
     try:
-        return RegistrationConfig.preset(preset, **kw)
+        return validate(RegistrationConfig.preset(preset, **kw), "RegistrationConfig")
     except (TypeError, ValueError) as exc:
         raise ValueError(f"--config {spec!r}: {exc}") from None
 
@@ -308,8 +308,9 @@ def _git_state() -> dict:
     import hashlib
     status = git("status", "--porcelain", "--", "lsw")
     # sha1 of the measured sources, read when the run starts (a copied tree's .git may be stale)
-    names = ("slam/registration.py", "slam/registration_adam.py", "slam/registration_step.py",
-             "slam/registration_fusion.py", "slam/registration_gn.py", "kernels/dense_align.py",
+    names = ("slam/loop/registration/register.py", "slam/loop/registration/adam.py",
+             "slam/loop/registration/gauss_newton.py", "slam/loop/registration/fusion.py",
+             "slam/loop/registration/common.py", "slam/align.py", "slam/harness.py", "kernels/dense_align.py",
              "kernels/rasterize.py")
     sources = {name: hashlib.sha1((REPO / "lsw" / name).read_bytes()).hexdigest()
                for name in names if (REPO / "lsw" / name).is_file()}

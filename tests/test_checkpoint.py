@@ -105,7 +105,7 @@ def test_state_round_trip(setup, tmp_path):
     assert s._n_frames == slam._n_frames and s.device == "cpu"
     assert s.mapper.rng.bit_generator.state == slam.mapper.rng.bit_generator.state
     assert s.tracker.running_loss == slam.tracker.running_loss
-    assert s.tracker._renderer is None and s.mapper._renderer is None     # caches dropped, rebuilt lazily
+    assert s.tracker._harness is None and s.tracker._gn is None and s.mapper._harness is None   # rebuilt lazily
     act_a, act_b = slam.submaps[-1].gaussians, s.submaps[-1].gaussians
     assert isinstance(act_b.means, wp.array) and act_b.means.requires_grad == act_a.means.requires_grad
     assert np.array_equal(act_a.means.numpy(), act_b.means.numpy())

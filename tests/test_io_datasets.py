@@ -96,7 +96,7 @@ def test_intrinsics_validation_and_helpers():
     k = Intrinsics(500, 510, 319.5, 239.5, 640, 480)
     assert k.K[0, 0] == 500 and k.K[1, 2] == 239.5 and k.K[2, 2] == 1
     s = k.scaled(0.5)
-    assert (s.fx, s.fy, s.cx, s.width, s.height) == (250, 255, 159.75, 320, 240)
+    assert (s.fx, s.fy, s.cx, s.cy, s.width, s.height) == (250, 255, 159.5, 119.5, 320, 240)   # (c + 0.5)·s − 0.5
     c = k.cropped(10)
     assert (c.cx, c.cy, c.width, c.height) == (309.5, 229.5, 620, 460)
     for bad in [(0, 1, 0, 0, 4, 4), (-5, 1, 0, 0, 4, 4), (1, 0, 0, 0, 4, 4), (1, 1, 0, 0, 0, 4),

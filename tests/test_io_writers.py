@@ -128,7 +128,7 @@ def test_gaussian_ply_round_trip_and_header(tmp_path):
 
 
 def test_opencv_reads_our_ply(tmp_path):
-    cv2 = pytest.importorskip("cv2")
+    import cv2
     if not hasattr(cv2, "loadGaussianSplats"):
         pytest.skip("this OpenCV has no loadGaussianSplats")
     g = _gaussians(64, 1)
@@ -214,7 +214,6 @@ def test_gaussian_ply_writer_rejects_bad_input(tmp_path):
 
 # ---- mesh ---------------------------------------------------------------------------------------
 def test_mesh_ply_round_trip(tmp_path):
-    pytest.importorskip("trimesh")
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     c = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.5, 0.5, 0.5]])

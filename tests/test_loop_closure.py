@@ -4,23 +4,16 @@ from __future__ import annotations
 import copy
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import warp as wp
 
+from lsw.config import LoopClosureConfig
 from lsw.geometry import invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.loop.closer import LoopCloser, LoopClosureConfig, apply_correction, world_means
+from lsw.slam.loop.closer import LoopCloser, apply_correction, world_means
+from lsw.slam.pgo.solver import optimize_pose_graph
 from lsw.slam.submap import Submap
-
-cv2 = pytest.importorskip("cv2")
-
-
-def _pgo_or_skip():
-    try:
-        from lsw.slam.pgo.solver import optimize_pose_graph
-    except ImportError as exc:  # pragma: no cover - only while lsw.slam.pgo.solver is being written
-        pytest.skip(f"lsw.slam.pgo.solver is not available yet ({exc})")
-    return optimize_pose_graph
 
 
 # ------------------------------------------------------------------------------ apply_correction
@@ -201,7 +194,7 @@ def _config(**kw):
 
 
 def test_loop_closer_corrects_drift_online():
-    pgo = _pgo_or_skip()
+    pgo = optimize_pose_graph
     subs, gts, Ds = make_chain()
     calls = []
     lc = LoopCloser(_config(), intrinsics=None, register_fn=kabsch_register(calls), pgo_fn=pgo)
@@ -254,7 +247,7 @@ def test_loop_edge_algebra():
 
 
 def test_online_two_pgos_compose_and_match_offline():
-    pgo = _pgo_or_skip()
+    pgo = optimize_pose_graph
     subs_on, gts, Ds = make_chain(n_revisit_segments=(0, 1, 2))
     before = keyframe_errors(subs_on, gts)
     lc = LoopCloser(_config(), register_fn=kabsch_register([]), pgo_fn=pgo)
@@ -314,7 +307,7 @@ def test_disabled_and_config_plumbing():
 
 def test_wrong_registration_is_rejected_by_robust_pgo():
     """A visually similar, wrongly registered pair (no true overlap) must not bend the map."""
-    pgo = _pgo_or_skip()
+    pgo = optimize_pose_graph
     subs, gts, Ds = make_chain(n_revisit_segments=(4,))
     subs[-1].keyframe_rgb = _place_views(0, (20, 60, 100), gain=0.85)
     before = [np.array(s.T_correction) for s in subs]

@@ -1,15 +1,14 @@
 """Loop detection: keyframe descriptors, self/cross similarity, candidate selection, overlap ratio."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
-from lsw.slam.loop.closer import LoopClosureConfig
+from lsw.config import LoopClosureConfig
 from lsw.slam.loop.detection import (PlaceRecognizer, build_vocabulary, cross_similarity_score,
                                      overlap_ratio, select_candidates, self_similarity_score,
                                      thumbnail_descriptor, top_k_pairs)
-
-cv2 = pytest.importorskip("cv2")
 
 
 def place_image(seed: int, W: int = 160, H: int = 120) -> np.ndarray:

@@ -144,7 +144,6 @@ def test_reconstruction_metrics():
 
 
 def test_sample_mesh_points():
-    pytest.importorskip("trimesh")
     v = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0]], float)
     f = np.array([[0, 1, 2], [0, 2, 3]])
     p = sample_mesh_points((v, f), 2000, seed=3)

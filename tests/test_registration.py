@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lsw.config import RegistrationConfig
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.loop.registration.register import (RegistrationConfig, fuse_estimates, information_matrix,
-                                   select_keyframe_pairs)
+from lsw.slam.loop.registration.register import fuse_estimates, information_matrix, select_keyframe_pairs
 
 
 def _perturb(T, rng, rot_sigma, trans_sigma):
@@ -376,8 +376,9 @@ def _mode_pair(device):
 
 
 def test_registration_capacity_and_graph_modes_match_eager(device):
-    """The fixed-capacity loop (lsw.slam.loop.registration.adam_step) runs the same iterations as the eager one;
-    the captured one (APIC on the CPU, CUDA graphs on a GPU) agrees to float rounding."""
+    """The fixed-capacity loop (lsw.slam.loop.registration.adam through lsw.slam.harness) runs the same
+    iterations as the eager one; the captured one (APIC on the CPU, CUDA graphs on a GPU) agrees to float
+    rounding."""
     from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {}
@@ -393,18 +394,30 @@ def test_registration_capacity_and_graph_modes_match_eager(device):
         assert res.success and np.linalg.norm(E[:3, 3]) < 0.01 and rotation_angle_deg(E[:3, :3]) < 0.5
 
 
+def _tiny_capacity_at_begin(monkeypatch):
+    """Every StepHarness.begin sets a far too small fixed capacity (16 intersections): the next renders
+    overflow; the capacity the harness raises after the overflow is kept until the next begin."""
+    from lsw.slam.harness import StepHarness
+    begin = StepHarness.begin
+
+    def tiny_begin(self, count=0, key=None):
+        begin(self, count, key)
+        if self.fixed is not None:
+            self.fixed.set_capacity(16)
+            self.invalidate()
+
+    monkeypatch.setattr(StepHarness, "begin", tiny_begin)
+
+
 def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, caplog):
     import logging
 
-    import lsw.slam.loop.registration.adam_step as step
     from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, _ = _mode_pair(device)
     cfg = dict(iterations=20, check_every=10, method="adam")
     eager = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="eager", **cfg),
                              device=device)
-    monkeypatch.setattr(step, "_CAPACITY_FACTOR", 0.01)     # far too small: every view overflows
-    monkeypatch.setattr(step, "_CAPACITY_HEADROOM", 16)
-    monkeypatch.setattr(step, "_CAPACITY_STEP", 16)
+    _tiny_capacity_at_begin(monkeypatch)                   # far too small: every view overflows
     with caplog.at_level(logging.INFO, logger="lsw.slam.loop.registration.register"):
         res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity", **cfg),
                                device=device)
@@ -415,13 +428,11 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
 def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, monkeypatch):
     """Fixed-capacity renders (the CUDA default, here on the CPU) give the eager results; a capacity that
     is far too small is raised and the overflowed evaluations are redone."""
-    import lsw.slam.loop.registration.gauss_newton as gn
     from lsw.slam.loop.registration.register import register_submaps
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {mode: register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode=mode), device=device)
             for mode in ("eager", "capacity")}
-    monkeypatch.setattr(gn, "_CAPACITY_FACTOR", 0.01)
-    monkeypatch.setattr(gn, "_CAPACITY_HEADROOM", 16)
+    _tiny_capacity_at_begin(monkeypatch)
     runs["overflow"] = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity"),
                                         device=device)
     e = runs["eager"]
@@ -512,7 +523,7 @@ def test_dense_align_gradient_matches_finite_differences(device):
 
 
 def test_pyramid_factors():
-    from lsw.slam.loop.registration.gauss_newton import pyramid_factors
+    from lsw.slam.align import pyramid_factors
     assert pyramid_factors(320, 3, 40) == [4, 2, 1]
     assert pyramid_factors(64, 3, 40) == [1]
     assert pyramid_factors(160, 1, 40) == [1]

@@ -64,3 +64,68 @@ def test_capacity_overflow_is_reported(device):
     out = small(g, cam)
     assert np.all(np.isfinite(out.color.numpy()))
     assert small.read_status() == count > small.capacity   # dropped intersections are visible to the caller
+
+
+def test_unstaged_per_pixel_kernels(device):
+    """The per-pixel kernels without warp staging (``Renderer(tile_major=False, staged=False)``:
+    composite_pixel.composite_kernel / composite_adjoint_kernel, otherwise run by no path) render and
+    differentiate like the default renderer, the staged per-pixel kernels and the float64 reference."""
+    from lsw.kernels.reference import render_reference_camera
+    g, cam = _scene(device)
+    seeds = _seed(cam, np.random.default_rng(1))
+    _, ref_img, ref_grads = _render_and_grads(Renderer(device), g, cam, seeds)   # default (tile-major on CPU)
+    for renderer in (Renderer(device, tile_major=False, staged=False), Renderer(device, tile_major=False)):
+        _, img, grads = _render_and_grads(renderer, g, cam, seeds)
+        for a, b in zip(img, ref_img):
+            np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
+        for a, b in zip(grads, ref_grads):
+            np.testing.assert_allclose(a, b, atol=1e-5 * max(1.0, np.abs(b).max()), rtol=0)
+    for a, b in zip(_render_and_grads(Renderer(device, tile_major=False, staged=False), g, cam, seeds)[1],
+                    render_reference_camera(g.numpy(), cam)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)
+
+
+def test_unstaged_per_pixel_adjoint_matches_finite_differences(device):
+    """Gradients of L = Σ w·(color, depth, alpha) through the unstaged per-pixel kernels, for every parameter
+    group and pose_delta, against central finite differences of the float64 reference (as
+    tests/test_render_grad.py does for the default path): relative error ≤ 2e-3 per group."""
+    from lsw.kernels.reference import render_reference
+    rng = np.random.default_rng(14)
+    n, w, h = 8, 40, 32
+    P = dict(means=np.c_[rng.uniform(-0.6, 0.6, n), rng.uniform(-0.5, 0.5, n), rng.uniform(2.0, 4.0, n)],
+             log_scales=np.log(rng.uniform(0.05, 0.2, (n, 3))), quats=rng.normal(size=(n, 4)),
+             opacity_logits=rng.uniform(-1.0, 0.5, n), colors=rng.uniform(0.0, 1.0, (n, 3)))
+    T_cw = make_pose(so3_exp(rng.normal(scale=0.05, size=3)), rng.normal(scale=0.05, size=3))
+    cam = Camera(35.0, 36.0, 19.5, 15.3, w, h, T_cw)
+    bg = (0.2, 0.1, 0.3)
+    wc, wd, wa = rng.normal(size=(h, w, 3)), rng.normal(size=(h, w)), rng.normal(size=(h, w))
+    g = Gaussians.from_numpy(**P, device=device, requires_grad=True)
+    d0 = np.array([0.01, 0.02, -0.02, 0.004, 0.002, -0.003])
+    pd = wp.array(d0.astype(np.float32), dtype=float, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = Renderer(device, tile_major=False, staged=False)(g, cam, bg, pose_delta=pd)
+    out.color.grad.assign(wc.astype(np.float32))
+    out.depth.grad.assign(wd.astype(np.float32))
+    out.alpha.grad.assign(wa.astype(np.float32))
+    tape.backward()
+    host = {k: v.astype(np.float64) for k, v in g.numpy().items()}    # the float32 values the kernels saw
+    d0 = pd.numpy().astype(np.float64)
+
+    def L(p, delta):
+        C, D, A = render_reference(p["means"], p["log_scales"], p["quats"], p["opacity_logits"], p["colors"],
+                                   cam.fx, cam.fy, cam.cx, cam.cy, w, h, T_cw, bg, delta)
+        return (wc * C).sum() + (wd * D).sum() + (wa * A).sum()
+
+    eps, errors = 1e-6, {}
+    for name, arr in zip(("means", "log_scales", "quats", "opacity_logits", "colors"), g.params()):
+        fd = np.zeros(host[name].size)
+        for k in range(fd.size):
+            hp, hm = dict(host, **{name: host[name].copy()}), dict(host, **{name: host[name].copy()})
+            hp[name].reshape(-1)[k] += eps
+            hm[name].reshape(-1)[k] -= eps
+            fd[k] = (L(hp, d0) - L(hm, d0)) / (2 * eps)
+        errors[name] = np.linalg.norm(arr.grad.numpy().reshape(-1) - fd) / np.linalg.norm(fd)
+    fd = np.array([(L(host, d0 + eps * e) - L(host, d0 - eps * e)) / (2 * eps) for e in np.eye(6)])
+    errors["pose_delta"] = np.linalg.norm(pd.grad.numpy() - fd) / np.linalg.norm(fd)
+    assert all(v <= 2e-3 for v in errors.values()), errors

@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 
 from lsw.geometry import make_pose, so3_exp
+from lsw.io import synthetic as synth
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """A real `lsw run` on the tiny synthetic scene (8 frames, few iterations): (scene, out, slam, gts)."""
-    pytest.importorskip("lsw.kernels.rasterize")
-    synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.cli.run import _prepare_out, run_slam
     from lsw.config import load_config
     from lsw.io.datasets import open_dataset
@@ -151,7 +150,7 @@ def test_lsw_eval_without_keyframe_records(tiny_run, tmp_path):
 
 
 def test_cull_points_to_views():
-    from lsw.cli.eval import cull_points_to_views
+    from lsw.eval.run_eval import cull_points_to_views
     from lsw.io.types import Intrinsics
     intr = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
     pts = np.array([[0.0, 0.0, 1.0],      # in view, in front of the depth (2 m)

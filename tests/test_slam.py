@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 
 from lsw.geometry import make_pose, so3_exp
 from lsw.config import load_config
+from lsw.io import synthetic as synth
 from lsw.slam.frontend.mapping import backproject, expansion_candidates, sample_new_gaussians
 from lsw.slam.submap import Submap, downscale_depth, should_start_new_submap
 
@@ -104,8 +105,6 @@ def test_sampling_respects_rho_and_count(rng):
 
 
 def test_short_slam_run_writes_outputs(tmp_path, device):
-    pytest.importorskip("lsw.kernels.rasterize")
-    synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.cli import main
     scene = synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0)
     out = tmp_path / "run"
@@ -142,8 +141,6 @@ class _FakeCloser:
 
 
 def test_loop_closer_hook_applies_corrections(tmp_path, device):
-    pytest.importorskip("lsw.kernels.rasterize")
-    synth = pytest.importorskip("lsw.io.synthetic")
     from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.slam.system import SLAM

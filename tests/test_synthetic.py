@@ -181,3 +181,82 @@ def test_render_arbitrary_pose_matches_trajectory_view(tiny_views):
     assert np.array_equal(r[0], rgb[1]) and np.array_equal(d[0], depth[1])
     with pytest.raises(ValueError, match="c2w"):
         render_frames(scene, c2w=np.eye(3), device="cpu")
+
+
+def test_holes_add_missing_depth_deterministically(tmp_path):
+    from lsw.io.images import read_depth
+
+    plain = generate_sequence(tmp_path / "plain", size="tiny", seed=5, device="cpu")
+    a = generate_sequence(tmp_path / "a", size="tiny", seed=5, device="cpu", holes=True)
+    b = generate_sequence(tmp_path / "b", size="tiny", seed=5, device="cpu", holes=True)
+    ha, hb, hp = _hashes(a), _hashes(b), _hashes(plain)
+    assert ha == hb                                              # same seed, same bytes
+    assert all(ha[k] == hp[k] for k in ha if k.startswith("rgb/"))   # colour untouched
+    invalid_plain, invalid_holes = [], []
+    for i in range(10):
+        dp = read_depth(plain / "depth" / f"{i:06d}.png", 5000.0)
+        dh = read_depth(a / "depth" / f"{i:06d}.png", 5000.0)
+        kept = dh > 0
+        assert np.array_equal(dh[kept], dp[kept])                # holes only remove depth
+        invalid_plain.append((dp == 0).mean())
+        invalid_holes.append((dh == 0).mean())
+    assert np.mean(invalid_holes) > np.mean(invalid_plain) + 0.01
+    assert np.mean(invalid_holes) < 0.5                          # still mostly valid
+    import yaml
+    meta = yaml.safe_load((a / "scene.yaml").read_text())
+    assert "depth_holes" in meta and "depth_holes" not in yaml.safe_load((plain / "scene.yaml").read_text())
+
+
+def test_hole_mask_components():
+    from lsw.io.synthetic import _hole_blobs, ir_shadow_mask, kinect_hole_mask
+
+    # a 1 m foreground box on a 2 m wall: the projector at +x shadows a band left of the box,
+    # fx·b·(1/1 - 1/2) = 525·0.075·0.5 ≈ 19.7 px wide, nothing on its right
+    depth = np.full((40, 200), 2.0, np.float32)
+    depth[10:30, 100:140] = 1.0
+    sh = ir_shadow_mask(depth, 525.0)
+    row = sh[20]
+    assert row[81:100].all() and not row[:79].any() and not row[100:].any()
+    assert not sh[:10].any() and not sh[30:].any()
+    # blobs: deterministic for (seed, frame), temporally coherent (neighbouring frames overlap)
+    b0, b1 = _hole_blobs(120, 160, 3, 50), _hole_blobs(120, 160, 3, 51)
+    assert np.array_equal(b0, _hole_blobs(120, 160, 3, 50)) and b0.any()
+    assert (b0 & b1).sum() > 0.5 * min(b0.sum(), b1.sum())
+    # range and darkness
+    rgb = np.full((40, 200, 3), 0.5, np.float32)
+    cos = np.full((40, 200), 0.8, np.float32)
+    far = np.full((40, 200), 4.0, np.float32)
+    assert kinect_hole_mask(rgb, far, cos, 525.0, 0, 0).all()
+    near = np.full((40, 200), 1.0, np.float32)
+    assert kinect_hole_mask(rgb * 0.1, near, cos, 525.0, 0, 0).all()
+    m = kinect_hole_mask(rgb, near, cos, 525.0, 0, 0)
+    assert m.mean() < 0.2 and np.array_equal(m, kinect_hole_mask(rgb, near, cos, 525.0, 0, 0))
+
+
+def test_frames_override_cuts_or_continues_the_path(tmp_path):
+    from lsw.io.synthetic_scene import make_trajectory
+
+    small = make_trajectory("small")
+    long = make_trajectory("small", frames=500)
+    assert len(long) == 500 and np.array_equal(long[:60], small)
+    pos = long[:, :3, 3]
+    scene = make_scene("small", 0, frames=500)
+    assert scene.num_frames == 500 and len(scene.timestamps) == 500
+    assert distance_to_boxes(pos, scene.boxes).min() > 0.5
+    assert np.linalg.norm(np.diff(pos, axis=0), axis=1).max() < 0.05
+    with pytest.raises(ValueError, match="frames"):
+        make_trajectory("small", frames=0)
+    out = generate_sequence(tmp_path / "short", size="tiny", seed=0, device="cpu", frames=3)
+    assert sorted(p.name for p in (out / "rgb").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+    from lsw.io.datasets import open_dataset
+    assert len(open_dataset(out)) == 3
+
+
+def test_cli_holes_and_frames(tmp_path, capsys):
+    from lsw.cli import main
+
+    out = tmp_path / "cli_holes"
+    assert main(["synth", str(out), "--size", "tiny", "--frames", "12", "--holes", "--device", "cpu"]) == 0
+    assert (out / "depth" / "000011.png").is_file()
+    printed = capsys.readouterr().out
+    assert "12 frames" in printed and "with holes" in printed

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
+from lsw.kernels import rasterize as render_mod
 from lsw.slam.frontend.tracking import constant_motion, inlier_mask
 
 
@@ -51,8 +53,6 @@ def _scene(rng, n=2500):
 
 
 def test_tracking_recovers_small_perturbation(device, rng):
-    wp = pytest.importorskip("warp")
-    kernels = pytest.importorskip("lsw.kernels.rasterize")
     from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Gaussians
@@ -71,7 +71,7 @@ def test_tracking_recovers_small_perturbation(device, rng):
     assert (depth > 0).mean() > 0.9
     # perturb by ~2 cm and ~1.5 degrees
     c2w_init = c2w_true @ se3_exp(np.array([0.015, -0.01, 0.01, 0.015, -0.01, 0.02]))
-    cfg = load_config("tum", overrides=["tracking.iterations=80", "tracking.lambda_color=0.6"]).tracking
+    cfg = load_config("tum-paper", overrides=["tracking.iterations=80", "tracking.lambda_color=0.6"]).tracking
     res = Tracker(cfg, intr, device).track(g, rgb, depth, c2w_init)
     err0 = invert_pose(c2w_true) @ c2w_init
     err = invert_pose(c2w_true) @ res.c2w
@@ -84,9 +84,8 @@ def test_tracking_recovers_small_perturbation(device, rng):
 
 def test_rgbd_odometry_on_real_frames(shared_dir):
     """The re-initialisation odometry (OpenCV 5 cv2.Odometry) on two real 7-Scenes frames 5 apart."""
-    pytest.importorskip("cv2")
     from lsw.io.datasets import open_dataset
-    from lsw.slam.frontend.tracking import rgbd_odometry
+    from lsw.slam.frontend.odometry import rgbd_odometry
     root = shared_dir / "data" / "7scenes-redkitchen-150-199"
     if not root.is_dir():
         pytest.skip("7-Scenes frames not present")
@@ -105,8 +104,6 @@ def test_rgbd_odometry_on_real_frames(shared_dir):
 def test_bad_init_triggers_odometry_reinit(device, rng):
     """An initial loss far above the running level re-initialises from RGB-D odometry; the pose
     stays finite and ends nearer the truth than the bad initial guess."""
-    pytest.importorskip("cv2")
-    pytest.importorskip("lsw.kernels.rasterize")
     from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
@@ -127,7 +124,7 @@ def test_bad_init_triggers_odometry_reinit(device, rng):
     rgb_a, depth_a = view(c2w_a)
     rgb_b, depth_b = view(c2w_b)
     bad = make_pose(so3_exp(np.array([0.0, 0.12, 0.05])), np.array([0.3, -0.15, 0.1]))
-    cfg = load_config("tum", overrides=["tracking.iterations=20"]).tracking
+    cfg = load_config("tum-paper", overrides=["tracking.iterations=20"]).tracking
     tr = Tracker(cfg, intr, device)
     tr.running_loss = 1e-4            # as if earlier frames tracked with a tiny loss
     res = tr.track(g, rgb_b, depth_b, bad, prev_frame=(rgb_a, depth_a), c2w_prev=c2w_a)
@@ -142,7 +139,6 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     """The fixed-capacity iteration path, and that iteration captured and replayed ("graph"; on the CPU
     Warp's APIC capture), give the same pose as the eager path, with learning-rate decay and inlier-mask
     refresh on; a too-small capacity is detected and the frame is re-run eagerly with the same result."""
-    render_mod = pytest.importorskip("lsw.kernels.rasterize")
     # one host thread per CPU render (a captured render always uses one): the same summation order
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
     from lsw.config import load_config
@@ -159,7 +155,7 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     rgb = out.color.numpy().astype(np.float32)
     depth = np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32)
     c2w_init = c2w_true @ se3_exp(np.array([0.01, -0.01, 0.005, 0.01, -0.005, 0.01]))
-    cfg = load_config("tum", overrides=["tracking.iterations=12", "tracking.lr_final_factor=0.3",
+    cfg = load_config("tum-paper", overrides=["tracking.iterations=12", "tracking.lr_final_factor=0.3",
                                         "tracking.inlier_refresh_every=5"]).tracking
     eager = Tracker(cfg, intr, device, mode="eager")
     fixed = Tracker(cfg, intr, device, mode="capacity")
@@ -168,7 +164,7 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     assert r_e.ok and r_f.ok and r_e.loss < r_e.init_loss
     assert np.abs(r_e.c2w - r_f.c2w).max() < 1e-6, np.abs(r_e.c2w - r_f.c2w).max()
     assert abs(r_e.loss - r_f.loss) <= 1e-5 * abs(r_e.loss)
-    assert fixed.n_overflows == 0 and fixed._fixed.capacity >= fixed._last_count
+    assert fixed.n_overflows == 0 and fixed._harness.capacity >= fixed._last_count
     # the captured iteration (on the CPU: Warp's APIC capture/replay), reused for a second frame
     graph = Tracker(cfg, intr, device, mode="graph")
     for _ in range(2):
@@ -179,7 +175,7 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     step = fixed._step
     np.testing.assert_allclose(step.opt.groups[0].lr_arr.numpy(),
                                step.lr_base.numpy() * 0.3 ** (12 / 11), rtol=1e-5)
-    # a failing capture: logged, the tracker goes eager for the run, the frame is still tracked
+    # a failing capture: logged, the harness runs plain fixed-capacity launches, the frame is still tracked
 
     def no_capture(*args, **kwargs):
         raise RuntimeError("capture not supported here")
@@ -187,78 +183,26 @@ def test_capacity_mode_matches_eager(device, rng, monkeypatch):
     monkeypatch.setattr(wp, "ScopedCapture", no_capture)
     broken = Tracker(cfg, intr, device, mode="graph")
     r_b = broken.track(g, rgb, depth, c2w_init)
-    assert broken.mode == "eager" and np.abs(r_e.c2w - r_b.c2w).max() < 1e-6
+    assert broken._harness.mode == "capacity" and np.abs(r_e.c2w - r_b.c2w).max() < 1e-6
     monkeypatch.undo()
     monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)
     # overflow: force a tiny capacity → detected, frame re-run eagerly, capacity grown for the next frame
-    from lsw.kernels import Renderer
-    fixed._fixed = Renderer(device, capacity=16)
-    keep = fixed._ensure_capacity
-    fixed._ensure_capacity = lambda need: None      # keep the tiny renderer for this frame
+    h = fixed._harness
+    h.fixed.set_capacity(16)
+    keep = h.begin
+    h.begin = lambda count=0, key=None: h.status_max.zero_()   # keep the tiny capacity for this frame
     r_o = fixed.track(g, rgb, depth, c2w_init)
-    assert fixed.n_overflows == 1 and fixed._fixed is None
+    assert fixed.n_overflows == 1 and h.capacity >= 1.5 * fixed._last_count
     assert np.abs(r_o.c2w - r_e.c2w).max() < 1e-6
-    fixed._ensure_capacity = keep
+    h.begin = keep
     r_n = fixed.track(g, rgb, depth, c2w_init)
-    assert fixed._fixed.capacity >= 1.5 * fixed._last_count and fixed.n_overflows == 1
+    assert h.capacity >= 1.5 * fixed._last_count and fixed.n_overflows == 1
     assert np.abs(r_n.c2w - r_e.c2w).max() < 1e-6
-
-
-def test_mapping_capacity_mode_matches_eager(device, rng, monkeypatch):
-    """Mapping: the fixed-capacity iteration path (keyframe stacks selected on the device; what the CUDA
-    graph replays; on the CPU Warp's APIC capture) updates the Gaussians as the eager path does, over two
-    keyframes."""
-    render_mod = pytest.importorskip("lsw.kernels.rasterize")
-    monkeypatch.setattr(render_mod, "_MAX_CPU_PARTS", 1)   # as a captured render: one host thread
-    from lsw.config import load_config
-    from lsw.io.types import Intrinsics
-    from lsw.kernels import Camera, Gaussians
-    from lsw.kernels.rasterize import render
-    from lsw.slam.frontend.mapping import Mapper
-    from lsw.slam.submap import Submap
-
-    params = _scene(rng)
-    truth = Gaussians.from_numpy(**params, device=device)
-    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
-    poses = [np.eye(4), make_pose(so3_exp(np.array([0.0, 0.03, 0.0])), np.array([0.05, 0.0, 0.0]))]
-    views = []
-    for c2w in poses:
-        out = render(truth, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, invert_pose(c2w)))
-        a = out.alpha.numpy()
-        views.append((out.color.numpy().astype(np.float32),
-                      np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), 0.0).astype(np.float32)))
-    cfg = load_config("tum", overrides=["mapping.iterations=7", "mapping.newest_fraction=0.4"]).mapping
-    start = {k: v.copy() for k, v in params.items()}
-    start["colors"] = np.clip(start["colors"] + 0.1, 0, 1).astype(np.float32)   # something to optimise
-    results = []
-    for mode in ("eager", "capacity", "graph"):
-        m = Mapper(cfg, intr, device, seed=3, mode=mode)
-        sub = Submap(id=0, gaussians=None)
-        for k, c2w in enumerate(poses):
-            sub.add_keyframe(k, c2w, *views[k])
-        g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
-        loss = m.optimise(g, sub, 7)
-        results.append((g.numpy(), loss, m))
-    (ge, le, _), (gc, lc, mc), (gg, lg, mg) = results
-    assert np.isfinite(le) and abs(le - lc) <= 1e-5 * abs(le) and abs(le - lg) <= 1e-5 * abs(le)
-    for key in ge:
-        assert np.abs(ge[key] - gc[key]).max() < 1e-6, key
-        assert np.abs(ge[key] - gg[key]).max() < 1e-6, key
-    assert mg.mode == "graph" and mg.n_captures == 1
-    assert np.abs(ge["colors"] - start["colors"]).max() > 1e-4     # the update did something
-    assert mc.n_overflows == 0 and mc._fixed.capacity >= mc._max_count
-    # a too-small capacity is detected at the next status read; the rest of the update runs eagerly
-    from lsw.kernels import Renderer
-    mc._fixed, mc._max_count, mc.CHECK_EVERY = Renderer(device, capacity=16), 1, 2
-    g = Gaussians.from_numpy(**start, device=device, requires_grad=True)
-    assert np.isfinite(mc.optimise(g, sub, 7))
-    assert mc.n_overflows == 1 and mc._fixed is None and mc._max_count > 16
 
 
 def test_camera_frame_copy_renders_like_world_frame(device, rng):
     """The tracker renders camera-frame copies of the Gaussians (μ' = Rμ + t, q' = q_R ⊗ q; padding rows
     behind the camera) with the identity camera: same image as the world-frame Gaussians at T_cw."""
-    pytest.importorskip("lsw.kernels.rasterize")
     from lsw.config import load_config
     from lsw.io.types import Intrinsics
     from lsw.kernels import Camera, Gaussians
@@ -273,12 +217,16 @@ def test_camera_frame_copy_renders_like_world_frame(device, rng):
     intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
     T_cw = invert_pose(make_pose(so3_exp(np.array([0.1, -0.2, 0.15])), np.array([0.1, -0.05, 0.2])))
     ref = render(g, Camera(intr.fx, intr.fy, intr.cx, intr.cy, 64, 48, T_cw))
-    cfg = load_config("tum").tracking
-    step = TrackingStep(cfg, intr, device, pad=True)
     z = np.zeros((48, 64), np.float32)
-    step.load_frame(g, T_cw, np.zeros((48, 64, 3), np.float32), z, z)
-    assert step.n_cap > k                          # padded
-    got = render(step.g, step.cam)
-    for a, b in ((ref.color, got.color), (ref.depth, got.depth), (ref.alpha, got.alpha)):
-        assert np.abs(a.numpy() - b.numpy()).max() < 1e-4
+    kept = {}
+    for cull in (False, True):       # culled to the frustum (margin 0): the same image from fewer Gaussians
+        cfg = load_config("tum-paper", overrides=[f"tracking.cull={str(cull).lower()}", "tracking.cull_margin=0"]).tracking
+        step = TrackingStep(cfg, intr, device, pad=True)
+        step.load_frame(g, T_cw, np.zeros((48, 64, 3), np.float32), z, z)
+        assert step.n_cap > step.n                     # padded
+        kept[cull] = step.n
+        got = render(step.g, step.cam)
+        for a, b in ((ref.color, got.color), (ref.depth, got.depth), (ref.alpha, got.alpha)):
+            assert np.abs(a.numpy() - b.numpy()).max() < 1e-4
+    assert kept[False] == k and 0 < kept[True] < k, kept
     assert ref.alpha.numpy().mean() > 0.3

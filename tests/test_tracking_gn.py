@@ -167,3 +167,53 @@ def test_harness_modes_overflow_and_capture_failure(device, rng, monkeypatch):
     for _ in range(3):
         b.launch(step)
     assert b.mode == "capacity" and b.status().fits
+
+
+def test_failed_frame_starts_a_new_submap(tmp_path, device):
+    """tracking.recovery: a frame that does not fit the map (its depth pushed 1 m back, colour mirrored: the
+    jump check fires, odometry cannot explain it) is reported as failed and starts a new submap; the run
+    goes on (the next frame may fail again against a map made from that frame). Without recovery the
+    failure is only reported."""
+    from lsw.io import synthetic as synth
+    from lsw.io.datasets import open_dataset
+    from lsw.slam.system import SLAM
+    ds = open_dataset(synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0), max_frames=8)
+    frames = list(ds)
+    bad = frames[5]
+    bad.depth = np.where(bad.depth > 0, bad.depth + 1.0, 0.0).astype(np.float32)
+    bad.rgb = np.ascontiguousarray(bad.rgb[:, ::-1])
+    cfg = load_config("synthetic", overrides=["loop.enabled=false", "mapping.iterations=15",
+                                              "mapping.new_submap_iterations=30", "mapping.keyframe_every=1",
+                                              "tracking.jump_residual_ratio=3"])
+    assert cfg.tracking.method == "gn" and cfg.tracking.recovery
+    slam = SLAM(cfg, ds.intrinsics, device)
+    results = [slam.step(f) for f in frames]
+    assert all(r.tracked for r in results[1:5])
+    assert not results[5].tracked and results[5].new_submap and results[5].submap_id == 1
+    assert len(slam.submaps) >= 2 and all(np.all(np.isfinite(r.c2w)) for r in results)
+    assert len(results) == len(frames)
+    cfg.tracking.recovery = False
+    slam = SLAM(cfg, ds.intrinsics, device)
+    results = [slam.step(f) for f in frames]
+    assert not results[5].tracked and not results[5].new_submap and len(slam.submaps) == 1
+
+
+def test_device_pyramid_matches_host_downscale(device, rng):
+    """lsw.kernels.image: the device block downscales give the host functions' results (NaN, 0 and depth
+    steps included)."""
+    from lsw.kernels.image import downscale_depth, downscale_rgb
+    from lsw.slam import submap
+    rgb = rng.uniform(0, 1, (50, 66, 3)).astype(np.float32)
+    depth = rng.uniform(1.0, 1.02, (50, 66)).astype(np.float32)
+    depth[:, 30:] += 1.0                              # a depth step inside some blocks
+    depth[rng.uniform(size=depth.shape) < 0.1] = 0.0
+    for f in (2, 4):
+        h, w = 50 // f, 66 // f
+        d_rgb = wp.zeros((h, w), dtype=wp.vec3, device=device)
+        d_dep = wp.zeros((h, w), dtype=float, device=device)
+        downscale_rgb(wp.array(rgb, dtype=wp.vec3, device=device), f, d_rgb)
+        downscale_depth(wp.array(depth, dtype=float, device=device), f, d_dep)
+        np.testing.assert_allclose(d_rgb.numpy(), submap.downscale_rgb(rgb, f), atol=1e-6)
+        ref = submap.downscale_depth(depth, f)
+        assert np.array_equal(d_dep.numpy() > 0, ref > 0)
+        np.testing.assert_allclose(d_dep.numpy(), ref, atol=1e-6)

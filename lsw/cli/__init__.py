@@ -52,8 +52,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    if not args.verbose:
-        quiet_warp()
+    if not args.verbose and getattr(args, "uses_warp", True):
+        quiet_warp()  # commands that never touch Warp (pgo) set uses_warp=False and skip its import (~1 s)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

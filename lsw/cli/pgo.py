@@ -23,7 +23,7 @@ def add_parser(subparsers):
     p.add_argument("--max-iterations", type=int, default=100, metavar="N", help="LM iterations (default 100)")
     p.add_argument("--fix", type=int, default=None, metavar="NODE",
                    help="g2o vertex id held fixed (default: the smallest id)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, uses_warp=False)  # NumPy/SciPy only: lsw.cli.main does not import Warp for it
     return p
 
 

@@ -5,10 +5,7 @@ Outputs in DIR: trajectory.txt, submaps/submap_NNN.ply, metrics.json, trajectory
 """
 from __future__ import annotations
 
-import io
-import json
 import logging
-import math
 import sys
 import tempfile
 import time
@@ -79,24 +76,6 @@ def _prepare_out(out, overwrite: bool) -> Path:
     return out
 
 
-def _nan_to_none(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_nan_to_none(v) for v in x]
-    if isinstance(x, np.generic):
-        return _nan_to_none(x.item())
-    return x
-
-
-def _ate(est, gt):
-    from lsw.eval.metrics import ate
-    r = ate(est, gt)
-    return {k: float(r[k]) if k != "n" else int(r[k]) for k in ("rmse", "mean", "median", "max", "n")}
-
-
 def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_every=0, resume=None,
              run_info=None) -> tuple[object, dict]:
     """Run SLAM over ``dataset``; if ``out`` is a folder, write the outputs there. Returns (slam, metrics).
@@ -107,17 +86,17 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     ``run_info`` (dataset path and options) is stored in the checkpoints for ``lsw run --resume``."""
     import warp as wp
 
-    from lsw.slam.checkpoint import InterruptGuard, RunCheckpointer, RunInterrupted, frames_from
+    from lsw.eval.run_outputs import ate_summary, collect_metrics, write_outputs
+    from lsw.slam.checkpoint import RunCheckpointer, RunInterrupted
+    from lsw.slam.runner import resume_point, run_sequence
     from lsw.slam.system import SLAM
     wp.config.quiet = True
     wp.init()
-    start, wall_before = 0, 0.0
     if resume is not None:
-        slam, gts = resume.slam, list(resume.extra["gts"])
-        start, wall_before = int(resume.extra["next_index"]), float(resume.extra.get("wall_s", 0.0))
+        slam, where = resume.slam, resume_point(resume)
     else:
-        slam = SLAM(cfg, dataset.intrinsics, device=device)
-        gts: list = []
+        slam, where = SLAM(cfg, dataset.intrinsics, device=device), {}
+    gts = where.setdefault("gts", [])
     ckpt = RunCheckpointer(out, checkpoint_every or 0, run_info) if out is not None else None
     bar = None
     if progress:
@@ -126,18 +105,16 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
             total = len(dataset)
         except TypeError:
             total = None
-        bar = tqdm(total=total, initial=start, unit="frame", desc=getattr(dataset, "name", "slam"),
+        bar = tqdm(total=total, initial=where.get("start", 0), unit="frame", desc=getattr(dataset, "name", "slam"),
                    file=sys.stderr)
 
     def on_frame(r):
-        if bar is None:
-            return
         post = {"kf": sum(x.is_keyframe for x in slam.results), "submaps": len(slam.submaps), "G": r.n_gaussians}
         have = [g is not None for g in gts]
         if all(have) and len(gts) >= 3 and (len(gts) % 5 == 0):
             try:
                 _, est = slam.trajectory()
-                post["ATE"] = f"{_ate(est, np.stack(gts))['rmse'] * 100:.2f}cm"
+                post["ATE"] = f"{ate_summary(est, np.stack(gts))['rmse'] * 100:.2f}cm"
             except Exception as exc:  # a progress figure must never stop a run
                 log.debug("live ATE failed: %s", exc)
         bar.set_postfix(post, refresh=False)
@@ -148,145 +125,21 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     if bar is not None:  # log lines above the bar instead of through it
         from tqdm.contrib.logging import logging_redirect_tqdm
         redirect = logging_redirect_tqdm()
-    t0 = time.perf_counter()
-    with redirect, InterruptGuard() as interrupt:
-        for frame in frames_from(dataset, start):
-            r = slam.step(frame)
-            gts.append(frame.c2w_gt)
-            on_frame(r)
-            if ckpt is not None:
-                ckpt.after_frame(slam, frame.index, gts, wall_before + time.perf_counter() - t0,
-                                 stop=interrupt.requested)
-            if interrupt.requested:
-                break
-        stopped = interrupt.requested  # a Ctrl-C during finish() lets the run complete
-        if not stopped:
-            slam.finish()
-    wall = wall_before + time.perf_counter() - t0
+    with redirect:
+        run = run_sequence(slam, dataset, **where, checkpointer=ckpt, progress=on_frame if bar is not None else None)
     if bar is not None:
         bar.close()
-    metrics = collect_metrics(slam, gts, wall, dataset, cfg)
+    metrics = collect_metrics(slam, gts, run.wall_s, dataset, cfg)
     if out is not None:
         write_outputs(Path(out), slam, gts, metrics, cfg)
         if cfg.run.plot:
             from lsw.eval.report import write_report
             write_report(Path(out), slam=slam, gt_c2w=gts)
-    if stopped:
-        raise RunInterrupted(ckpt.path if ckpt is not None else None, len(slam.results), interrupt.signum)
+    if run.interrupted:
+        raise RunInterrupted(ckpt.path if ckpt is not None else None, len(slam.results), run.signum)
     if ckpt is not None:
         ckpt.remove()
     return slam, metrics
-
-
-def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
-    ts, est = slam.trajectory()
-    res = slam.results
-    m = {"dataset": str(getattr(dataset, "name", "")), "kind": str(getattr(dataset, "kind", "")),
-         "config": cfg.name, "device": slam.device, "frames": len(res),
-         "resolution": [slam.intrinsics.width, slam.intrinsics.height],
-         "keyframes": sum(r.is_keyframe for r in res), "submaps": len(slam.submaps),
-         "gaussians": int(sum(len(s) for s in slam.submaps)),
-         "tracking_failures": [r.index for r in res if not r.tracked and r is not res[0]],
-         "reinitialisations": [r.index for r in res if r.reinitialised],
-         "wall_s": wall_s}
-    root = getattr(dataset, "root", None)
-    if root is not None:
-        m["dataset_path"] = str(Path(root).resolve())
-    it = slam.intrinsics
-    m["intrinsics"] = {"fx": it.fx, "fy": it.fy, "cx": it.cx, "cy": it.cy, "width": it.width, "height": it.height}
-    gt_ok = [g is not None for g in gts]
-    if len(gts) >= 2 and all(gt_ok):
-        m["ate"] = _ate(est, np.stack(gts))
-    elif any(gt_ok):
-        idx = [i for i, ok in enumerate(gt_ok) if ok]
-        if len(idx) >= 2:
-            m["ate"] = _ate(est[idx], np.stack([gts[i] for i in idx]))
-    kf = slam.evaluate_keyframes()
-    m["keyframe_render"] = {
-        "psnr": float(np.mean([k["psnr"] for k in kf])) if kf else float("nan"),
-        "ssim": float(np.mean([k["ssim"] for k in kf])) if kf else float("nan"),
-        "depth_l1": float(np.nanmean([k["depth_l1"] for k in kf])) if kf else float("nan"),
-        "per_keyframe": kf}
-    tr = [r.tracking_s for r in res[1:]]
-    mp = [r.mapping_s for r in res if r.is_keyframe]
-    m["timing"] = {"tracking_s_mean": float(np.mean(tr)) if tr else 0.0,
-                   "mapping_s_mean": float(np.mean(mp)) if mp else 0.0,
-                   "loop_s_total": float(sum(r.loop_s for r in res)),
-                   "per_frame": [{"index": r.index, "tracking_s": r.tracking_s, "mapping_s": r.mapping_s,
-                                  "loop_s": r.loop_s, "keyframe": r.is_keyframe} for r in res]}
-    if slam.loop_closer is not None:
-        reps = slam.loop_reports
-        m["loop_closure"] = {"reports": len(reps), "pgo_runs": sum(bool(getattr(r, "pgo_ran", False)) for r in reps),
-                             "loop_edges": int(max([getattr(r, "num_loop_edges_kept", 0) or 0 for r in reps] or [0]))}
-    return _nan_to_none(m)
-
-
-def write_outputs(out: Path, slam, gts, metrics, cfg) -> None:
-    from lsw.io.atomic import atomic_open, atomic_write_bytes
-    from lsw.config import dump_config
-    from lsw.io.trajectory import write_tum_trajectory
-    ts, est = slam.trajectory()
-    write_tum_trajectory(out / "trajectory.txt", ts, est)
-    if cfg.run.save_ply:
-        from lsw.io.ply import write_gaussians_ply
-        (out / "submaps").mkdir(exist_ok=True)
-        for sm in slam.submaps:
-            g = sm.host_gaussians()
-            if len(g["means"]) == 0:
-                continue
-            # write in the corrected world frame: means ← R μ + t, quats ← q_R ⊗ q
-            g = transform_gaussians(g, sm.T_correction)
-            write_gaussians_ply(out / "submaps" / f"submap_{sm.id:03d}.ply", g["means"], g["log_scales"],
-                                g["quats"], g["opacity_logits"], g["colors"])
-    with atomic_open(out / "metrics.json", "w") as f:
-        json.dump(metrics, f, indent=1)
-    with atomic_open(out / "config.yaml", "w") as f:
-        f.write(dump_config(cfg))
-    if cfg.run.plot:
-        atomic_write_bytes(out / "trajectory.png", plot_trajectory(est, gts))
-
-
-def transform_gaussians(g: dict, T: np.ndarray) -> dict:
-    """Gaussians under the rigid transform T (4,4): means ← R μ + t, quats ← q_R ⊗ q."""
-    if np.allclose(T, np.eye(4)):
-        return g
-    from lsw.geometry import quat_multiply, rotmat_to_quat
-    R, t = T[:3, :3], T[:3, 3]
-    qR = rotmat_to_quat(R)
-    quats = np.stack([quat_multiply(qR, q) for q in g["quats"].astype(np.float64)]) if len(g["quats"]) else g["quats"]
-    return {**g, "means": (g["means"] @ R.T + t).astype(np.float32), "quats": np.asarray(quats, np.float32)}
-
-
-def plot_trajectory(est: np.ndarray, gts) -> bytes:
-    """PNG bytes: top view of the estimate vs ground truth (SE(3)-aligned): the two world axes with
-    the largest spread of the reference trajectory (the vertical axis differs between datasets)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 5), dpi=100)
-    have_gt = len(gts) == len(est) and len(gts) >= 2 and all(g is not None for g in gts)
-    ref = np.stack(gts) if have_gt else est
-    spread = np.ptp(ref[:, :3, 3], axis=0) if len(ref) else np.ones(3)
-    a, b = sorted(np.argsort(spread)[1:])
-    if have_gt:
-        try:
-            from lsw.eval.metrics import ate
-            T = ate(est, ref)["T_align"]
-            est = np.einsum("ij,njk->nik", T, est)
-        except Exception as exc:
-            log.debug("alignment for the plot failed: %s", exc)
-        ax.plot(ref[:, a, 3], ref[:, b, 3], "k--", lw=1.5, label="ground truth")
-    ax.plot(est[:, a, 3], est[:, b, 3], "tab:red", lw=1.5, label="estimate")
-    ax.set_xlabel(f"{'xyz'[a]} [m]")
-    ax.set_ylabel(f"{'xyz'[b]} [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("trajectory (top view)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
 
 
 def format_metrics(m: dict) -> str:

@@ -17,6 +17,12 @@ def add_parser(subparsers):
     p.add_argument("--seed", type=int, default=0, help="scene colours/clutter and sensor noise (default 0)")
     p.add_argument("--no-noise", dest="noise", action="store_false",
                    help="exact depth (no Kinect-like noise or holes) and noise-free colour")
+    p.add_argument("--holes", action="store_true",
+                   help="add Kinect-like missing-depth regions: drifting blobs, dark / specular-looking and far "
+                        "surfaces, IR-shadow bands beside depth edges (off by default)")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="sequence length other than the size's (the same camera path cut short or continued "
+                        "periodically, e.g. --size small --frames 2000 for a long run)")
     p.add_argument("--device", default=None, help="Warp device for ray casting, e.g. cpu or cuda:0 (default: Warp's)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sequence in OUT")
     p.set_defaults(func=run)
@@ -33,7 +39,10 @@ def run(args) -> int:
 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
     cfg = SIZES[args.size]
+    frames = cfg["frames"] if args.frames is None else args.frames
     bar = None
 
     def progress(done, total):
@@ -49,10 +58,11 @@ def run(args) -> int:
     t0 = time.perf_counter()
     try:
         out = generate_sequence(args.out, size=args.size, seed=args.seed, noise=args.noise, device=args.device,
-                                overwrite=args.overwrite, progress=progress)
+                                overwrite=args.overwrite, progress=progress, holes=args.holes, frames=args.frames)
     finally:
         if bar is not None:
             bar.close()
-    print(f"wrote {cfg['frames']} frames {cfg['width']}x{cfg['height']} ({args.size}, seed {args.seed}, "
-          f"{'noisy' if args.noise else 'exact'} depth) to {out} in {time.perf_counter() - t0:.1f} s")
+    print(f"wrote {frames} frames {cfg['width']}x{cfg['height']} ({args.size}, seed {args.seed}, "
+          f"{'noisy' if args.noise else 'exact'} depth{' with holes' if args.holes else ''}) to {out} in "
+          f"{time.perf_counter() - t0:.1f} s")
     return 0

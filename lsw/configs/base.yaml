@@ -1,4 +1,4 @@
-# Base preset: every key of lsw.io.config.Config with the TUM-RGBD values of the LoopSplat
+# Base preset: every key of lsw.config.Config with the TUM-RGBD values of the LoopSplat
 # supplementary ("Per-dataset Hyperparameters", "Implementation Details"); other presets inherit it.
 tracking:
   iterations: 200          # iter_t
@@ -14,6 +14,23 @@ tracking:
   first_pose_from_gt: true
   cuda_graph: true         # CUDA only: one tracking iteration captured as a CUDA graph and replayed (lsw option)
   jump_residual_ratio: 4.0  # lsw: report a tracking failure when the median depth residual > 4x its running level
+  # Gauss-Newton tracking, frustum culling, failure recovery (lsw options)
+  method: adam             # adam: the paper's Adam through the rasteriser (iterations, lr_*) | gn: Gauss-Newton (gn_*)
+  gn_levels: 3             # gn: pyramid levels (factor 2 each)
+  gn_min_width: 40         # gn: the coarsest level is at least this wide (pixels, >= 8)
+  gn_iterations: 10        # gn: evaluations (renders) per pyramid level, at most
+  gn_tol: 1.0e-4           # gn: a level ends when a step is below this (m and rad)
+  gn_damping: 1.0e-4       # gn: initial Levenberg-Marquardt damping (x diag H)
+  gn_min_decrease: 1.0e-3  # gn: a level also ends when a kept step lowers the cost by less than this (relative)
+  gn_max_rejections: 2     # gn: ... or after this many rejected steps in a row
+  gn_huber_color: 0.05     # gn: Huber threshold of the colour residual (0: least squares)
+  gn_huber_depth: 0.02     # gn: Huber threshold of the depth residual (m)
+  gn_max_depth_step: 0.05  # gn: no depth residual across a step > this x depth between neighbours
+  gn_exposure: false       # gn: also estimate a per-frame affine exposure
+  cull: false              # render only the Gaussians that can reach the predicted frustum (fast.yaml: on)
+  cull_margin: 0.1         # fraction of the image size added around the predicted frustum
+  recovery: false          # on a detected tracking failure re-localise, else start a new submap (fast.yaml: on)
+  fail_loss_ratio: 0.0     # gn: a failure when the final loss > this x its running level (0: off; fast.yaml: 3)
 mapping:
   keyframe_every: 1        # Gaussian-SLAM configs/TUM_RGBD/tum_rgbd.yaml map_every
   iterations: 100          # iter_m
@@ -40,6 +57,14 @@ mapping:
   lr_opacity: 0.05
   lr_colors: 0.0025
   cuda_graph: true         # CUDA only: one mapping iteration captured as a CUDA graph per update (lsw option)
+  # keyframe selection, early stop, overlap with tracking (lsw options)
+  keyframe_selection: every     # every: a keyframe every keyframe_every frames | motion: also when the camera
+                                # moved > keyframe_translation / keyframe_rotation_deg from the last keyframe
+  keyframe_translation: 0.05    # motion selection: m
+  keyframe_rotation_deg: 5.0    # motion selection: degrees
+  early_stop_window: 0     # 0 = off; N: stop when the loss over the last N iterations fell < early_stop_rel
+  early_stop_rel: 0.01     # relative loss decrease that keeps mapping going (with early_stop_window)
+  overlap: false           # CUDA only: mapping on its own stream / worker, overlapping tracking
 submaps:
   trigger: motion          # d_thre / θ_thre from the submap's first keyframe
   translation_threshold: 0.5

@@ -27,27 +27,13 @@ import math
 
 import numpy as np
 
-from lsw.geometry import invert_pose, quat_multiply, rotmat_to_quat
+from lsw.geometry import invert_pose
+from lsw.slam.submap import GAUSSIAN_KEYS, empty_gaussians, transform_gaussians
 
 log = logging.getLogger(__name__)
 
-GAUSSIAN_KEYS = ("means", "log_scales", "quats", "opacity_logits", "colors")
-
 
 # ------------------------------------------------------------------------------------- merging
-def transform_gaussians(g: dict, T) -> dict:
-    """Host Gaussians under the rigid world transform ``T`` (4,4): means ← R μ + t, quats ← q_R ⊗ q;
-    scales, opacities and colours unchanged. Returns a new dict (float32)."""
-    T = np.asarray(T, dtype=np.float64)
-    out = {k: np.asarray(g[k], np.float32).copy() for k in GAUSSIAN_KEYS}
-    if np.allclose(T, np.eye(4), atol=0.0, rtol=0.0) or len(out["means"]) == 0:
-        return out
-    R, t = T[:3, :3], T[:3, 3]
-    out["means"] = (out["means"].astype(np.float64) @ R.T + t).astype(np.float32)
-    out["quats"] = quat_multiply(rotmat_to_quat(R), out["quats"].astype(np.float64)).astype(np.float32)
-    return out
-
-
 def world_gaussians(submap) -> dict:
     """A submap's host Gaussians in the corrected world frame."""
     return transform_gaussians(submap.host_gaussians(), submap.T_correction)
@@ -91,20 +77,10 @@ def merge_submaps(submaps, dedup_radius: float = 0.0, return_owner: bool = False
     if n_dropped:
         log.info("merge_submaps: dropped %d near-duplicate Gaussians (radius %.3g m)", n_dropped, dedup_radius)
     if not parts:
-        from lsw.slam.submap import empty_gaussians
         out = empty_gaussians()
         return (out, np.zeros(0, np.int32)) if return_owner else out
     out = {k: np.ascontiguousarray(np.concatenate([p[k] for p in parts])) for k in GAUSSIAN_KEYS}
     return (out, np.concatenate(owners)) if return_owner else out
-
-
-def world_keyframes(submaps) -> list:
-    """[(rgb (H,W,3), depth (H,W), c2w_world (4,4)), ...] of every stored keyframe of ``submaps``."""
-    kfs = []
-    for sm in submaps:
-        for rgb, depth, c2w in zip(sm.keyframe_rgb, sm.keyframe_depth, sm.world_keyframe_c2w()):
-            kfs.append((rgb, depth, c2w))
-    return kfs
 
 
 def write_global_map(path, gaussians: dict):
@@ -115,13 +91,30 @@ def write_global_map(path, gaussians: dict):
 
 
 # ------------------------------------------------------------------------------------ rendering
+def image_scale(intrinsics, width: int, height: int) -> float:
+    """Scale (image size / intrinsics size) of an image of (width, height) taken with ``intrinsics``:
+    1/f when it is the intrinsics' image box-downscaled by an integer f (floor(W/f) × floor(H/f), as
+    ``lsw.slam.submap.downscale_rgb`` and finished submaps' keyframes), else width / intrinsics.width."""
+    W, H = int(intrinsics.width), int(intrinsics.height)
+    if (int(width), int(height)) == (W, H):
+        return 1.0
+    f = max(1, round(W / width))
+    if W // f == width and H // f == height:
+        return 1.0 / f
+    return width / W
+
+
 def camera_for_image(intrinsics, width: int, height: int, c2w):
-    """lsw.kernels.Camera for an image of size (width, height) of the camera ``intrinsics`` (scaled
-    by width / intrinsics.width, as finished submaps store downsampled keyframes)."""
+    """lsw.kernels.Camera for an image of size (width, height) of the camera ``intrinsics`` at pose
+    ``c2w``: ``Camera.from_intrinsics`` at :func:`image_scale` (ValueError if the size is not a uniform
+    scaling of the intrinsics' size)."""
     from lsw.kernels import Camera
-    s = width / intrinsics.width
-    return Camera(intrinsics.fx * s, intrinsics.fy * s, intrinsics.cx * s, intrinsics.cy * s,
-                  int(width), int(height), invert_pose(np.asarray(c2w, np.float64)))
+    cam = Camera.from_intrinsics(intrinsics, invert_pose(np.asarray(c2w, np.float64)),
+                                 image_scale(intrinsics, width, height))
+    if (cam.width, cam.height) != (int(width), int(height)):
+        raise ValueError(f"image {width}x{height} is not a uniform scaling of the intrinsics' "
+                         f"{intrinsics.width}x{intrinsics.height}")
+    return cam
 
 
 def to_device(g: dict, device="cpu", requires_grad: bool = False):
@@ -130,13 +123,14 @@ def to_device(g: dict, device="cpu", requires_grad: bool = False):
                                 device=device, requires_grad=requires_grad)
 
 
-def render_views(gaussians, intrinsics, c2w, width=None, height=None, alpha_min: float = 0.5):
-    """Render a device ``Gaussians`` at ``c2w``. Returns host (color (H,W,3) accumulated,
-    depth (H,W) = Σ T α z / Σ T α where alpha > alpha_min else 0, alpha (H,W))."""
+def render_views(gaussians, intrinsics, c2w, *, scale: float = 1.0, alpha_min: float = 0.5):
+    """Render a device ``Gaussians`` at ``c2w`` with the camera ``intrinsics`` for its image resampled by
+    ``scale`` (``Camera.from_intrinsics``; e.g. a submap's ``keyframe_scale`` for its stored keyframes).
+    Returns host (color (H,W,3) accumulated, depth (H,W) = Σ T α z / Σ T α where alpha > alpha_min
+    else 0, alpha (H,W))."""
+    from lsw.kernels import Camera
     from lsw.kernels.rasterize import render
-    w = intrinsics.width if width is None else width
-    h = intrinsics.height if height is None else height
-    out = render(gaussians, camera_for_image(intrinsics, w, h, c2w))
+    out = render(gaussians, Camera.from_intrinsics(intrinsics, invert_pose(np.asarray(c2w, np.float64)), scale))
     alpha = out.alpha.numpy()
     acc = out.depth.numpy()
     ok = alpha > alpha_min
@@ -195,7 +189,7 @@ def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 
 
     gaussians: host dict (world frame); keyframes: a sequence (``len`` and indexing; may load
     lazily) of (rgb (H,W,3) float32, depth (H,W) m, c2w (4,4) world) — images may be downsampled
-    copies (intrinsics scaled by W / intrinsics.width);
+    copies (camera: :func:`camera_for_image`);
     iterations: Adam steps, one keyframe drawn uniformly (``seed``) per step; mapping_cfg: a
     ``MappingConfig`` (loss weights and learning rates; default: its defaults); prune_opacity: drop
     Gaussians with opacity below it afterwards (None = keep all); losses: if a list, the loss of

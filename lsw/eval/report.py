@@ -161,8 +161,8 @@ def views_from_slam(slam, max_views: int = 4) -> list:
         if sm.id not in dev_cache:
             dev_cache = {sm.id: to_device(sm.host_gaussians(), slam.device)}
         rgb, depth = sm.keyframe_rgb[k], sm.keyframe_depth[k]
-        h, w = depth.shape
-        color, rdepth, _ = render_views(dev_cache[sm.id], slam.intrinsics, sm.keyframe_c2w[k], w, h)
+        color, rdepth, _ = render_views(dev_cache[sm.id], slam.intrinsics, sm.keyframe_c2w[k],
+                                        scale=sm.keyframe_scale)
         color = np.clip(color, 0, 1)
         views.append({"name": f"keyframe {sm.keyframe_ids[k]} (submap {sm.id})", "rgb": rgb, "render": color,
                       "depth": depth, "render_depth": rdepth, "psnr": psnr(color, rgb)})

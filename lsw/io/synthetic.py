@@ -17,6 +17,12 @@ Noise (``noise=True``, host NumPy, from ``np.random.default_rng([seed, frame])``
 noise sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2 m, dropouts at depth discontinuities and grazing angles,
 small random holes and sparse pixel dropouts, range 0.3..6 m, quantisation to 1/5000 m; mild colour
 noise (sigma 0.008) before 8-bit quantisation.
+
+Holes (``holes=True``, default off, on top of the noise; host NumPy, seeded per frame): the missing-depth
+regions of a structured-light sensor (``kinect_hole_mask``): a few elliptical blobs that live for some
+frames and drift slowly, dark and specular-looking (bright, seen head-on) surfaces, sparse far-range
+dropouts and nothing beyond 3.5 m, and IR-shadow bands on the left of foreground edges (the projector
+sits 7.5 cm to the camera's right).
 """
 from __future__ import annotations
 
@@ -32,11 +38,23 @@ from lsw.geometry import rotmat_to_quat
 from lsw.io.synthetic_scene import (DEPTH_SCALE, FPS, PATTERN_CHECKER, PATTERN_TILES, PATTERN_WOOD, ROOM,
                                     SIZES, SyntheticScene, make_scene)
 
-__all__ = ["generate_sequence", "make_scene", "render_frames", "SyntheticScene", "SIZES"]
+__all__ = ["generate_sequence", "make_scene", "render_frames", "kinect_noise", "kinect_hole_mask",
+           "ir_shadow_mask", "SyntheticScene", "SIZES"]
 
 log = logging.getLogger("lsw.io")
 
 MIN_DEPTH, MAX_DEPTH = 0.3, 6.0        # metres, range of the simulated sensor (noise=True)
+# holes=True (kinect_hole_mask); pixel sizes are for 640 px wide images and scale with the width
+HOLE_BASELINE_M = 0.075                # projector offset along the camera's +x (IR shadows on the left)
+HOLE_MAX_RANGE_M = 3.5                 # no depth beyond
+HOLE_FAR_START_M = 2.0                 # sparse dropouts rise from 0 here to HOLE_FAR_P at the max range
+HOLE_FAR_P = 0.5
+HOLE_DARK_LUM = (0.10, 0.13)           # local luminance: always dropped below, never above
+HOLE_SPECULAR = (0.99, 0.25)           # cos of incidence above (always at 0.995+), local luminance above
+HOLE_BLOBS_ACTIVE = 3.0                # mean number of live blobs per frame
+HOLE_BLOB_LIFE = (8, 40)               # frames a blob lives (uniform, inclusive)
+HOLE_BLOB_AXES_PX = (6.0, 30.0)        # semi-axes (uniform), at 640 px width
+HOLE_BLOB_SPEED_PX = 1.5               # drift per frame (normal sigma), at 640 px width
 _LIGHT1 = (0.30, -0.40, 0.866)         # directional lights (towards the light), normalised in the kernel
 _LIGHT2 = (-0.60, 0.50, 0.35)
 _WOOD = wp.constant(PATTERN_WOOD)
@@ -286,6 +304,78 @@ def kinect_noise(rgb: np.ndarray, depth: np.ndarray, cos_incidence: np.ndarray, 
     return rgb_noisy.astype(np.float32), noisy.astype(np.float32)
 
 
+def ir_shadow_mask(depth: np.ndarray, fx: float, baseline: float = HOLE_BASELINE_M) -> np.ndarray:
+    """(H,W) bool: pixels the projector cannot light, for a projector ``baseline`` metres along the
+    camera's +x axis (so the bands lie on the left of foreground edges, fx·b·(1/z_near - 1/z_far) px
+    wide). A pixel at column u and depth z is at u - fx·b/z in the projector's image (scanline
+    approximation); it is shadowed where a pixel to its right lands at or left of that. 0 = no surface."""
+    z = np.asarray(depth, np.float64)
+    H, W = z.shape
+    valid = z > 0
+    up = np.where(valid, np.arange(W, dtype=np.float64)[None, :] - fx * baseline / np.where(valid, z, 1.0), np.inf)
+    suffix_min = np.minimum.accumulate(up[:, ::-1], axis=1)[:, ::-1]   # min over columns >= u
+    right = np.concatenate([suffix_min[:, 1:], np.full((H, 1), np.inf)], axis=1)  # min over columns > u
+    return valid & (up > right + 0.25)
+
+
+def _hole_blobs(H: int, W: int, seed: int, index: int) -> np.ndarray:
+    """(H,W) bool: the elliptical blobs alive at frame ``index``. Blob births at frame f come from
+    ``default_rng([seed, 104730, f + max life])`` alone, so a frame's blobs depend on (seed, index) only
+    and a blob keeps its shape and drifts slowly over its life (temporally coherent)."""
+    lo, hi = HOLE_BLOB_LIFE
+    rate = HOLE_BLOBS_ACTIVE / (0.5 * (lo + hi))    # births per frame
+    scale = W / 640.0
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    mask = np.zeros((H, W), bool)
+    for f in range(index - hi + 1, index + 1):
+        rng = np.random.default_rng([int(seed), 104730, f + hi])
+        for _ in range(rng.poisson(rate)):
+            cx, cy = rng.uniform(0, W), rng.uniform(0, H)
+            vx, vy = rng.normal(0.0, HOLE_BLOB_SPEED_PX * scale, 2)
+            a, b = rng.uniform(*HOLE_BLOB_AXES_PX, 2) * scale
+            ang = rng.uniform(0.0, np.pi)
+            life = int(rng.integers(lo, hi + 1))
+            if not f <= index < f + life:
+                continue
+            age = index - f
+            dx, dy = xx - (cx + vx * age), yy - (cy + vy * age)
+            c, s = np.cos(ang), np.sin(ang)
+            mask |= ((c * dx + s * dy) / max(a, 0.75)) ** 2 + ((-s * dx + c * dy) / max(b, 0.75)) ** 2 <= 1.0
+    return mask
+
+
+def kinect_hole_mask(rgb: np.ndarray, depth: np.ndarray, cos_incidence: np.ndarray, fx: float, seed: int,
+                     index: int) -> np.ndarray:
+    """(H,W) bool: where a Kinect-like structured-light sensor returns no depth for the exact frame
+    ``index`` (rgb (H,W,3) in [0,1], depth (H,W) metres with 0 = no hit, cos of incidence (H,W)).
+
+    * blobs: about HOLE_BLOBS_ACTIVE live ellipses (semi-axes 6-30 px at 640 px), each living 8-40 frames
+      and drifting ~1.5 px per frame (``_hole_blobs``);
+    * dark surfaces: local (box-filtered) luminance below 0.10 always, up to 0.13 with falling probability;
+    * specular-looking surfaces: bright (local luminance > 0.25) and seen head-on: always dropped at
+      cos of incidence > 0.995, with falling probability down to 0.99;
+    * range: nothing beyond 3.5 m; beyond 2 m sparse dropouts, rising quadratically to 0.5 at 3.5 m;
+    * IR shadows (``ir_shadow_mask``), projector 7.5 cm to the camera's right.
+    Deterministic: per-pixel draws from ``default_rng([seed, 104729, index])``."""
+    z = np.asarray(depth, np.float64)
+    H, W = z.shape
+    rng = np.random.default_rng([int(seed), 104729, int(index)])
+    from scipy.ndimage import uniform_filter
+
+    lum = np.asarray(rgb, np.float64) @ np.array([0.299, 0.587, 0.114])
+    lum = uniform_filter(lum, size=2 * max(1, round(2 * W / 640)) + 1, mode="nearest")
+    u = rng.random((3, H, W))
+    d0, d1 = HOLE_DARK_LUM
+    drop = u[0] < np.clip((d1 - lum) / (d1 - d0), 0.0, 1.0)
+    c0, l0 = HOLE_SPECULAR
+    drop |= (lum > l0) & (u[1] < np.clip((cos_incidence - c0) / (0.5 * (1.0 - c0)), 0.0, 1.0))
+    far = np.clip((z - HOLE_FAR_START_M) / (HOLE_MAX_RANGE_M - HOLE_FAR_START_M), 0.0, 1.0)
+    drop |= (u[2] < HOLE_FAR_P * far ** 2) | (z > HOLE_MAX_RANGE_M)
+    drop |= ir_shadow_mask(z, fx)
+    drop |= _hole_blobs(H, W, seed, index)
+    return drop & (z > 0)
+
+
 # ------------------------------------------------------------------------------------------ writing
 def _atomic_write_bytes(path: Path, data: bytes):
     from lsw.io.atomic import atomic_write_bytes
@@ -361,19 +451,22 @@ def _yaml_text(data: dict) -> str:
 
 
 def generate_sequence(out_dir, size: str = "small", seed: int = 0, noise: bool = True, device=None,
-                      overwrite: bool = False, progress=None) -> Path:
+                      overwrite: bool = False, progress=None, holes: bool = False,
+                      frames: int | None = None) -> Path:
     """Render and write one synthetic sequence in the TUM layout; returns the folder Path.
 
     size: "tiny" (64x48, 10 frames), "small" (160x120, 60 frames, one loop) or "bench" (640x480,
     600 frames, two loops); seed: scene colours/clutter and noise; noise: Kinect-like corruption
     (False = exact depth, colour only quantised to 8 bit); device: Warp device (None = default);
     overwrite: allow a non-empty folder (only files this generator writes are replaced/removed);
-    progress: optional callable(frames_done, frames_total).
+    progress: optional callable(frames_done, frames_total); holes: Kinect-like missing-depth regions
+    on top (``kinect_hole_mask``; default off); frames: sequence length other than the size's default
+    (the same camera path cut short or continued, see lsw.io.synthetic_scene.make_trajectory).
     Raises FileExistsError for a non-empty folder without overwrite, ValueError for bad arguments.
     """
     if size not in SIZES:
         raise ValueError(f"size: expected one of {', '.join(SIZES)}, got {size!r}")
-    scene = make_scene(size, seed)
+    scene = make_scene(size, seed, frames=frames)
     out = Path(out_dir)
     _prepare_folder(out, overwrite)
     t0 = time.perf_counter()
@@ -388,6 +481,9 @@ def generate_sequence(out_dir, size: str = "small", seed: int = 0, noise: bool =
             r, d = rgb[j], depth[j]
             if noise:
                 r, d = kinect_noise(r, d, cos[j], np.random.default_rng([int(seed), 7919, int(i)]))
+            if holes:
+                d = np.where(kinect_hole_mask(rgb[j], depth[j], cos[j], float(K["fx"]), seed, int(i)), 0.0,
+                             d).astype(np.float32)
             rgb8 = np.round(np.clip(r, 0.0, 1.0) * 255.0).astype(np.uint8)
             d16 = np.round(np.clip(d, 0.0, 65535.0 / DEPTH_SCALE) * DEPTH_SCALE).astype(np.uint16)
             _atomic_write_bytes(out / "rgb" / f"{i:06d}.png", _png_bytes(np.ascontiguousarray(rgb8[:, :, ::-1])))
@@ -408,6 +504,10 @@ def generate_sequence(out_dir, size: str = "small", seed: int = 0, noise: bool =
         "world": "z up, metres; camera OpenCV (x right, y down, z forward), pixel centres at integer coords",
         "depth_noise": ({"sigma_m": "0.0012 + 0.0019*(z-0.4)^2", "range_m": [MIN_DEPTH, MAX_DEPTH],
                          "dropouts": "discontinuities, grazing angles, holes"} if noise else None),
+        **({"depth_holes": {"blobs_active": HOLE_BLOBS_ACTIVE, "blob_life_frames": list(HOLE_BLOB_LIFE),
+                            "dark_luminance": list(HOLE_DARK_LUM), "specular_cos_lum": list(HOLE_SPECULAR),
+                            "far_m": [HOLE_FAR_START_M, HOLE_MAX_RANGE_M], "far_p": HOLE_FAR_P,
+                            "ir_shadow_baseline_m": HOLE_BASELINE_M}} if holes else {}),
         "mesh": {"vertices": int(len(scene.vertices)), "faces": int(len(scene.faces)),
                  "materials": int(len(scene.material_params))}}))
     log.debug("synthetic %s sequence: %d frames %dx%d written to %s in %.1f s", size, n, K["width"], K["height"],

@@ -8,7 +8,10 @@ integer coordinates, principal point at the image centre ((W-1)/2, (H-1)/2).
 The trajectory is a closed figure-of-eight (lemniscate of Gerono) whose two lobes look at the west and
 the east half of the room; its pose at the crossing point is the same at s = 0, 0.5 and 1, so every
 lobe ends where it began (a loop to close). "bench" flies both lobes, "small" the west lobe only (one
-loop) and "tiny" the first 10 frames of "small".
+loop) and "tiny" the first 10 frames of "small". ``frames=N`` (``make_trajectory``, ``make_scene``)
+cuts a size's path short or continues it past its end: the path is periodic (one figure-of-eight per
+``period_frames``), so a long "small" or "tiny" run flies both lobes again and again (west, east, west,
+...) and every frame of the default length keeps its pose.
 
 The seed changes material colours, texture hashes and small jitter of the loose objects (boxes on
 tables and shelves); the furniture frame and the trajectory depend on the size only.
@@ -266,10 +269,21 @@ def look_at_c2w(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> n
     return T
 
 
-def make_trajectory(size: str) -> np.ndarray:
-    """(N,4,4) float64 camera-to-world poses of a size (see the module docstring)."""
+def _frame_count(size: str, frames) -> int:
+    """Frames of a size's sequence: its default (``frames`` None) or ``frames`` (an integer >= 1)."""
     cfg = _size_cfg(size)
-    n, period = cfg["frames"], cfg["period_frames"]
+    if frames is None:
+        return int(cfg["frames"])
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"frames: expected a positive integer or None, got {frames!r}")
+    return int(frames)
+
+
+def make_trajectory(size: str, frames: int | None = None) -> np.ndarray:
+    """(N,4,4) float64 camera-to-world poses of a size (see the module docstring); ``frames``: N other
+    than the size's default (the same path, cut short or continued periodically)."""
+    cfg = _size_cfg(size)
+    n, period = _frame_count(size, frames), cfg["period_frames"]
     A, B, yaw = cfg["A"], cfg["B"], math.radians(cfg["yaw"])
     poses = np.empty((n, 4, 4))
     for i in range(n):
@@ -283,15 +297,17 @@ def make_trajectory(size: str) -> np.ndarray:
     return poses
 
 
-def make_scene(size: str = "small", seed: int = 0) -> SyntheticScene:
-    """Build the room mesh, materials, intrinsics and trajectory of ``size`` ("tiny"|"small"|"bench")."""
-    cfg = _size_cfg(size)
+def make_scene(size: str = "small", seed: int = 0, frames: int | None = None) -> SyntheticScene:
+    """Build the room mesh, materials, intrinsics and trajectory of ``size`` ("tiny"|"small"|"bench");
+    ``frames``: trajectory length other than the size's default (see ``make_trajectory``)."""
+    _size_cfg(size)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    n = _frame_count(size, frames)
     rng = np.random.default_rng(int(seed))
     b = _MeshBuilder(rng)
     _furniture(b)
-    c2w = make_trajectory(size)
+    c2w = make_trajectory(size, n)
     return SyntheticScene(
         vertices=np.concatenate(b.verts).astype(np.float32),
         faces=np.concatenate(b.faces).astype(np.int32),
@@ -301,7 +317,7 @@ def make_scene(size: str = "small", seed: int = 0) -> SyntheticScene:
         material_params=np.asarray(b.mat_p, np.float32),
         intrinsics=make_intrinsics(size),
         c2w=c2w,
-        timestamps=np.arange(cfg["frames"], dtype=np.float64) / FPS,
+        timestamps=np.arange(n, dtype=np.float64) / FPS,
         boxes=np.asarray(b.boxes, np.float64),
         size=size,
         seed=int(seed),

@@ -50,16 +50,18 @@ class Intrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def scaled(self, factor) -> "Intrinsics":
-        """Intrinsics of the image resized by ``factor`` (a float, or (sx, sy)).
+        """Intrinsics of the image resized by ``factor`` = output size / input size (a float, or
+        (sx, sy)); ``1 / f`` for a box downscale by the integer factor f.
 
-        fx, cx scale by sx and fy, cy by sy (the convention of the SLAM loaders); the size is
-        rounded to the nearest pixel.
+        ``lsw.geometry.scale_pinhole``, the one scaling rule: pixel centres at integer coordinates,
+        so f' = f·s, c' = (c + 0.5)·s − 0.5; size floor(W·s) × floor(H·s) (what
+        ``lsw.slam.submap.downscale_rgb`` / ``downscale_depth`` make for s = 1/f).
         """
-        sx, sy = (float(factor), float(factor)) if np.isscalar(factor) else (float(factor[0]), float(factor[1]))
-        if not (sx > 0 and sy > 0):
-            raise ValueError(f"Intrinsics.scaled: factor must be > 0, got {factor!r}")
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy,
-                          max(1, int(round(self.width * sx))), max(1, int(round(self.height * sy))))
+        from lsw.geometry import scale_pinhole
+        try:
+            return Intrinsics(*scale_pinhole(self.fx, self.fy, self.cx, self.cy, self.width, self.height, factor))
+        except ValueError as exc:
+            raise ValueError(f"Intrinsics.scaled: {exc}") from None
 
     def cropped(self, border: int) -> "Intrinsics":
         """Intrinsics after removing ``border`` pixels on every side."""

@@ -1,6 +1,6 @@
 """Front-to-back alpha compositing over each tile's depth-sorted Gaussians: the rules, shared helpers, and the
 tile-major kernels (forward + adjoint; the default on CPU). The per-pixel kernels (default on CUDA) are in
-composite_pixel.py; both give the same per-pixel results.
+composite_staged.py (warp-staged, the default) and composite_pixel.py; all give the same per-pixel results.
 
 Per-pixel threads are laid out tile-major (256 consecutive threads = one 16×16 tile) so a CUDA block of 256
 shares one tile's list (``pixel_of``). Pixel (u, v) has its centre at image coordinates (u, v). A Gaussian

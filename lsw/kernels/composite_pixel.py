@@ -1,8 +1,10 @@
-"""Per-pixel compositing (the default on CUDA): forward and adjoint.
+"""Per-pixel compositing (the default on CUDA), one list entry loaded at a time: forward and adjoint.
 
 One thread per pixel, threads laid out tile-major (a CUDA block of 256 = one 16×16 tile, a warp = two rows of
 it). Both kernels issue the next list entry's loads (ids[j±1] → pix, conic) before processing the current one.
 (A gather of pix/conic/colour into sorted order was tried: it cost more than it saved at 1M Gaussians.)
+The warp-staged variants in composite_staged.py (the default: ``Renderer(staged=True)``) load 32 entries
+at once; these run with ``Renderer(tile_major=False, staged=False)``.
 
 Adjoint: the per-pixel arithmetic is the same as ``composite.composite_tiles_adjoint_kernel``, but the loop over
 the tile's list is kept uniform across the warp (it starts at the warp's largest last-contributor index; each
@@ -10,9 +12,9 @@ lane masks the entries it must skip), Gaussians that touch no lane of the warp a
 the others have their 10 gradient components summed across the warp with register shuffles before lane 0
 issues one atomic per array (as gsplat does) — instead of three vector atomics per (pixel, Gaussian).
 
-The warp intrinsics are native CUDA snippets guarded by ``__CUDA_ARCH__``: on the CPU (where Warp runs the
-threads of a kernel one after another) every thread is its own "warp" (sum = its value, lane 0, vote = its
-flag), so the same kernels are exact there too and the CPU tests (``tile_major=False``) cover them.
+The warp intrinsics (warp_lanes.py) are native CUDA snippets guarded by ``__CUDA_ARCH__``: on the CPU every
+thread is its own "warp", so the same kernels are exact there too and the CPU tests (``tile_major=False``)
+cover them.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import warp as wp
 
 from lsw.kernels.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, pixel_of
 from lsw.kernels.types import RASTER_MODULE
+from lsw.kernels.warp_lanes import lane_id, warp_any, warp_max, warp_sum3, warp_sum4
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -86,72 +89,6 @@ def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pi
     T_final[v, u] = T
     last[v, u] = last_j
 
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return (int)(threadIdx.x & 31);
-#else
-return 0;
-#endif
-""")
-def lane_id() -> int:
-    """Lane of the calling thread in its CUDA warp (0 on the CPU)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __any_sync(0xffffffffu, p);
-#else
-return p;
-#endif
-""")
-def warp_any(p: int) -> int:
-    """Nonzero if p is nonzero on any lane of the warp (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __reduce_max_sync(0xffffffffu, x);
-#else
-return x;
-#endif
-""")
-def warp_max(x: int) -> int:
-    """Maximum of x over the warp (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-for (int o = 16; o > 0; o >>= 1) {
-    a.c[0] += __shfl_xor_sync(0xffffffffu, a.c[0], o);
-    a.c[1] += __shfl_xor_sync(0xffffffffu, a.c[1], o);
-    a.c[2] += __shfl_xor_sync(0xffffffffu, a.c[2], o);
-    a.c[3] += __shfl_xor_sync(0xffffffffu, a.c[3], o);
-}
-#endif
-return a;
-""")
-def warp_sum4(a: wp.vec4) -> wp.vec4:
-    """Component-wise sum of a over the warp, on every lane (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-for (int o = 16; o > 0; o >>= 1) {
-    a.c[0] += __shfl_xor_sync(0xffffffffu, a.c[0], o);
-    a.c[1] += __shfl_xor_sync(0xffffffffu, a.c[1], o);
-    a.c[2] += __shfl_xor_sync(0xffffffffu, a.c[2], o);
-}
-#endif
-return a;
-""")
-def warp_sum3(a: wp.vec3) -> wp.vec3:
-    """Component-wise sum of a over the warp, on every lane (must be called by all 32 lanes)."""
-    ...
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -243,226 +180,3 @@ def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=
             wp.atomic_add(g_conic_o, g, acc_co)
             wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
             wp.atomic_add(g_color, g, acc_c)
-
-
-# ------------------------------------------------------------------------------------------------------------
-# Warp-staged variants (the default): a warp loads 32 consecutive list entries at once (lane l loads entry
-# base + l: ids → pix, conic, 32 loads in flight instead of one dependent chain per entry) and then walks them
-# with register broadcasts (__shfl_sync). Finished lanes keep taking part in the broadcasts; the warp leaves
-# the list when all its lanes are done. On the CPU the "warp" is one thread and a batch is one entry.
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return 32;
-#else
-return 1;
-#endif
-""")
-def warp_width() -> int:
-    """Threads per warp: 32 on CUDA, 1 on the CPU."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __all_sync(0xffffffffu, p);
-#else
-return p;
-#endif
-""")
-def warp_all(p: int) -> int:
-    """Nonzero if p is nonzero on every lane of the warp (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-a.c[0] = __shfl_sync(0xffffffffu, a.c[0], src);
-a.c[1] = __shfl_sync(0xffffffffu, a.c[1], src);
-a.c[2] = __shfl_sync(0xffffffffu, a.c[2], src);
-a.c[3] = __shfl_sync(0xffffffffu, a.c[3], src);
-#endif
-return a;
-""")
-def warp_bcast4(a: wp.vec4, src: int) -> wp.vec4:
-    """Lane src's a, on every lane (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __shfl_sync(0xffffffffu, x, src);
-#else
-return x;
-#endif
-""")
-def warp_bcast_int(x: int, src: int) -> int:
-    """Lane src's x, on every lane (must be called by all 32 lanes)."""
-    ...
-
-
-@wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def composite_staged_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pix: wp.array(dtype=wp.vec4),
-                            conic_o: wp.array(dtype=wp.vec4), colors: wp.array(dtype=wp.vec3),
-                            width: int, height: int, tiles_x: int, background: wp.vec3,
-                            out_color: wp.array2d(dtype=wp.vec3), out_depth: wp.array2d(dtype=float),
-                            out_alpha: wp.array2d(dtype=float), T_final: wp.array2d(dtype=float),
-                            last: wp.array2d(dtype=int), grad_color: wp.array2d(dtype=wp.vec3),
-                            grad_depth: wp.array2d(dtype=float), grad_alpha: wp.array2d(dtype=float)):
-    """As composite_kernel, warp-staged (launch with dim = tiles·256, block_dim 256)."""
-    tid = wp.tid()
-    tile, u, v = pixel_of(tid, tiles_x)
-    inside = u < width and v < height
-    start = ranges[tile, 0]
-    end = ranges[tile, 1]
-    ws = warp_width()
-    lane = lane_id()
-    fu = float(u)
-    fv = float(v)
-    T = float(1.0)
-    C = wp.vec3(0.0)
-    D = float(0.0)
-    last_j = start
-    done = int(1)
-    if inside:
-        done = 0
-    base = start
-    while base < end:
-        if warp_all(done) != 0:
-            break
-        jl = base + lane
-        gl = int(0)
-        Pl = wp.vec4(0.0)
-        Ql = wp.vec4(0.0)
-        if jl < end:
-            gl = ids[jl]
-            Pl = pix[gl]
-            Ql = conic_o[gl]
-        nb = wp.min(ws, end - base)
-        for k in range(nb):
-            P = warp_bcast4(Pl, k)
-            Q = warp_bcast4(Ql, k)
-            g = warp_bcast_int(gl, k)
-            if done != 0:
-                continue
-            dx = fu - P[0]
-            dy = fv - P[1]
-            if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
-                continue
-            power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-            if power > 0.0:
-                continue
-            alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
-            if alpha < ALPHA_MIN:
-                continue
-            T_next = T * (1.0 - alpha)
-            if T_next < T_MIN:
-                done = 1
-                continue
-            w = alpha * T
-            C += w * colors[g]
-            D += w * P[3]
-            T = T_next
-            last_j = base + k + 1
-        base += ws
-    if inside:
-        grad_color[v, u] = wp.vec3(0.0)
-        grad_depth[v, u] = 0.0
-        grad_alpha[v, u] = 0.0
-        out_color[v, u] = C + T * background
-        out_depth[v, u] = D
-        out_alpha[v, u] = 1.0 - T
-        T_final[v, u] = T
-        last[v, u] = last_j
-
-
-@wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int),
-                                    pix: wp.array(dtype=wp.vec4), conic_o: wp.array(dtype=wp.vec4),
-                                    colors: wp.array(dtype=wp.vec3), width: int, height: int, tiles_x: int,
-                                    background: wp.vec3, T_final: wp.array2d(dtype=float),
-                                    last: wp.array2d(dtype=int),
-                                    d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
-                                    d_alpha: wp.array2d(dtype=float),
-                                    g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
-                                    g_color: wp.array(dtype=wp.vec3)):
-    """As composite_adjoint_kernel, warp-staged (batches of 32 entries walked back to front)."""
-    tid = wp.tid()
-    tile, u, v = pixel_of(tid, tiles_x)
-    inside = u < width and v < height
-    start = ranges[tile, 0]
-    stop = start
-    gC = wp.vec3(0.0)
-    gD = float(0.0)
-    gA = float(0.0)
-    Tf = float(1.0)
-    if inside:
-        stop = last[v, u]
-        gC = d_color[v, u]
-        gD = d_depth[v, u]
-        gA = d_alpha[v, u]
-        Tf = T_final[v, u]
-    top = warp_max(stop)   # entries [start, top) are walked, in batches [top − nb, top)
-    ws = warp_width()
-    lane = lane_id()
-    leader = lane == 0
-    fu = float(u)
-    fv = float(v)
-    T = Tf
-    S_C = Tf * background
-    S_D = float(0.0)
-    while top > start:
-        jl = top - 1 - lane
-        gl = int(0)
-        Pl = wp.vec4(0.0)
-        Ql = wp.vec4(0.0)
-        if jl >= start:
-            gl = ids[jl]
-            Pl = pix[gl]
-            Ql = conic_o[gl]
-        nb = wp.min(ws, top - start)
-        for k in range(nb):
-            j = top - 1 - k
-            P = warp_bcast4(Pl, k)
-            Q = warp_bcast4(Ql, k)
-            g = warp_bcast_int(gl, k)
-            dx = fu - P[0]
-            dy = fv - P[1]
-            power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
-            G = wp.exp(wp.min(power, 0.0))
-            a0 = Q[3] * G
-            alpha = wp.min(ALPHA_MAX, a0)
-            valid = (j < stop and wp.abs(dx) <= P[2] and wp.abs(dy) <= P[2] and power <= 0.0
-                     and alpha >= ALPHA_MIN)
-            if warp_any(int(valid)) == 0:
-                continue
-            acc_co = wp.vec4(0.0)
-            acc_pix = wp.vec3(0.0)
-            acc_c = wp.vec3(0.0)
-            if valid:
-                c = colors[g]
-                z = P[3]
-                one_m = 1.0 - alpha
-                T = T / one_m
-                w = alpha * T
-                dL_dalpha = (wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m)
-                S_C += w * c
-                S_D += w * z
-                acc_c = w * gC
-                gmx = float(0.0)
-                gmy = float(0.0)
-                if a0 <= ALPHA_MAX:
-                    g_pow = alpha * dL_dalpha
-                    gmx = g_pow * (Q[0] * dx + Q[1] * dy)
-                    gmy = g_pow * (Q[1] * dx + Q[2] * dy)
-                    acc_co = wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
-                                     G * dL_dalpha)
-                acc_pix = wp.vec3(gmx, gmy, w * gD)
-            acc_co = warp_sum4(acc_co)
-            acc_pix = warp_sum3(acc_pix)
-            acc_c = warp_sum3(acc_c)
-            if leader:
-                wp.atomic_add(g_conic_o, g, acc_co)
-                wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
-                wp.atomic_add(g_color, g, acc_c)
-        top -= nb

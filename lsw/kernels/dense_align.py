@@ -15,13 +15,14 @@ p + ρ + φ × p, so the image content moves by Δu = ∂π/∂p · (ρ + φ × 
 
 (∇ by central differences). Residuals are robustified with Huber weights (IRLS) and weighted by the
 pixel weight A^p of the L1 registration loss (lsw.slam.loop.registration.register), times the colour / depth weights.
-Pixels on the image border, without valid observed depth, with A ≤ min_alpha, and depth residuals
-across a depth step (|ΔD| > max_depth_step · z̄ between the two neighbours) are left out.
+Pixels on the image border, without valid observed depth, with A ≤ min_alpha, optionally those whose
+depth residual exceeds ``max_depth_residual`` (tracking's inlier mask), and depth
+residuals across a depth step (|ΔD| > max_depth_step · z̄ between the two neighbours) are left out.
 
 ``launch_align`` accumulates, on the device and with no host read, H (12,12) and g (12,) (δ = −H⁻¹g is
 the Gauss–Newton step), the robust cost Σ s·ρ(r), and the registration's L1 loss and weight sum (their
-ratio is ε), all float64, over a fixed number of grid-stride threads that each issue one atomic add per
-output; ``unpack_normal_equations`` unpacks a host copy.
+ratio is ε), all float64, over a fixed number of grid-stride threads whose per-thread sums are added in
+order by a second kernel (deterministic); ``unpack_normal_equations`` unpacks a host copy.
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-_REDUCE_THREADS = 1024      # grid-stride threads; each sums a strided subset of the pixels
+_REDUCE_THREADS_CPU = 1024    # grid-stride threads; each sums a strided subset of the pixels (CPU: in thread order)
+_REDUCE_THREADS_CUDA = 8192   # CUDA: enough threads to fill the GPU
 mat36 = wp.types.matrix(shape=(3, 6), dtype=float)
 N_OUT = 98                  # outputs: see _OUT_* below
 _OUT_HPP, _OUT_GP, _OUT_HPA, _OUT_HPB = 0, 36, 42, 60
@@ -68,14 +70,17 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
                   obs_depth: wp.array2d(dtype=float), exposure: wp.array(dtype=float),
                   fx: float, fy: float, cx: float, cy: float,
                   color_weight: float, depth_weight: float, alpha_power: float, min_alpha: float,
-                  huber_color: float, huber_depth: float, max_depth_step: float, n_threads: int,
-                  out: wp.array(dtype=wp.float64)):
+                  huber_color: float, huber_depth: float, max_depth_step: float,
+                  max_depth_residual: wp.array(dtype=float), n_threads: int, out: wp.array2d(dtype=wp.float64)):
     t = wp.tid()
     gain = wp.vec3(wp.exp(exposure[0]), wp.exp(exposure[1]), wp.exp(exposure[2]))
     bias = wp.vec3(exposure[3], exposure[4], exposure[5])
     h = depth.shape[0]
     w = depth.shape[1]
     n = h * w
+    max_res = float(0.0)
+    if max_depth_residual.shape[0] > 0:
+        max_res = max_depth_residual[0]
     Hpp = wp.spatial_matrix()
     gp = wp.spatial_vector()
     hpa = mat36()         # row c: Σ w·∂r_c/∂a_c·∂r_c/∂δ (pose × exposure gain of channel c)
@@ -99,10 +104,12 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
         a = wp.clamp(alpha[i, j], 0.0, 1.0)
         if od <= 0.0 or a <= min_alpha:
             continue
+        d = depth[i, j]
+        if max_res > 0.0 and wp.abs(d - od) > max_res:
+            continue      # the tracking inlier mask: depth error above a multiple of its median
         s = float(1.0)
         if alpha_power > 0.0:
             s = wp.pow(a, alpha_power)
-        d = depth[i, j]
         c = color[i, j]
         o = obs_rgb[i, j]
         # the registration's L1 loss (ε): every pixel with valid observed depth and alpha > min_alpha
@@ -156,37 +163,69 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
                 gp += (wr * r) * J
     for r6 in range(6):
         for c6 in range(6):
-            wp.atomic_add(out, _OUT_HPP + r6 * 6 + c6, wp.float64(Hpp[r6, c6]))
-        wp.atomic_add(out, _OUT_GP + r6, wp.float64(gp[r6]))
+            out[t, _OUT_HPP + r6 * 6 + c6] = wp.float64(Hpp[r6, c6])
+        out[t, _OUT_GP + r6] = wp.float64(gp[r6])
     for ch in range(3):
         for r6 in range(6):
-            wp.atomic_add(out, _OUT_HPA + ch * 6 + r6, wp.float64(hpa[ch, r6]))
-            wp.atomic_add(out, _OUT_HPB + ch * 6 + r6, wp.float64(hpb[ch, r6]))
-        wp.atomic_add(out, _OUT_HAA + ch, wp.float64(haa[ch]))
-        wp.atomic_add(out, _OUT_HAB + ch, wp.float64(hab[ch]))
-        wp.atomic_add(out, _OUT_HBB + ch, wp.float64(hbb[ch]))
-        wp.atomic_add(out, _OUT_GA + ch, wp.float64(ga[ch]))
-        wp.atomic_add(out, _OUT_GB + ch, wp.float64(gb[ch]))
-    wp.atomic_add(out, _OUT_COST, wp.float64(cost))
-    wp.atomic_add(out, _OUT_WSUM, wp.float64(wsum))
-    wp.atomic_add(out, _OUT_NCOLOR, wp.float64(ncol))
-    wp.atomic_add(out, _OUT_NDEPTH, wp.float64(ndep))
-    wp.atomic_add(out, _OUT_L1, wp.float64(l1))
+            out[t, _OUT_HPA + ch * 6 + r6] = wp.float64(hpa[ch, r6])
+            out[t, _OUT_HPB + ch * 6 + r6] = wp.float64(hpb[ch, r6])
+        out[t, _OUT_HAA + ch] = wp.float64(haa[ch])
+        out[t, _OUT_HAB + ch] = wp.float64(hab[ch])
+        out[t, _OUT_HBB + ch] = wp.float64(hbb[ch])
+        out[t, _OUT_GA + ch] = wp.float64(ga[ch])
+        out[t, _OUT_GB + ch] = wp.float64(gb[ch])
+    out[t, _OUT_COST] = wp.float64(cost)
+    out[t, _OUT_WSUM] = wp.float64(wsum)
+    out[t, _OUT_NCOLOR] = wp.float64(ncol)
+    out[t, _OUT_NDEPTH] = wp.float64(ndep)
+    out[t, _OUT_L1] = wp.float64(l1)
+
+
+@wp.kernel
+def _sum_partials_kernel(partials: wp.array2d(dtype=wp.float64), n_threads: int, out: wp.array(dtype=wp.float64)):
+    """out[k] = Σ_t partials[t, k] in thread order: the same sum on every run (no float atomics)."""
+    k = wp.tid()
+    s = wp.float64(0.0)
+    for t in range(n_threads):
+        s += partials[t, k]
+    out[k] = s
+
+
+_NO_THRESHOLD = {}
+
+
+def _no_threshold(device):
+    key = str(device)
+    if key not in _NO_THRESHOLD:
+        _NO_THRESHOLD[key] = wp.zeros(0, dtype=float, device=device)
+    return _NO_THRESHOLD[key]
 
 
 def launch_align(color, depth, alpha, obs_rgb, obs_depth, exposure, pinhole, out, *, color_weight=1.0,
                  depth_weight=1.0, alpha_power=3.0, min_alpha=0.0, huber_color=0.05, huber_depth=0.02,
-                 max_depth_step=0.05, stream=None) -> None:
-    """Zero ``out`` (N_OUT,) float64 and accumulate the sums into it (no host read: capturable).
+                 max_depth_step=0.05, max_depth_residual=None, stream=None) -> None:
+    """Write the sums into ``out`` (N_OUT,) float64 (no host read: capturable): each of a fixed number of
+    grid-stride threads sums its pixels into a row of a scratch array kept with ``out``, and one thread per
+    output adds the rows in order — so the sums are the same on every run (no float atomics).
     color/depth/alpha: a render (H,W); obs_rgb (H,W) vec3, obs_depth (H,W) float m; exposure (6,) float
-    device array (a_rgb, b_rgb); pinhole (fx, fy, cx, cy) of the (H,W) image."""
+    device array (a_rgb, b_rgb); pinhole (fx, fy, cx, cy) of the (H,W) image. ``max_depth_residual``: None, or a
+    (1,) float device array m whose value > 0 leaves out the pixels with |D − O_d| above it from every sum
+    (the tracking inlier mask; a device array so a captured launch follows a new threshold)."""
     fx, fy, cx, cy = (float(v) for v in pinhole)
-    out.zero_()
-    n_threads = min(_REDUCE_THREADS, max(1, depth.shape[0] * depth.shape[1]))
+    if max_depth_residual is None:
+        max_depth_residual = _no_threshold(out.device)
+    cap = _REDUCE_THREADS_CUDA if out.device.is_cuda else _REDUCE_THREADS_CPU
+    n_threads = min(cap, max(1, depth.shape[0] * depth.shape[1]))
+    partials = getattr(out, "_lsw_partials", None)      # per-thread sums, kept with ``out`` (capturable)
+    if partials is None or partials.shape[0] < n_threads:
+        partials = wp.zeros((n_threads, N_OUT), dtype=wp.float64, device=out.device)
+        out._lsw_partials = partials
     wp.launch(_align_kernel, dim=n_threads, device=out.device, stream=stream,
               inputs=[color, depth, alpha, obs_rgb, obs_depth, exposure, fx, fy, cx, cy,
                       float(color_weight), float(depth_weight), float(alpha_power), float(min_alpha),
-                      float(huber_color), float(huber_depth), float(max_depth_step), n_threads, out])
+                      float(huber_color), float(huber_depth), float(max_depth_step),
+                      max_depth_residual, n_threads, partials])
+    wp.launch(_sum_partials_kernel, dim=N_OUT, device=out.device, stream=stream, inputs=[partials, n_threads, out])
 
 
 def unpack_normal_equations(sums: np.ndarray):

@@ -18,7 +18,7 @@ fixed-capacity mode (``Renderer(capacity=...)``), which makes a whole iteration 
     for it in range(iters): wp.capture_launch(cap.graph)
     r.read_status()                          # every few iterations: raises on non-finite input; > capacity = overflow
 
-Launch overhead: each kernel's packed argument block is kept between calls (``_Launcher``).
+Launch overhead: each kernel's packed argument block is kept between calls (``lsw.kernels.launch.Launcher``).
 """
 from __future__ import annotations
 
@@ -27,14 +27,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
-import warp._src.context as _wp_context
 
-from lsw.kernels import binning, composite, composite_pixel, project
+from lsw.kernels import binning, composite, composite_pixel, composite_staged, project
+from lsw.kernels.launch import MAX_CPU_PARTS, Launcher, active_tape, capturing, part_dim, run_parts
 from lsw.kernels.types import Camera, Gaussians
 
 _TILE = project.TILE
 RANK_KEYS_MIN = 1 << 19      # intersections from which the 32-bit rank keys are used by default
 _NO_CAPACITY = 2 ** 31 - 1   # capacity argument of the binning kernels in the default (exact-count) mode
+_MAX_CPU_PARTS = MAX_CPU_PARTS   # host threads of a CPU tile-major launch (read per Renderer; tests lower it)
 
 
 @dataclass
@@ -46,73 +47,6 @@ class RenderOutput:
     depth: wp.array
     alpha: wp.array
     n_intersections: int = 0
-
-
-class _Launcher:
-    """``wp.launch`` of one kernel whose packed argument block is kept between calls (``record_cmd``): on a
-    later call only the arguments that changed (array pointer/shape, scalar value) are re-packed, which cuts
-    the per-launch Python cost several-fold on the hot path."""
-
-    def __init__(self, kernel, device, block_dim=None):
-        self.kernel = kernel
-        self.device = device
-        self.block_dim = block_dim
-        self.cmd = None
-        self.keys = None
-        self.dim = None
-
-    @staticmethod
-    def _key(a):
-        if isinstance(a, wp.array):
-            return (a.ptr, a.shape, a.strides)
-        if isinstance(a, (int, float)):
-            return (type(a), a)
-        return None   # composite values (vectors, matrices): always re-packed
-
-    def __call__(self, dim, args):
-        if self.cmd is None:
-            self.cmd = wp.launch(self.kernel, dim=dim, inputs=args, device=self.device, block_dim=self.block_dim,
-                                 record_tape=False, record_cmd=True)
-            self.keys = [self._key(a) for a in args]
-            self.dim = dim
-        else:
-            keys = self.keys
-            for i, a in enumerate(args):
-                k = self._key(a)
-                if k is None or k != keys[i]:
-                    self.cmd.set_param_at_index(i, a)
-                    keys[i] = k
-            if dim != self.dim:
-                self.cmd.set_dim(dim)
-                self.dim = dim
-        self.cmd.launch()
-
-
-_MAX_CPU_PARTS = 4
-_POOL = None
-
-
-def _worker_pool():
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-        _POOL = ThreadPoolExecutor(max_workers=_MAX_CPU_PARTS - 1, thread_name_prefix="lsw-raster")
-    return _POOL
-
-
-def _part_dim(n_tiles: int, parts: int, k: int) -> int:
-    """Number of tiles k, k + parts, k + 2·parts, ... below n_tiles."""
-    return max(0, (n_tiles - k + parts - 1) // parts)
-
-
-def _capturing(device) -> bool:
-    get = getattr(_wp_context, "_get_apic_capture_for_device", None)
-    return get is not None and get(device) is not None
-
-
-def _active_tape():
-    rt = _wp_context.runtime
-    return getattr(rt, "tape", None) if rt is not None else None
 
 
 def _check_pose_delta(pose_delta, device):
@@ -143,7 +77,8 @@ class Renderer:
     each Gaussian's box (default on CPU, where Warp runs a kernel on one thread) instead of one thread per
     pixel scanning its tile's list (default on CUDA). Both give the same per-pixel results; on the CPU the
     tile-major kernels split the tiles over min(4, cpu_count) host threads. ``staged`` (per-pixel
-    path only): the warp-staged kernels of composite_pixel.py (default) or the per-entry-load ones.
+    path only): the warp-staged kernels of composite_staged.py (default) or the per-entry-load ones of
+    composite_pixel.py.
     ``rank_keys``: sort 32-bit (tile | depth rank) keys instead of 64-bit (tile | depth bits) ones — same order;
     None = when they fit and the list has ≥ RANK_KEYS_MIN entries.
 
@@ -172,30 +107,29 @@ class Renderer:
         self._zero_delta = wp.zeros(6, dtype=float, device=d)
         self._pose_partial = None   # (12·N,) per-Gaussian dL/dcam, allocated when pose gradients are asked for
         tile_block = composite.TILE_PIXELS
-        self._launch_pose = _Launcher(project.pose_kernel, d)
-        self._launch_project = _Launcher(project.project_kernel, d)
-        self._launch_finish = _Launcher(binning.finish_scan_kernel, d)
-        self._launch_emit = _Launcher(binning.emit_keys_kernel, d)
-        self._launch_fill = _Launcher(binning.fill_sentinel_kernel, d)
-        self._launch_rank = _Launcher(binning.rank_kernel, d)
-        self._launch_emit32 = _Launcher(binning.emit_keys32_kernel, d)
-        self._launch_fill32 = _Launcher(binning.fill_sentinel32_kernel, d)
-        self._launch_ranges32 = _Launcher(binning.tile_ranges32_kernel, d)
-        self._launch_ranges = _Launcher(binning.tile_ranges_kernel, d)
-        cp = composite_pixel
-        fwd, adj = ((cp.composite_staged_kernel, cp.composite_staged_adjoint_kernel) if staged else
-                    (cp.composite_kernel, cp.composite_adjoint_kernel))
-        self._launch_composite = _Launcher(fwd, d, block_dim=tile_block)
-        self._launch_composite_adj = _Launcher(adj, d, block_dim=tile_block)
+        self._launch_pose = Launcher(project.pose_kernel, d)
+        self._launch_project = Launcher(project.project_kernel, d)
+        self._launch_finish = Launcher(binning.finish_scan_kernel, d)
+        self._launch_emit = Launcher(binning.emit_keys_kernel, d)
+        self._launch_fill = Launcher(binning.fill_sentinel_kernel, d)
+        self._launch_rank = Launcher(binning.rank_kernel, d)
+        self._launch_emit32 = Launcher(binning.emit_keys32_kernel, d)
+        self._launch_fill32 = Launcher(binning.fill_sentinel32_kernel, d)
+        self._launch_ranges32 = Launcher(binning.tile_ranges32_kernel, d)
+        self._launch_ranges = Launcher(binning.tile_ranges_kernel, d)
+        fwd, adj = ((composite_staged.composite_staged_kernel, composite_staged.composite_staged_adjoint_kernel)
+                    if staged else (composite_pixel.composite_kernel, composite_pixel.composite_adjoint_kernel))
+        self._launch_composite = Launcher(fwd, d, block_dim=tile_block)
+        self._launch_composite_adj = Launcher(adj, d, block_dim=tile_block)
         # tile-major path: on the CPU the tiles are split over a few host threads (Warp runs one CPU kernel
         # on one thread and releases the GIL while it runs); part k takes tiles k, k + parts, ...
         self._max_parts = max(1, min(_MAX_CPU_PARTS, os.cpu_count() or 1)) if d.is_cpu and self.tile_major else 1
-        self._launch_tile_parts = [_Launcher(composite.composite_tiles_kernel, d) for _ in range(self._max_parts)]
-        self._launch_tile_adj_parts = [_Launcher(composite.composite_tiles_adjoint_kernel, d)
+        self._launch_tile_parts = [Launcher(composite.composite_tiles_kernel, d) for _ in range(self._max_parts)]
+        self._launch_tile_adj_parts = [Launcher(composite.composite_tiles_adjoint_kernel, d)
                                        for _ in range(self._max_parts)]
-        self._launch_accumulate = _Launcher(composite.accumulate_clear_kernel, d)
+        self._launch_accumulate = Launcher(composite.accumulate_clear_kernel, d)
         self._g_parts = []   # per extra host thread: its own (g_pix, g_conic_o, g_color)
-        self._launch_project_adj = _Launcher(project.project_adjoint_kernel, d)
+        self._launch_project_adj = Launcher(project.project_adjoint_kernel, d)
         self._scan_views = (None, None, None)   # (n, touched[:n], ends[:n])
         self._grow_n(1)
         self._grow_m(self.capacity or 1)
@@ -309,14 +243,14 @@ class Renderer:
                 background] + outs
         if self.tile_major:
             parts = self._parts(n_tiles)
-            self._run_parts([lambda k=k: self._launch_tile_parts[k](_part_dim(n_tiles, parts, k),
+            run_parts([lambda k=k: self._launch_tile_parts[k](part_dim(n_tiles, parts, k),
                                                                      args + [parts, k])
                              for k in range(parts)])
         else:
             self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
         out = RenderOutput(self._color, self._depth, self._alpha, -1 if self.capacity else count)
 
-        tape = _active_tape()
+        tape = active_tape()
         if tape is not None:
             wants = [a for a in gaussians.params() if a.requires_grad]
             pose_grad = pose_delta is not None and pose_delta.requires_grad
@@ -362,22 +296,9 @@ class Renderer:
 
     def _parts(self, n_tiles: int) -> int:
         """Host threads for the tile-major kernels of this call (1 while a Warp graph capture is recording)."""
-        if self._max_parts > 1 and _capturing(self.device):
+        if self._max_parts > 1 and capturing(self.device):
             return 1
         return max(1, min(self._max_parts, n_tiles))
-
-    @staticmethod
-    def _run_parts(jobs):
-        """Run jobs[0] here and the others on the shared worker threads; wait for all (errors propagate)."""
-        if len(jobs) == 1:
-            jobs[0]()
-            return
-        futures = [_worker_pool().submit(job) for job in jobs[1:]]
-        try:
-            jobs[0]()
-        finally:
-            for f in futures:
-                f.result()
 
     def _check_status(self, status) -> int:
         """Raise ValueError for the non-finite flags (if check_inputs); return the intersection count."""
@@ -433,8 +354,8 @@ class Renderer:
                 parts = self._parts(n_tiles)
                 scratch = [self._state, self._grad_in]
                 part_outs = [outs] + self._g_parts[:parts - 1]
-                self._run_parts([lambda k=k: self._launch_tile_adj_parts[k](
-                    _part_dim(n_tiles, parts, k), lists + common + scratch + part_outs[k] + [parts, k])
+                run_parts([lambda k=k: self._launch_tile_adj_parts[k](
+                    part_dim(n_tiles, parts, k), lists + common + scratch + part_outs[k] + [parts, k])
                     for k in range(parts)])
                 for extra in part_outs[1:]:
                     self._launch_accumulate(n, outs + extra)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lsw.geometry import check_rigid, invert_pose
+from lsw.geometry import check_rigid, invert_pose, scale_pinhole
 
 RASTER_MODULE = "lsw_raster"
 """Name of the single Warp module that holds every rasterizer kernel (project, binning, composite).
@@ -148,6 +148,14 @@ class Camera:
     def from_c2w(cls, fx, fy, cx, cy, width, height, c2w) -> "Camera":
         """Build from a camera-to-world pose (4,4)."""
         return cls(fx, fy, cx, cy, width, height, invert_pose(check_rigid(c2w, "c2w")))
+
+    @classmethod
+    def from_intrinsics(cls, intr, T_cw, scale=1.0) -> "Camera":
+        """Camera of ``intr`` (any object with fx, fy, cx, cy, width, height, e.g. lsw.io.types.Intrinsics)
+        for its image resampled by ``scale`` = output size / intrinsics size (1/f for an image box-downscaled
+        by the integer factor f, as ``lsw.slam.submap.downscale_rgb``), world→camera pose ``T_cw`` (4,4).
+        Scaling rule: ``lsw.geometry.scale_pinhole`` (f·s, (c + 0.5)·s − 0.5, floor(W·s) × floor(H·s))."""
+        return cls(*scale_pinhole(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, scale), T_cw)
 
     @property
     def c2w(self) -> np.ndarray:

@@ -9,7 +9,8 @@ the same evaluation runs eagerly, with a fixed capacity or as a replayed CUDA gr
 ``LevenbergMarquardt`` is the host side: from the sums of an evaluation it keeps (H, g, cost, ε), solves
 the damped step (H + λ·diag H) s = −g, and accepts a step when the weight-normalised robust cost did not
 rise (λ × 0.25) or rejects it (λ × 10); it stops after ``iterations`` evaluations, when a kept step
-moved less than ``tol`` (m and rad), or when λ exceeds 1e8.
+moved less than ``tol`` (m and rad), when λ exceeds 1e8, and optionally when a kept step lowered the
+cost by less than ``min_decrease`` (relative) or after ``max_rejections`` rejected steps in a row.
 
 The parameters are a left perturbation of the camera (translation first, camera frame) and, with 12
 parameters, the affine exposure of ``lsw.kernels.exposure`` (out_c = exp(a_c)·C_c + b_c).
@@ -89,6 +90,14 @@ class AlignStep:
         self.obs_depth.assign(np.ascontiguousarray(depth, np.float32))
         self.n_valid = int((depth > 0).sum())
 
+    def set_images_from(self, finer: "AlignStep", factor: int) -> None:
+        """Fill the observed images by block-downscaling (on the device, lsw.kernels.image) those of a step
+        ``factor`` times larger; ``n_valid`` is estimated as the finer step's / factor²."""
+        from lsw.kernels.image import downscale_depth, downscale_rgb  # noqa: PLC0415
+        downscale_rgb(finer.obs_rgb, factor, self.obs_rgb)
+        downscale_depth(finer.obs_depth, factor, self.obs_depth)
+        self.n_valid = int(finer.n_valid // (factor * factor))
+
     def set_target(self, gaussians, camera) -> None:
         self.gaussians, self.camera = gaussians, camera
 
@@ -132,8 +141,11 @@ class LevenbergMarquardt:
     """Host side of one pyramid level (see the module docstring). The pose is exp(delta)·T_base, the
     exposure ``expo`` (6,); ``n_params`` 6 (pose) or 12 (pose + exposure)."""
 
-    def __init__(self, n_params: int, damping: float, iterations: int, tol: float):
+    def __init__(self, n_params: int, damping: float, iterations: int, tol: float, min_decrease: float = 0.0,
+                 max_rejections: int = 0):
         self.n_params, self.damping, self.iterations, self.tol = int(n_params), float(damping), int(iterations), tol
+        self.min_decrease = float(min_decrease)      # > 0: stop when a kept step lowers the cost by less (relative)
+        self.max_rejections = int(max_rejections)    # > 0: stop after this many rejected steps in a row
         self.delta = np.zeros(6)
         self.expo = np.zeros(6)
         self.cur = None
@@ -144,6 +156,7 @@ class LevenbergMarquardt:
         """Begin a level at (delta, expo) whose evaluation gave ``first`` ((H, g, cost, ε) or None)."""
         self.delta, self.expo = np.array(delta, np.float64), np.array(expo, np.float64)
         self.cur, self.lam = first, self.damping
+        self.rejections = 0
         self.left = self.iterations - 1
         self.active = first is not None and self.left > 0
         return first is not None
@@ -172,13 +185,18 @@ class LevenbergMarquardt:
     def update(self, new) -> None:
         """Keep or reject the proposed step given its evaluation ``new`` ((H, g, cost, ε) or None)."""
         if new is not None and new[2] <= self.cur[2]:
+            c0 = self.cur[2]
             self.delta, self.expo, self.cur = self.delta_new, self.expo_new, new
             self.lam = max(self.lam * 0.25, 1e-9)
+            self.rejections = 0
             if np.linalg.norm(self.step[:3]) < self.tol and np.linalg.norm(self.step[3:6]) < self.tol:
+                self.active = False
+            if self.min_decrease > 0 and c0 - new[2] < self.min_decrease * abs(c0):
                 self.active = False
         else:
             self.lam *= 10.0
-            if self.lam > 1e8:
+            self.rejections += 1
+            if self.lam > 1e8 or (self.max_rejections > 0 and self.rejections >= self.max_rejections):
                 self.active = False
         if self.left <= 0:
             self.active = False

@@ -39,11 +39,11 @@ rasterizer adjoints and the loss reductions) accumulate in a fixed order. Two CP
 inputs and seed give bit-identical trajectories, and a run killed at frame k and resumed from its
 checkpoint gives the same trajectory bit for bit (``tests/test_determinism.py``, ``tests/test_checkpoint.py``).
 On CUDA the order in which threads' float ``wp.atomic_add``s land is not fixed, and float addition is
-not associative: the composite adjoints (``lsw/kernels/composite.py``, ``composite_pixel.py``: many pixels
-adding into one Gaussian's ``g_pix`` / ``g_conic_o`` / ``g_color``), the pose-gradient reduction
-(``project.py``: ``cam_grad``), the loss and SSIM sums (``losses.py``, ``ssim.py``) and the exposure
-gradients of registration (``exposure.py``) differ in their last bits from run to run (relative ~1e-7
-per sum). Those differences feed the Adam steps and the best-iteration choice of tracking, and grow
+not associative: the composite adjoints (``lsw/kernels/composite.py``, ``composite_staged.py``,
+``composite_pixel.py``: many pixels adding into one Gaussian's ``g_pix`` / ``g_conic_o`` / ``g_color``),
+the pose-gradient reduction (``project.py``: ``cam_grad``), the loss and SSIM sums (``losses.py``,
+``ssim.py``) and the exposure gradients of registration (``exposure.py``) differ in their last bits from
+run to run (relative ~1e-7 per sum). Those differences feed the Adam steps and the best-iteration choice of tracking, and grow
 through tracking → mapping → the next frame, so two GPU runs of the same sequence are not bit-identical
 (the forward render itself, the radix sort of the intersections and every host-side step are). The size
 of the GPU difference is measured by the lead (run the same sequence twice with ``--device cuda:0`` and

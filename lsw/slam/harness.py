@@ -184,7 +184,7 @@ class StepHarness:
         count (one host read; for sizing with ``begin``). The step's outputs are those of that render."""
         with self.scope():
             step.iteration(self.eager)
-        return self.eager.read_status()
+            return self.eager.read_status()
 
     # --------------------------------------------------------------------------------- status
     def status(self, synced: bool = False) -> HarnessStatus:

@@ -2,7 +2,7 @@
 
 A submap lives in its own local frame (the frame the front end tracked in when it was built);
 ``T_correction`` (4×4, identity until loop closure) maps that frame to the corrected world:
-``c2w_world = T_correction @ c2w_local``, means ← R μ + t, quats ← q_R ⊗ q.
+``c2w_world = T_correction @ c2w_local``, means ← R μ + t, quats ← q_R ⊗ q (``transform_gaussians``).
 
 While active, ``gaussians`` is an ``lsw.kernels.Gaussians`` on the device; ``finish()`` moves it to the
 host (a dict of numpy arrays with the keys of ``Gaussians.numpy()``) and downsamples the stored
@@ -14,9 +14,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lsw.geometry import invert_pose, rotation_angle_deg
+from lsw.geometry import invert_pose, quat_multiply, rotation_angle_deg, rotmat_to_quat
 
 GAUSSIAN_KEYS = ("means", "log_scales", "quats", "opacity_logits", "colors")
+
+
+def transform_gaussians(g: dict, T) -> dict:
+    """Host Gaussians (a dict with the keys ``GAUSSIAN_KEYS``) under the rigid transform ``T`` (4,4):
+    means ← R μ + t, quats ← q_R ⊗ q (so covariances become R Σ Rᵀ); scales, opacities and colours
+    unchanged. Returns a new dict of float32 copies of the ``GAUSSIAN_KEYS`` in ``g`` (means and quats
+    are required; other keys are dropped)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = {k: np.asarray(g[k], np.float32).copy() for k in GAUSSIAN_KEYS if k in g or k in ("means", "quats")}
+    if np.array_equal(T, np.eye(4)) or len(out["means"]) == 0:
+        return out
+    R, t = T[:3, :3], T[:3, 3]
+    out["means"] = (out["means"].reshape(-1, 3).astype(np.float64) @ R.T + t).astype(np.float32)
+    out["quats"] = quat_multiply(rotmat_to_quat(R), out["quats"].reshape(-1, 4).astype(np.float64)).astype(np.float32)
+    return out
 
 
 def empty_gaussians() -> dict:

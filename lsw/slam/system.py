@@ -17,7 +17,6 @@ Poses are kept in the tracking (submap-local) frame; ``trajectory()`` applies ea
 """
 from __future__ import annotations
 
-import importlib
 import logging
 import time
 from dataclasses import dataclass
@@ -26,19 +25,14 @@ import numpy as np
 import warp as wp
 
 from lsw.geometry import project_to_so3
-from lsw.slam.frontend.mapping import Mapper
+from lsw.slam.checkpoint import RunInterrupted
+from lsw.slam.frontend.mapping import Mapper, is_keyframe
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
 from lsw.slam.frontend.tracking import Tracker, constant_motion
+from lsw.slam.loop.closer import LoopCloser
+from lsw.slam.runner import run_sequence
 
 log = logging.getLogger(__name__)
-
-
-def downscaled_intrinsics(intr, f: int):
-    """Intrinsics of an image box-downscaled by the integer factor ``f`` (size floor(W/f) × floor(H/f);
-    new pixel u' covers old pixels f·u' … f·u'+f−1, centre f·u' + (f−1)/2)."""
-    from lsw.io.types import Intrinsics
-    return Intrinsics(intr.fx / f, intr.fy / f, (intr.cx - (f - 1) / 2) / f, (intr.cy - (f - 1) / 2) / f,
-                      intr.width // f, intr.height // f)
 
 
 @dataclass
@@ -52,6 +46,7 @@ class FrameResult:
     new_submap: bool           # a new submap started at this frame
     submap_id: int
     tracking_loss: float       # per valid pixel (nan for the first frame)
+    tracking_iterations: int   # Adam iterations / Gauss-Newton evaluations (0 for the first frame)
     tracking_s: float
     mapping_s: float           # expansion + optimisation of this keyframe (0 for other frames)
     loop_s: float              # finishing the previous submap + loop closure (0 unless new_submap)
@@ -63,10 +58,11 @@ class SLAM:
     """Gaussian-splatting RGB-D SLAM front end (LoopSplat/Gaussian-SLAM) with an optional loop closer."""
 
     def __init__(self, config, intrinsics, device="cpu"):
+        config.validate()           # a Config built or changed in Python: bad values fail here, not mid-run
         self.cfg = config
         self.input_intrinsics = intrinsics
         f = int(config.run.downscale)
-        self.intrinsics = intrinsics if f == 1 else downscaled_intrinsics(intrinsics, f)
+        self.intrinsics = intrinsics if f == 1 else intrinsics.scaled(1.0 / f)   # lsw.io.types.Intrinsics
         self.device = str(wp.get_device(device))
         self.tracker = Tracker(config.tracking, self.intrinsics, self.device)
         self.mapper = Mapper(config.mapping, self.intrinsics, self.device, seed=config.run.seed)
@@ -76,6 +72,7 @@ class SLAM:
         self._frame_submap: list[int] = []        # per frame, index into self.submaps
         self._prev = None                          # (rgb, depth) of the previous frame
         self._n_frames = 0
+        self._last_kf = None                       # (frame counter, c2w) of the last keyframe
         self.loop_closer = self._make_loop_closer()
         self.loop_reports = []
 
@@ -83,14 +80,7 @@ class SLAM:
     def _make_loop_closer(self):
         if not self.cfg.loop.enabled:
             return None
-        try:
-            mod = importlib.import_module("lsw.slam.loop.closer")
-        except ModuleNotFoundError as exc:
-            if exc.name != "lsw.slam.loop.closer":
-                raise
-            log.warning("loop.enabled but lsw.slam.loop.closer is not available; running the front end only")
-            return None
-        return mod.LoopCloser(self.cfg, self.intrinsics, self.device)
+        return LoopCloser(self.cfg, self.intrinsics, self.device)
 
     def _apply_corrections(self, report) -> None:
         """Set ``T_correction`` of submaps from a loop-closure report: ``report.corrections`` (or a
@@ -130,7 +120,7 @@ class SLAM:
         rgb, depth = self.preprocess(frame)
         j = self._n_frames
         t0 = time.perf_counter()
-        tracked, reinit, loss = True, False, float("nan")
+        tracked, reinit, loss, iters = True, False, float("nan"), 0
         if j == 0:
             gt = getattr(frame, "c2w_gt", None)
             use_gt = self.cfg.tracking.first_pose_from_gt and gt is not None and np.all(np.isfinite(gt))
@@ -147,19 +137,23 @@ class SLAM:
             else:
                 res = self.tracker.track(active.gaussians, rgb, depth, c2w_init,
                                          prev_frame=self._prev, c2w_prev=self._local_c2w[-1])
-                c2w, tracked, reinit, loss = res.c2w, res.ok, res.reinitialised, res.loss
+                c2w, tracked, reinit, loss, iters = res.c2w, res.ok, res.reinitialised, res.loss, res.iterations
                 if not tracked:
-                    log.warning("frame %d: tracking failed; using the constant-motion pose", frame.index)
+                    log.warning("frame %d: tracking failed; using the constant-motion pose%s", frame.index,
+                                "; starting a new submap from it" if self.cfg.tracking.recovery else "")
         tracking_s = time.perf_counter() - t0
 
         t1 = time.perf_counter()
-        is_kf = j % self.cfg.mapping.keyframe_every == 0
+        # recovery (tracking.recovery): a frame whose tracking failed starts a new submap (mapped from it)
+        restart = j > 0 and not tracked and self.cfg.tracking.recovery and len(self.submaps[-1]) > 0
+        last_j, last_c2w = self._last_kf or (0, None)
+        is_kf = is_keyframe(j, c2w, last_c2w, j - last_j, self.cfg.mapping) or restart
         new_submap, report = False, None
         loop_s = 0.0
         if j == 0:
             self._start_submap(j, c2w)
             new_submap = True
-        elif is_kf and should_start_new_submap(self.submaps[-1], c2w, j, self.cfg.submaps):
+        elif restart or (is_kf and should_start_new_submap(self.submaps[-1], c2w, j, self.cfg.submaps)):
             t_loop = time.perf_counter()
             report = self._finish_active()
             loop_s = time.perf_counter() - t_loop
@@ -167,6 +161,7 @@ class SLAM:
             new_submap = True
         if is_kf:
             self.mapper.add_keyframe(self.submaps[-1], int(frame.index), rgb, depth, c2w)
+            self._last_kf = (j, c2w)
         mapping_s = time.perf_counter() - t1 - loop_s if is_kf or new_submap else 0.0
 
         self._local_c2w.append(c2w)
@@ -177,8 +172,8 @@ class SLAM:
         result = FrameResult(index=int(frame.index), timestamp=float(frame.timestamp),
                              c2w=active.T_correction @ c2w, tracked=tracked, reinitialised=reinit,
                              is_keyframe=is_kf, new_submap=new_submap, submap_id=active.id,
-                             tracking_loss=loss, tracking_s=tracking_s, mapping_s=mapping_s, loop_s=loop_s,
-                             n_gaussians=len(active), loop_report=report)
+                             tracking_loss=loss, tracking_iterations=iters, tracking_s=tracking_s,
+                             mapping_s=mapping_s, loop_s=loop_s, n_gaussians=len(active), loop_report=report)
         self.results.append(result)
         return result
 
@@ -205,21 +200,22 @@ class SLAM:
         offline loop closer runs its single pass here)."""
         if self.submaps and not self.submaps[-1].finished:
             self._finish_active()
-            offline = not getattr(getattr(self.loop_closer, "cfg", None), "online", False)
+            offline = hasattr(self.loop_closer, "finalize") and not self.loop_closer.cfg.online
             if self.loop_closer is not None and offline and hasattr(self.loop_closer, "finalize"):
                 report = self.loop_closer.finalize()
                 self.loop_reports.append(report)
                 self._apply_corrections(report)
 
     # ----------------------------------------------------------------------------- whole runs
-    def run(self, dataset, progress=None) -> list[FrameResult]:
-        """Step through ``dataset`` (an iterable of Frames); ``progress(result)`` is called after each
-        frame. Finishes the last submap at the end. Returns the FrameResults."""
-        for frame in dataset:
-            r = self.step(frame)
-            if progress is not None:
-                progress(r)
-        self.finish()
+    def run(self, dataset, progress=None, checkpointer=None) -> list[FrameResult]:
+        """Step through ``dataset`` (an iterable of Frames) and finish the last submap, with the frame
+        loop of ``lsw run`` (``lsw.slam.runner.run_sequence``): ``progress(result)`` is called after each
+        frame; ``checkpointer`` (e.g. ``lsw.slam.checkpoint.RunCheckpointer``) saves the state every N
+        frames. Ctrl-C / SIGTERM stop after the current frame (saved by the checkpointer) and raise
+        ``lsw.slam.checkpoint.RunInterrupted`` (a KeyboardInterrupt). Returns the FrameResults."""
+        run = run_sequence(self, dataset, checkpointer=checkpointer, progress=progress)
+        if run.interrupted:
+            raise RunInterrupted(getattr(checkpointer, "path", None), len(self.results), run.signum)
         return self.results
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
@@ -237,32 +233,3 @@ class SLAM:
         return {"tracking_s": [r.tracking_s for r in self.results[1:]],
                 "mapping_s": [r.mapping_s for r in self.results if r.is_keyframe],
                 "loop_s": float(sum(r.loop_s for r in self.results))}
-
-    # ------------------------------------------------------------------------------ evaluation
-    def evaluate_keyframes(self) -> list[dict]:
-        """Render every stored keyframe from its submap; per keyframe: id, psnr, ssim, depth_l1 (m)
-        (lsw.eval.metrics; depth_l1 of the accumulated render depth Σ T_i α_i z_i against the input depth).
-        Uses the images stored with the submap (finished submaps may hold downsampled copies)."""
-        from lsw.eval import metrics
-        from lsw.kernels import Camera, Gaussians
-        from lsw.kernels.rasterize import render
-        from lsw.geometry import invert_pose
-        rows = []
-        for sm in self.submaps:
-            host = sm.host_gaussians()
-            if len(host["means"]) == 0 or not sm.keyframe_ids:
-                continue
-            g = Gaussians.from_numpy(host["means"], host["log_scales"], host["quats"], host["opacity_logits"],
-                                     host["colors"], device=self.device)
-            for kf, c2w, rgb, depth in zip(sm.keyframe_ids, sm.keyframe_c2w, sm.keyframe_rgb, sm.keyframe_depth):
-                h, w = rgb.shape[:2]
-                k = downscaled_intrinsics(self.intrinsics, max(1, round(self.intrinsics.width / w)))
-                cam = Camera(k.fx, k.fy, k.cx, k.cy, w, h, invert_pose(c2w))
-                out = render(g, cam)
-                col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
-                dep = out.depth.numpy()
-                valid = depth > 0
-                rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": metrics.psnr(col, rgb),
-                             "ssim": metrics.ssim(col, rgb) if min(h, w) >= 11 else float("nan"),
-                             "depth_l1": metrics.depth_l1(dep, depth) if valid.any() else float("nan")})
-        return rows

@@ -11,8 +11,14 @@ L = λcolor((1−λssim)·L1 + λssim·(1−SSIM)) + λdepth·L1_depth + λreg·
 in Gaussian-SLAM). A fresh Adam (Gaussian-SLAM's per-group learning rates) per keyframe; no
 densification; after the update, Gaussians with opacity < o_thre are pruned.
 
-Execution: every update iteration is ``lsw.slam.frontend.mapping_step.MappingStep.iteration`` (keyframes in device
-stacks, selected by an on-device schedule), run eagerly or replayed from a CUDA graph — see ``Mapper``.
+Lean mapping (lsw options, off by default): ``is_keyframe`` picks keyframes every ``keyframe_every``
+frames ("every", the paper) or by camera motion ("motion"); with ``early_stop_window`` N > 0 an update
+stops when the mean loss of its last N iterations fell by less than ``early_stop_rel`` against the N
+before (see ``Mapper.optimise``).
+
+Execution: every update iteration is ``lsw.slam.frontend.mapping_step.MappingStep.iteration`` (keyframes in
+device stacks, selected by an on-device schedule), run through a ``lsw.slam.harness.StepHarness``: eagerly,
+with a fixed render capacity, or replayed from a CUDA graph — see ``Mapper``.
 """
 from __future__ import annotations
 
@@ -20,10 +26,10 @@ import logging
 import math
 
 import numpy as np
-import warp as wp
 from scipy.spatial import cKDTree
 
-from lsw.geometry import invert_pose
+from lsw.geometry import invert_pose, rotation_angle_deg
+from lsw.slam.harness import StepHarness, resolve_mode
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +102,29 @@ def _select(a: dict, keep: np.ndarray) -> dict:
     return {k: np.ascontiguousarray(v[keep]) for k, v in a.items()}
 
 
+def is_keyframe(frame_index: int, c2w: np.ndarray, last_kf_c2w: np.ndarray | None, frames_since_kf: int,
+                cfg) -> bool:
+    """Whether frame ``frame_index`` (0-based count of frames seen) at pose ``c2w`` is a keyframe
+    (``cfg``: a MappingConfig). ``last_kf_c2w``: pose of the last keyframe (None: none yet, in the same
+    frame as ``c2w``); ``frames_since_kf``: frames since it (1 for the next frame).
+
+    "every": every ``keyframe_every`` frames (frame_index % keyframe_every == 0). "motion": the first
+    frame, and a frame whose camera moved more than ``keyframe_translation`` m or rotated more than
+    ``keyframe_rotation_deg`` from the last keyframe, or ``keyframe_every`` frames after it (the longest
+    gap; keyframe_every = 1 makes every frame a keyframe)."""
+    if cfg.keyframe_selection == "every":
+        return frame_index % cfg.keyframe_every == 0
+    if last_kf_c2w is None or frame_index == 0 or frames_since_kf >= cfg.keyframe_every:
+        return True
+    c2w = np.asarray(c2w, dtype=np.float64)
+    last = np.asarray(last_kf_c2w, dtype=np.float64)
+    if not (np.all(np.isfinite(c2w)) and np.all(np.isfinite(last))):
+        return True
+    if float(np.linalg.norm(c2w[:3, 3] - last[:3, 3])) > cfg.keyframe_translation:
+        return True
+    return rotation_angle_deg(last[:3, :3].T @ c2w[:3, :3]) > cfg.keyframe_rotation_deg
+
+
 def _camera(intr, c2w):
     from lsw.kernels import Camera
     return Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, invert_pose(c2w))
@@ -104,14 +133,16 @@ def _camera(intr, c2w):
 class Mapper:
     """Expand and optimise the active submap at keyframes. ``cfg`` is a ``MappingConfig``.
 
-    ``mode`` (default "graph" on CUDA when ``mapping.cuda_graph`` is on, else "eager"; "graph" on the CPU
-    only when asked for, with Warp's APIC capture): all modes run the
-    same iteration (``lsw.slam.frontend.mapping_step``). "capacity" uses a fixed-capacity ``Renderer`` (1.5 × the
-    largest intersection count seen in this submap, rounded up) and reads the status every ``CHECK_EVERY``
-    iterations: on overflow the rest of the update runs eagerly and the capacity grows (the iterations since
-    the last check ran with an incomplete intersection list; logged). "graph" = "capacity" with iterations
-    1.. replayed from one CUDA graph captured per update (iteration 0 runs eagerly and warms up); a failed
-    capture logs a warning and the mapper stays eager for the run."""
+    ``mode`` (``lsw.slam.harness.resolve_mode``: "graph" on CUDA when ``mapping.cuda_graph`` is on, else
+    "eager"; "graph" on the CPU only when asked for, with Warp's APIC capture): the mode of the mapper's
+    ``StepHarness``; all modes run the same iteration (``lsw.slam.frontend.mapping_step``). "capacity": a
+    fixed-capacity renderer sized by the harness for the largest intersection count seen in this submap
+    (the first update measures it with one render from the newest keyframe); the status is read every
+    ``CHECK_EVERY`` iterations (every ``early_stop_window`` with the early stop): after an overflow the
+    harness raises the capacity and the update goes on with it (the iterations since the last check ran with
+    an incomplete intersection list; logged). "graph": "capacity" with the iterations from the second one
+    replayed from one CUDA graph captured per update; a failed capture logs a warning and the harness goes on
+    with plain fixed-capacity launches."""
 
     CHECK_EVERY = 25
 
@@ -120,33 +151,50 @@ class Mapper:
         self.intr = intrinsics
         self.device = device
         self.rng = np.random.default_rng(seed)
-        dev = wp.get_device(device)
-        if mode is None:
-            mode = "graph" if (dev.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
-        if mode not in ("eager", "capacity", "graph"):   # "graph" on CPU: Warp's APIC capture (tests)
-            raise ValueError(f"Mapper mode: expected 'eager', 'capacity' or 'graph', got {mode!r}")
-        self.mode = mode
-        self._renderer = None  # default-mode lsw.kernels.Renderer (buffers reused)
-        self._fixed = None     # fixed-capacity Renderer ("capacity" / "graph")
+        self._mode = resolve_mode(mode, device, cfg.cuda_graph)   # checked here
+        self._harness = None   # lsw.slam.harness.StepHarness (renderers, capacity, graph; built lazily)
         self._step = None      # lsw.slam.frontend.mapping_step.MappingStep (keyframe stacks, fixed buffers)
-        self._max_count = 0    # largest intersection count seen in the active submap
-        self.n_captures = 0
-        self.n_overflows = 0
+        self._max_count = 0    # largest intersection count seen in the active submap (capacity sizing)
+        self._updates = 0      # optimise() calls: the harness key (a captured graph belongs to one update)
+        self.last_iterations = 0   # iterations the last update ran (< its budget after an early stop)
 
     def __getstate__(self):
         """Pickling (checkpoints): device caches are dropped and rebuilt lazily."""
         state = dict(self.__dict__)
-        state.update(_renderer=None, _fixed=None, _step=None)
+        state.update(_harness=None, _step=None)
         return state
 
-    def _render(self, gaussians, camera):
-        return self._eager_renderer()(gaussians, camera)
+    def __setstate__(self, state):
+        if "_mode" not in state:   # a checkpoint of the mapper before the harness
+            state["_mode"] = state.get("mode", "eager")
+        state.pop("mode", None)
+        for k in ("_renderer", "_fixed", "n_captures", "n_overflows"):
+            state.pop(k, None)
+        state.setdefault("_harness", None)
+        state.setdefault("_updates", 0)
+        state.setdefault("last_iterations", 0)
+        self.__dict__.update(state)
 
-    def _eager_renderer(self):
-        if self._renderer is None:
-            from lsw.kernels import Renderer
-            self._renderer = Renderer(self.device)
-        return self._renderer
+    @property
+    def harness(self) -> StepHarness:
+        if self._harness is None:
+            self._harness = StepHarness(self.device, self._mode, name="mapping", cuda_graph=self.cfg.cuda_graph)
+        return self._harness
+
+    @property
+    def mode(self) -> str:
+        return self._harness.mode if self._harness is not None else self._mode
+
+    @property
+    def n_captures(self) -> int:
+        return self._harness.n_captures if self._harness is not None else 0
+
+    @property
+    def n_overflows(self) -> int:
+        return self._harness.n_overflows if self._harness is not None else 0
+
+    def _render(self, gaussians, camera):
+        return self.harness.eager(gaussians, camera)
 
     def reset_cache(self):
         """Drop device copies of keyframe images (call when a submap is finished)."""
@@ -176,7 +224,7 @@ class Mapper:
         params = self.expand(submap, rgb, depth, c2w, first)
         n_before = len(submap)
         if params["means"].shape[0] == 0:
-            return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan")}
+            return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan"), "iterations": 0}
         g = Gaussians.from_numpy(params["means"], params["log_scales"], params["quats"],
                                  params["opacity_logits"], params["colors"], device=self.device, requires_grad=True)
         iters = self.cfg.new_submap_iterations if first else self.cfg.iterations
@@ -191,13 +239,20 @@ class Mapper:
                                      out["colors"], device=self.device, requires_grad=True)
         submap.gaussians = g
         return {"added": int(params["means"].shape[0] - n_before), "pruned": pruned,
-                "gaussians": int(out["means"].shape[0]), "loss": last_loss}
+                "gaussians": int(out["means"].shape[0]), "loss": last_loss, "iterations": self.last_iterations}
 
     def optimise(self, g, submap, iterations: int) -> float:
-        """Adam over all Gaussian parameters of ``g`` against the submap's keyframes. Returns the loss
-        of the last iteration (one host read)."""
+        """Adam over all Gaussian parameters of ``g`` against the submap's keyframes, at most ``iterations``
+        steps. Returns the loss of the last iteration run (one host read).
+
+        The schedule: the first ``newest_fraction`` of the iterations on the newest keyframe, the rest on
+        keyframes drawn uniformly (drawn up front with the mapper's RNG). Early stop (``early_stop_window``
+        N > 0): every N iterations of a phase (newest / drawn), from 2N on, the mean loss of its last N
+        iterations is compared with the N before; a relative decrease below ``early_stop_rel`` ends the
+        phase — the drawn phase follows at once (the same draws), or the update stops."""
         from lsw.kernels import Adam
         cfg = self.cfg
+        self.last_iterations = 0
         if iterations <= 0:
             return float("nan")
         opt = Adam([(g.means, cfg.lr_means), (g.log_scales, cfg.lr_log_scales), (g.quats, cfg.lr_quats),
@@ -211,64 +266,46 @@ class Mapper:
             self._step = MappingStep(cfg, self.intr, self.device)
         step = self._step
         step.load(submap, schedule, iterations)
-        it = 0
-        if self.mode != "eager":
-            it = self._run_fixed_capacity(step, g, opt, submap, iterations)
-        eager = self._eager_renderer()
-        for _ in range(it, iterations):
-            step.iteration(eager, g, opt)
-        if it < iterations:
-            self._max_count = max(self._max_count, int(step.read_status()[0].max()))
+        step.bind(g, opt)
+        h = self.harness
+        self._updates += 1
+        fixed = h.mode != "eager"
+        if fixed and self._max_count == 0:   # a render from the newest keyframe measures the count
+            self._max_count = self._render(g, _camera(self.intr, submap.keyframe_c2w[-1])).n_intersections
+        h.begin(self._max_count, key=self._updates)
+        window = int(cfg.early_stop_window)
+        period = window if window > 0 else self.CHECK_EVERY
+        end = iterations                                   # iterations to run (early stop lowers it)
+        split = n_newest if (window > 0 and n_kf > 1 and n_newest < iterations) else None   # phase change
+        done = start = 0                                   # iterations run; start of the current phase
+        while done < end:
+            chunk = min(period - (done - start) % period, (end if split is None else split) - done)
+            for _ in range(chunk):
+                h.launch(step)
+            done += chunk
+            if fixed:
+                st = h.status()            # non-finite parameters: ValueError, as the eager path
+                self._max_count = max(self._max_count, st.count)
+                if not st.fits:
+                    log.info("mapping: intersections > capacity within iterations ..%d; the harness raised the "
+                             "capacity for the remaining ones", done)
+            n = done - start
+            plateau = window > 0 and n >= 2 * window and n % window == 0 and self._plateau(step, done, window)
+            if split is not None and (plateau or done == split):   # the newest-keyframe phase ends here
+                if done < split:
+                    step.skip(done, split, end)
+                    end -= split - done
+                split, start = None, done
+            elif plateau:
+                end = done
+        self.last_iterations = done
         return float(step.loss.numpy()[0])
 
-    def _run_fixed_capacity(self, step, g, opt, submap, iterations: int) -> int:
-        """Iterations with the fixed-capacity renderer (iteration 0 eager-launched, the rest replayed from a
-        CUDA graph in "graph" mode), status read every CHECK_EVERY. Returns the number of iterations done
-        (< iterations: overflow or failed capture; the caller runs the rest eagerly)."""
-        from lsw.kernels import Renderer
-        from lsw.kernels.project import STATUS_COUNT
-        if self._max_count == 0:   # a render from the newest keyframe measures the count
-            out = self._eager_renderer()(g, _camera(self.intr, submap.keyframe_c2w[-1]))
-            self._max_count = out.n_intersections
-        need = self._max_count
-        if self._fixed is None or self._fixed.capacity < 1.2 * need or self._fixed.capacity > 4 * need + 65536:
-            self._fixed = Renderer(self.device, capacity=int(math.ceil(1.5 * max(need, 1) / 16384.0)) * 16384)
-        r = self._fixed
-        step.iteration(r, g, opt)          # iteration 0 (also the warm-up before a capture)
-        done = 1
-        graph = None
-        if self.mode == "graph" and iterations > 1:
-            try:
-                wp.synchronize_device(self.device)
-                with wp.ScopedCapture(self.device, force_module_load=False) as cap:
-                    step.iteration(r, g, opt)
-                graph = cap.graph
-                self.n_captures += 1
-            except Exception as exc:       # never fail a run because of capture
-                log.warning("mapping: CUDA graph capture failed (%s: %s); using eager iterations for this run",
-                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-                self.mode = "eager"
-                return done
-        while True:
-            chunk = min(self.CHECK_EVERY - (done % self.CHECK_EVERY), iterations - done)
-            for _ in range(chunk):
-                if graph is not None:
-                    wp.capture_launch(graph)
-                else:
-                    step.iteration(r, g, opt)
-            done += chunk
-            if done % self.CHECK_EVERY == 0 or done >= iterations:
-                counts, status = step.read_status()
-                bad = status.copy()
-                bad[STATUS_COUNT] = 0
-                r._check_status(bad)       # non-finite parameters: ValueError, as the eager path
-                count = int(counts[:done].max())
-                self._max_count = max(self._max_count, count)
-                if count > r.capacity:
-                    log.info("mapping: %d intersections > capacity %d within iterations ..%d; the remaining "
-                             "iterations run eagerly", count, r.capacity, done)
-                    self.n_overflows += 1
-                    self._fixed = None
-                    return done
-            if done >= iterations:
-                return done
+    def _plateau(self, step, done: int, window: int) -> bool:
+        """The mean loss of iterations [done − N, done) fell by less than early_stop_rel against the N
+        before (one host read)."""
+        losses = step.losses.numpy()[done - 2 * window:done].astype(np.float64)
+        prev, last = float(losses[:window].mean()), float(losses[window:].mean())
+        if not (np.isfinite(prev) and np.isfinite(last)):
+            return False
+        return prev - last <= self.cfg.early_stop_rel * abs(prev)

@@ -1,4 +1,5 @@
-"""Device-resident mapping iteration, shared by the eager path and the CUDA-graph path of ``Mapper``.
+"""The mapping iteration: one step of ``lsw.slam.harness.StepHarness`` (``Mapper`` runs it eagerly, with a
+fixed render capacity or replayed from a CUDA graph — the same launches in every mode).
 
 A mapping iteration renders the submap from one of its keyframes (which one changes per iteration) and
 steps Adam over all Gaussian parameters. To make it one fixed launch sequence (capturable with
@@ -10,9 +11,8 @@ steps Adam over all Gaussian parameters. To make it one fixed launch sequence (c
   by an on-device counter. ``_select_keyframe`` copies the scheduled keyframe into fixed (H,W) buffers and
   its δ into ``pose_delta``; the render uses the identity camera with that pose_delta (no pose gradient),
   i.e. T_cw = exp(δ_k). The per-keyframe depth normalisation 1/n_valid is a per-pixel weight image.
-* ``_advance`` (after the loss) stores the renderer's intersection count of this iteration, folds its
-  status into a running maximum and advances the counter — so a fixed-capacity renderer needs no host read
-  and an overflow is seen at the next status read (``Mapper`` reads every ``CHECK_EVERY`` iterations).
+* ``_advance`` (after the loss) stores this iteration's loss in ``losses`` (the history the early stop
+  reads) and advances the counter. The render status is folded by the harness.
 """
 from __future__ import annotations
 
@@ -41,13 +41,10 @@ def _select_keyframe(rgb_stack: wp.array3d(dtype=wp.vec3), depth_stack: wp.array
 
 
 @wp.kernel
-def _advance(counter: wp.array(dtype=int), status: wp.array(dtype=int), counts: wp.array(dtype=int),
-             status_max: wp.array(dtype=int)):
+def _advance(counter: wp.array(dtype=int), loss: wp.array(dtype=float), losses: wp.array(dtype=float)):
     it = counter[0]
-    if it < counts.shape[0]:
-        counts[it] = status[0]
-    for k in range(status.shape[0]):
-        status_max[k] = wp.max(status_max[k], status[k])
+    if it < losses.shape[0]:
+        losses[it] = loss[0]
     counter[0] = it + 1
 
 
@@ -68,9 +65,11 @@ class MappingStep:
         self.delta = wp.zeros(6, dtype=float, device=d)
         self.loss = wp.zeros(1, dtype=float, device=d, requires_grad=True)
         self.counter = wp.zeros(1, dtype=int, device=d)
-        self.status_max = wp.zeros(8, dtype=int, device=d)
-        self.counts = wp.zeros(1, dtype=int, device=d)
+        self.losses = wp.zeros(1, dtype=float, device=d)
         self.schedule = wp.zeros(1, dtype=int, device=d)
+        self.schedule_host = np.zeros(1, np.int32)
+        self.g = None            # the Gaussians and the Adam of the current update (``bind``)
+        self.opt = None
         self.k_cap = 0
         self.slots = {}          # keyframe id -> stack slot
         self.submap_id = None
@@ -97,7 +96,7 @@ class MappingStep:
 
     def load(self, submap, schedule: list[int], iterations: int):
         """Upload the submap's keyframes not yet on the device, all keyframe poses (they may have been
-        corrected), the keyframe schedule (stack slots, one per iteration); zero counters."""
+        corrected), the keyframe schedule (stack slots, one per iteration); zero the counter."""
         ids = list(submap.keyframe_ids)
         if getattr(submap, "id", None) != self.submap_id:
             self.slots, self.submap_id = {}, getattr(submap, "id", None)
@@ -120,17 +119,28 @@ class MappingStep:
         slots = np.array([self.slots[ids[k]] for k in schedule], np.int32)
         if self.schedule.shape[0] != iterations:
             self.schedule = wp.zeros(iterations, dtype=int, device=self.device)
-            self.counts = wp.zeros(iterations, dtype=int, device=self.device)
+            self.losses = wp.zeros(iterations, dtype=float, device=self.device)
+        self.schedule_host = slots
         self.schedule.assign(slots)
-        self.counts.zero_()
         self.counter.zero_()
-        self.status_max.zero_()
 
-    def iteration(self, renderer, g, opt):
-        """select keyframe → zero grads → render → L_render → backward → bookkeeping → Adam step.
+    def skip(self, at: int, to: int, end: int) -> None:
+        """Iteration ``at`` and the following ones run what the schedule had from ``to`` to ``end``
+        (written in place: a captured graph stays valid). Call when no launch is in flight."""
+        s = self.schedule_host.copy()
+        s[at:at + (end - to)] = self.schedule_host[to:end]
+        self.schedule_host = s
+        self.schedule.assign(s)
+
+    def bind(self, g, opt) -> None:
+        """The Gaussians and their Adam that ``iteration`` optimises (a captured graph depends on them)."""
+        self.g, self.opt = g, opt
+
+    def iteration(self, renderer):
+        """select keyframe → zero grads → render → L_render → backward → loss history → Adam step.
         Launches only (no host read with a fixed-capacity renderer), on fixed buffers: capturable."""
         from lsw.kernels import isotropic_reg, l1_depth, l1_rgb, ssim_loss
-        cfg = self.cfg
+        cfg, g, opt = self.cfg, self.g, self.opt
         h, w = self.hw
         wp.launch(_select_keyframe, dim=(h, w),
                   inputs=[self.rgb_stack, self.depth_stack, self.inv_valid, self.deltas, self.schedule,
@@ -149,10 +159,6 @@ class MappingStep:
             if cfg.lambda_reg > 0:
                 isotropic_reg(g.log_scales, self.loss, scale=cfg.lambda_reg)
         tape.backward(self.loss)
-        wp.launch(_advance, dim=1, inputs=[self.counter, renderer._status, self.counts, self.status_max],
-                  device=self.device, record_tape=False)
+        wp.launch(_advance, dim=1, inputs=[self.counter, self.loss, self.losses], device=self.device,
+                  record_tape=False)
         opt.step()
-
-    def read_status(self):
-        """(per-iteration intersection counts (iterations,), status maximum (8,)): one host read."""
-        return self.counts.numpy(), self.status_max.numpy()

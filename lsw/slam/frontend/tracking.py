@@ -1,41 +1,39 @@
-"""Frame-to-model tracking (LoopSplat §3.1 / Gaussian-SLAM): optimise the camera pose of a frame
-against the rendered active submap.
+"""Frame-to-model tracking (LoopSplat §3.1 / Gaussian-SLAM): the camera pose of a frame against the
+rendered active submap, from the constant-motion pose. Two methods (``tracking.method``):
 
-Loss: Σ_px M_in · α³ · (λc |Î − I|₁ + (1 − λc) |D̂ − D|) over pixels with valid depth
-(``lsw.kernels.tracking_loss``). The inlier mask M_in drops pixels whose depth error exceeds
-``inlier_factor`` × the median depth error; it is computed on the host from the render at the
-initial pose (and refreshed every ``inlier_refresh_every`` iterations if that is > 0).
+* ``"gn"`` (the fast path; lsw.slam.frontend.tracking_gn): Gauss–Newton / Levenberg–Marquardt on dense
+  RGB-D alignment, coarse to fine, against the frustum-culled submap — the normal equations registration
+  uses (lsw.kernels.dense_align).
+* ``"adam"`` (the paper's path): loss Σ_px M_in · α³ · (λc |Î − I|₁ + (1 − λc) |D̂ − D|) over pixels with
+  valid depth (``lsw.kernels.tracking_loss``). The inlier mask M_in drops pixels whose depth error exceeds
+  ``inlier_factor`` × the median depth error; it is computed on the host from the render at the initial
+  pose (and refreshed every ``inlier_refresh_every`` iterations if that is > 0). The pose is a left se(3)
+  delta on the world→camera transform (T_cw = exp(δ)·T_cw0, translation first), optimised with Adam and
+  per-element learning rates [l_t]*3 + [l_r]*3 (optionally decayed exponentially to ``lr_final_factor`` ×
+  their value over the iterations; 1 = constant, as in the paper). The best finite (loss, δ) over the
+  iterations is kept on the device and read once at the end.
 
-The pose is optimised as a left se(3) delta on the world→camera transform (T_cw = exp(δ)·T_cw0,
-translation first) with Adam and per-element learning rates [l_t]*3 + [l_r]*3 (optionally decayed
-exponentially to ``lr_final_factor`` × their value over the iterations; 1 = constant, as in the paper).
-The best finite (loss, δ) over the iterations is kept on the device and read once at the end.
+Both run their iterations through ``lsw.slam.harness`` (``Tracker(mode=...)``; default "graph" on CUDA
+when ``tracking.cuda_graph`` is on, else "eager"; "capacity" = fixed capacity, not captured; "graph" on the
+CPU, only when asked for, uses Warp's APIC capture/replay — the tests do). The Adam iteration
+(``lsw.slam.frontend.tracking_step``) is captured once and replayed ``iterations`` times; a frame whose
+renders overflowed the capacity is re-run eagerly and the capacity grows for the next frame.
 
-Execution modes (``Tracker(mode=...)``; default "graph" on CUDA when ``tracking.cuda_graph`` is on, else
-"eager"; "graph" on the CPU, only when asked for, uses Warp's APIC capture/replay — the tests do). All
-three run the same iteration (``lsw.slam.frontend.tracking_step.TrackingStep.iteration``) on fixed device buffers
-(camera-frame copies of the Gaussians, frame images copied in place; see that module):
-
-* "eager": default-mode ``Renderer`` (one host read of the intersection count per render).
-* "capacity": a fixed-capacity ``Renderer`` (capacity = 1.5 × the count of the frame's initial eager render,
-  rounded up, kept while ≥ 1.2 × the count), no host read per iteration; the renderer's status is folded
-  into a running maximum on the device and checked once per frame. Overflow (some iteration had more
-  intersections than the capacity) → the frame is re-run eagerly and the capacity grows. Testable on CPU.
-* "graph": "capacity" with the iteration captured once as a CUDA graph (``wp.ScopedCapture``) and replayed
-  ``iterations`` times (``wp.capture_launch``). Re-captured when the Gaussian buffer length (n_cap, with
-  25 % head-room), the capacity or the iteration count changes; a failed capture logs a warning and the
-  tracker uses "eager" for the rest of the run.
+Failures: RGB-D odometry re-initialisation when the initial loss jumps (``reinit_loss_ratio``), the
+depth-residual jump check (``jump_residual_ratio``), and with ``recovery`` (Gauss–Newton) a failed frame
+is retried from the odometry pose; a frame still failed is reported (``ok`` False) and, with
+``recovery``, lsw.slam.system starts a new submap from it.
 """
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
 from lsw.geometry import invert_pose, project_to_so3, se3_exp
+from lsw.slam.frontend.odometry import rgbd_odometry
 
 log = logging.getLogger(__name__)
 
@@ -86,34 +84,46 @@ class Tracker:
         self.intr = intrinsics
         self.device = wp.get_device(device)
         if mode is None:
-            mode = "graph" if (self.device.is_cuda and getattr(cfg, "cuda_graph", False)) else "eager"
+            mode = "graph" if (self.device.is_cuda and cfg.cuda_graph) else "eager"
         if mode not in ("eager", "capacity", "graph"):   # "graph" on CPU: Warp's APIC capture (tests)
             raise ValueError(f"Tracker mode: expected 'eager', 'capacity' or 'graph', got {mode!r}")
         self.mode = mode              # "graph": captured iterations; "capacity": same, not captured
         self.running_loss = None      # running average of per-frame init losses (per valid pixel)
         self._n_losses = 0
         self._residuals: list[float] = []   # median depth residuals [m] of the last tracked frames (jump check)
-        self._renderer = None         # default-mode lsw.kernels.Renderer (init render, eager iterations)
-        self._fixed = None            # fixed-capacity Renderer of the "capacity"/"graph" modes
+        self._final_losses: list[float] = []   # final losses of the last tracked frames (gn: fail_loss_ratio)
+        self._harness = None          # lsw.slam.harness.StepHarness of the Adam step (its eager renderer: init
+                                      # render, jump check, eager iterations)
         self._step = None             # lsw.slam.frontend.tracking_step.TrackingStep (fixed device buffers)
-        self._graph = None            # captured iteration and the key it is valid for
-        self._graph_key = None
         self._last_count = 0          # intersection count of the last initial render
-        self._overflow_count = 0      # max count of a frame that overflowed the capacity
-        self.n_captures = 0
-        self.n_overflows = 0
+        self._gn = None               # lsw.slam.frontend.tracking_gn.GaussNewtonTracker (method "gn")
 
     def __getstate__(self):
         """Pickling (checkpoints): device caches (buffers, renderers, graphs) are dropped, rebuilt lazily."""
         state = dict(self.__dict__)
-        state.update(_renderer=None, _fixed=None, _step=None, _graph=None, _graph_key=None)
+        state.update(_harness=None, _step=None, _gn=None)
         return state
 
+    def _get_harness(self):
+        if self._harness is None:
+            from lsw.slam.harness import StepHarness
+            self._harness = StepHarness(self.device, self.mode, name="tracking")
+        return self._harness
+
     def _eager_renderer(self):
-        if self._renderer is None:
-            from lsw.kernels import Renderer
-            self._renderer = Renderer(self.device)
-        return self._renderer
+        return self._get_harness().eager
+
+    @property
+    def n_captures(self) -> int:
+        """CUDA-graph captures so far (both methods)."""
+        gn = sum(h.n_captures for h in self._gn.harnesses.values()) if self._gn is not None else 0
+        return gn + (self._harness.n_captures if self._harness is not None else 0)
+
+    @property
+    def n_overflows(self) -> int:
+        """Renders that overflowed their fixed capacity and were redone (both methods)."""
+        gn = sum(h.n_overflows for h in self._gn.harnesses.values()) if self._gn is not None else 0
+        return gn + (self._harness.n_overflows if self._harness is not None else 0)
 
     def _render(self, gaussians, camera, pose_delta=None):
         return self._eager_renderer()(gaussians, camera, pose_delta=pose_delta)
@@ -153,6 +163,8 @@ class Tracker:
         """Track one frame. rgb (H,W,3) float32, depth (H,W) float32 m; ``c2w_init`` (4,4) from
         constant motion. ``prev_frame`` ((rgb, depth) of the previous frame) and ``c2w_prev`` enable
         the RGB-D odometry re-initialisation. Never returns a non-finite pose."""
+        if self.cfg.method == "gn":
+            return self._track_gn(gaussians, rgb, depth, c2w_init, prev_frame, c2w_prev)
         rgb_wp = wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=self.device)
         depth_wp = wp.array(np.ascontiguousarray(depth, np.float32), dtype=float, device=self.device)
         n_valid = max(int((depth > 0).sum()), 1)
@@ -203,6 +215,72 @@ class Tracker:
         return TrackResult(c2w=c2w, loss=float(best_loss), init_loss=float(init_loss), ok=ok,
                            reinitialised=reinit, iterations=self.cfg.iterations)
 
+    # ------------------------------------------------------------------------------ Gauss–Newton
+    def _track_gn(self, gaussians, rgb, depth, c2w_init, prev_frame, c2w_prev) -> TrackResult:
+        """``tracking.method: gn`` (lsw.slam.frontend.tracking_gn). Failure handling as the Adam path, plus
+        recovery (``tracking.recovery``): a failed alignment or a failed jump check is retried once from
+        the RGB-D odometry pose; if that fails too the frame is reported as failed (``ok`` False) and the
+        caller starts a new submap from it."""
+        if self._gn is None:
+            from lsw.slam.frontend.tracking_gn import GaussNewtonTracker
+            self._gn = GaussNewtonTracker(self.cfg, self.intr, self.device,
+                                          mode=self.mode)
+        gn, cfg = self._gn, self.cfg
+        res = gn.track(gaussians, rgb, depth, invert_pose(c2w_init))
+        init_loss = res.init_loss
+        resid, failed = self._gn_check(res)
+        high = (self.running_loss is not None and np.isfinite(init_loss)
+                and init_loss > cfg.reinit_loss_ratio * self.running_loss)
+        reinit = False
+        if ((failed and cfg.recovery) or high) and cfg.reinit_with_odometry and prev_frame is not None \
+                and c2w_prev is not None:
+            rel = rgbd_odometry(prev_frame[0], prev_frame[1], rgb, depth, self.intr)
+            if rel is not None:
+                res_o = gn.track(gaussians, rgb, depth, invert_pose(c2w_prev @ rel))
+                resid_o, failed_o = self._gn_check(res_o)
+                log.info("tracking: %s; odometry re-init gives loss %.4g (was %.4g)",
+                         "alignment failed" if failed else f"init loss {init_loss:.4g} > "
+                         f"{cfg.reinit_loss_ratio:.0f}x running {self.running_loss:.4g}", res_o.loss, res.loss)
+                if not failed_o and (failed or res_o.loss < res.loss):
+                    res, resid, failed, reinit = res_o, resid_o, False, True
+        if failed:
+            c2w, ok, loss = np.array(c2w_init, dtype=np.float64), False, init_loss
+        else:
+            c2w, ok, loss = invert_pose(res.T_cw), True, res.loss
+            if np.isfinite(resid):
+                self._residuals = (self._residuals + [resid])[-10:]
+            if np.isfinite(res.loss):
+                self._final_losses = (self._final_losses + [res.loss])[-10:]
+        if np.isfinite(init_loss):
+            self._n_losses += 1
+            w = 1.0 / min(self._n_losses, 20)
+            self.running_loss = init_loss if self.running_loss is None else (1 - w) * self.running_loss + w * init_loss
+        return TrackResult(c2w=c2w, loss=float(loss), init_loss=float(init_loss), ok=ok, reinitialised=reinit,
+                           iterations=res.evaluations)
+
+    def _gn_check(self, res):
+        """(depth residual, failed) of a Gauss–Newton result: failed when the alignment failed or the
+        jump check (``jump_residual_ratio``) fires."""
+        if not res.ok:
+            log.warning("tracking: Gauss-Newton alignment failed (too little overlap or non-finite sums)")
+            return float("nan"), True
+        ratio = self.cfg.fail_loss_ratio
+        if ratio > 0 and len(self._final_losses) >= 3 and np.isfinite(res.loss):
+            level = float(np.median(self._final_losses))
+            if res.loss > ratio * max(level, 1e-9):
+                log.warning("tracking: final loss %.3g is %.1fx its running level %.3g (sudden jump?)", res.loss,
+                            res.loss / max(level, 1e-9), level)
+                return float("nan"), True
+        if self.cfg.jump_residual_ratio <= 0:
+            return float("nan"), False
+        resid = self._gn.depth_residual()
+        level = float(np.median(self._residuals)) if self._residuals else None
+        if level is not None and resid > self.cfg.jump_residual_ratio * max(level, 1e-4):
+            log.warning("tracking: median depth residual %.3g m is %.1fx its running level %.3g m (sudden jump?)",
+                        resid, resid / max(level, 1e-4), level)
+            return resid, True
+        return resid, False
+
     def _optimise(self, gaussians, T_cw0, rgb_np, depth_np, mask_np):
         """Optimise δ (T_cw = exp(δ)·T_cw0) for ``iterations`` steps; (best T_cw, best loss, ok)."""
         n = int(self.cfg.iterations)
@@ -212,18 +290,18 @@ class Tracker:
             from lsw.slam.frontend.tracking_step import TrackingStep
             self._step = TrackingStep(self.cfg, self.intr, self.device, pad=self.mode != "eager")
         step = self._step
-        grown = step.load_frame(gaussians, T_cw0, rgb_np, depth_np, mask_np)
+        step.load_frame(gaussians, T_cw0, rgb_np, depth_np, mask_np)
         status = None
         fixed = self.mode != "eager"
         if fixed:
-            status = self._run_fixed_capacity(step, grown, n, depth_np)
-        if status is None:            # eager mode, or the fixed-capacity run overflowed / failed
+            status = self._run_fixed_capacity(step, n, depth_np)
+        if status is None:            # eager mode, or the fixed-capacity run overflowed
             if fixed:
                 step.reset()
                 step.set_mask(mask_np)
             self._run_iterations(step, n, depth_np, lambda: step.iteration(self._eager_renderer()))
             step.iteration(self._eager_renderer(), backward=False)
-            best_delta, best_loss, _ = step.result()
+            best_delta, best_loss = step.result()
         else:
             best_delta, best_loss = status
         if not (np.isfinite(best_loss) and np.all(np.isfinite(best_delta))):
@@ -240,86 +318,20 @@ class Tracker:
                 step.set_mask(inlier_mask(out.depth.numpy(), depth_np, self.cfg.inlier_factor))
             one_iteration()
 
-    def _ensure_capacity(self, need: int):
-        """Fixed-capacity renderer with room for 1.5 × ``need`` intersections (rounded up to 16384), kept
-        while its capacity is in [1.2, 4] × need (+ 65536)."""
-        from lsw.kernels import Renderer
-        need = max(need, self._overflow_count)   # a count that overflowed an earlier frame
-        self._overflow_count = 0
-        if self._fixed is None or self._fixed.capacity < 1.2 * need or self._fixed.capacity > 4 * need + 65536:
-            cap = int(math.ceil(1.5 * max(need, 1) / 16384.0)) * 16384
-            self._fixed = Renderer(self.device, capacity=cap)
-            self._graph = None
-
-    def _run_fixed_capacity(self, step, grown, n, depth_np):
-        """Iterations with the fixed-capacity renderer, captured as one CUDA graph in "graph" mode.
-        Returns (best δ, best loss), or None when the capacity overflowed or capture failed (the caller
-        then runs the frame eagerly)."""
-        from lsw.kernels.project import STATUS_BAD, STATUS_COUNT
-        self._ensure_capacity(self._last_count)
-        key = (step.n_cap, self._fixed.capacity, step.hw, n)
-        if grown or self._graph_key != key:
-            self._graph = None
-        r = self._fixed
-        if self.mode == "graph" and self._graph is None:
-            try:
-                step.iteration(r)                    # warm-up: allocations, sort scratch, module loads
-                wp.synchronize_device(self.device)
-                with wp.ScopedCapture(self.device, force_module_load=False) as cap:
-                    step.iteration(r)
-                self._graph, self._graph_key = cap.graph, key
-                self.n_captures += 1
-            except Exception as exc:                 # never fail a run because of capture
-                log.warning("tracking: CUDA graph capture failed (%s: %s); using eager iterations for this run",
-                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-                self.mode = "eager"
-                self._graph = None
-                return None
-            step.reset()                             # undo the warm-up iteration
-        if self.mode == "graph":
-            graph = self._graph
-            self._run_iterations(step, n, depth_np, lambda: wp.capture_launch(graph))
-        else:                                        # "capacity": same iteration, not captured (CPU tests)
-            self._run_iterations(step, n, depth_np, lambda: step.iteration(r))
-        step.iteration(r, backward=False)            # loss of the final δ
-        best_delta, best_loss, status = step.result()
-        count = int(status[STATUS_COUNT])
-        bad_pose = bool(status[STATUS_BAD["pose_delta"]])
-        status[STATUS_BAD["pose_delta"]] = 0
-        r._check_status(status)                      # non-finite Gaussians: ValueError, as the eager path
-        if count > r.capacity:
-            log.info("tracking: %d intersections > capacity %d; re-running the frame eagerly", count, r.capacity)
-            self.n_overflows += 1
-            self._overflow_count = count             # next frame: capacity ≥ 1.5× this
-            self._fixed, self._graph = None, None
+    def _run_fixed_capacity(self, step, n, depth_np):
+        """The n iterations through the harness (fixed capacity; captured once and replayed in "graph"
+        mode), then the forward-only evaluation of the final δ. Returns (best δ, best loss), or None when
+        some render overflowed the capacity (the caller re-runs the frame eagerly; the capacity has been
+        raised for the next frame)."""
+        h = self._get_harness()
+        h.begin(self._last_count, key=(step.generation, step.n_cap, step.hw, n))
+        self._run_iterations(step, n, depth_np, lambda: h.launch(step))
+        from lsw.slam.frontend.tracking_step import FinalEvaluation
+        h.launch_plain(FinalEvaluation(step))        # loss of the final δ
+        best_delta, best_loss = step.result()
+        st = h.status()                              # non-finite Gaussians: ValueError, as the eager path
+        if not st.fits:
             return None
-        if bad_pose:
+        if st.bad_pose:
             log.warning("tracking: pose delta became non-finite; keeping the best finite iterate")
         return best_delta, best_loss
-
-
-# ----------------------------------------------------------------------------- RGB-D odometry
-
-def rgbd_odometry(rgb_src, depth_src, rgb_dst, depth_dst, intr) -> np.ndarray | None:
-    """Relative camera motion T (4,4) with ``c2w_dst = c2w_src @ T``, from OpenCV 5 ``cv2.Odometry``
-    (RGB + depth, OdometryType_RGB_DEPTH); None when it fails or is not finite. Images as in Frame."""
-    try:
-        import cv2
-    except ImportError:  # pragma: no cover
-        return None
-    K = np.asarray(intr.K, dtype=np.float32)
-    try:
-        settings = cv2.OdometrySettings()
-        settings.setCameraMatrix(K)
-        odo = cv2.Odometry(cv2.OdometryType_RGB_DEPTH, settings, cv2.OdometryAlgoType_COMMON)
-        g_src = (cv2.cvtColor((np.clip(rgb_src, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY))
-        g_dst = (cv2.cvtColor((np.clip(rgb_dst, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY))
-        ok, Rt = odo.compute(np.ascontiguousarray(depth_src, np.float32), g_src,
-                             np.ascontiguousarray(depth_dst, np.float32), g_dst)
-    except cv2.error as exc:
-        log.warning("cv2.Odometry failed: %s", str(exc).splitlines()[0] if str(exc) else exc)
-        return None
-    if not ok or Rt is None or not np.all(np.isfinite(Rt)):
-        return None
-    # Rt maps points of src into dst: p_dst = Rt p_src  →  T_dst←src; c2w_dst = c2w_src @ inv(Rt)
-    return invert_pose(np.asarray(Rt, dtype=np.float64))

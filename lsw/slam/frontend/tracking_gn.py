@@ -36,7 +36,6 @@ import warp as wp
 from lsw.geometry import se3_exp
 from lsw.slam.align import AlignStep, AlignWeights, LevenbergMarquardt, level_pinhole, pyramid_factors
 from lsw.slam.harness import StepHarness, resolve_mode
-from lsw.slam.submap import downscale_depth, downscale_rgb
 
 log = logging.getLogger(__name__)
 
@@ -160,26 +159,30 @@ class GaussNewtonTracker:
         delta, expo = np.zeros(6), self.expo.copy() if cfg.gn_exposure else np.zeros(6)
         init_loss, loss, ok, evaluations = float("nan"), float("nan"), kept > 0, 0
         thr = 0.0
-        lm = LevenbergMarquardt(self.n_params, cfg.gn_damping, cfg.gn_iterations, cfg.gn_tol)
+        lm = LevenbergMarquardt(self.n_params, cfg.gn_damping, cfg.gn_iterations, cfg.gn_tol,
+                                min_decrease=cfg.gn_min_decrease, max_rejections=cfg.gn_max_rejections)
+        started = False        # a level has evaluated the initial pose (ε₀, the inlier threshold)
+        fine = self._level(1)[0]
+        fine.set_images(rgb, depth)      # one upload; coarser levels are block-downscaled on the device
         for li, f in enumerate(self.factors):
             if not ok:
                 break
             step, h = self._level(f)
-            r = rgb if f == 1 else downscale_rgb(rgb, f)
-            d = depth if f == 1 else downscale_depth(depth, f)
-            step.set_images(r, d)
+            if f > 1:
+                step.set_images_from(fine, f)
             step.set_target(self.g_cam, step.camera_identity)
             key = (self.generation, self.n_cap)
-            if li == 0:        # the initial pose: exact count (sizes the capacity), ε₀ and the inlier threshold
+            if not started:    # the initial pose: exact count (sizes the capacity), ε₀ and the inlier threshold
                 step.set_params(delta, expo, 0.0)
                 count = h.exact_count(step)
+                d = depth if f == 1 else step.obs_depth.numpy()
                 thr = self._inlier_threshold(step, d)
                 h.begin(count, key)
                 first = self._evaluate(step, h, delta, expo, thr) if thr > 0 else step.read(self.n_params,
                                                                                             MIN_COVERAGE)
                 if first is not None:
-                    init_loss = first[3]
-                self._coarse = (step, d)
+                    init_loss, started = first[3], True
+                    self._coarse = (step, d)
             else:
                 if h.fixed is not None and f not in self.counts:   # first use of this level: exact count
                     step.set_params(delta, expo, thr)
@@ -189,8 +192,11 @@ class GaussNewtonTracker:
                 first = self._evaluate(step, h, delta, expo, thr)
             evaluations += 1
             if not lm.start(first, delta, expo):
-                ok = False
-                break
+                # a coarse level may have too few valid pixels (block-downscaled depth is 0 across depth
+                # steps): skip it; the finest level must evaluate
+                if f == 1:
+                    ok = False
+                continue
             while lm.active:
                 p = lm.propose()
                 if p is None:

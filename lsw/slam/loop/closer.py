@@ -36,62 +36,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lsw.geometry import check_rigid, invert_pose, quat_multiply, rotmat_to_quat
+from lsw.config import Config, LoopClosureConfig
+from lsw.geometry import check_rigid, invert_pose
+from lsw.slam.submap import transform_gaussians
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class LoopClosureConfig:
-    """Loop detection + PGO settings (supplementary "Per-dataset Hyperparameters on Loop Closure";
-    defaults are the real-data values, see :meth:`preset` for the per-dataset ones)."""
-    online: bool = True                   # run on every finished submap (False: once, in finalize())
-    self_similarity_percentile: float = 50.0   # p (33 on ScanNet++)
-    cross_statistic: str = "max"          # s_cross: "max" (LoopSplat code) | "percentile" (paper text)
-    min_interval: int = 4                 # interval_min: |i − j| ≥ this (2 Replica, 4 TUM, 3 ScanNet, 1 ScanNet++)
-    overlap_tau: float = 0.2              # τ₁ [m] (0.1 Replica/synthetic, 0.2 real)
-    overlap_min: float = 0.2              # keep candidates with overlap ratio > this (0.1 Replica)
-    overlap_method: str = "coverage"      # "coverage" (LoopSplat code) | "reciprocal" (supplementary formula)
-    overlap_max_points: int = 4000        # subsample of each submap's centres for the overlap ratio
-    max_candidates: int = 0               # register at most this many candidates per query (0 = all)
-    # descriptors (lsw.slam.loop.detection.PlaceRecognizer)
-    orb_features: int = 500
-    orb_image_width: int = 320
-    vocab_size: int = 256
-    vocab_iterations: int = 8
-    bow_weight: float = 0.5               # cosine = w·cos_BoW + (1 − w)·cos_thumbnail
-    thumb_width: int = 32
-    thumb_height: int = 24
-    # odometry edge information
-    odometry_correspondence_distance: float = 0.05
-    odometry_min_correspondences: int = 100
-    odometry_fallback_information: float = 1.0e4
-    information_max_points: int = 20000
-    # PGO (lsw.slam.pgo.solver.optimize_pose_graph)
-    pgo_robust: bool = True
-    pgo_max_iterations: int = 100
-    pgo_init: str = "file"
-    pgo_max_correspondence_distance: float = 0.03   # μ = preference · d² · mean Ω[2,2] (Open3D rule)
-    pgo_preference_loop_closure: float = 1.0
-    pgo_edge_prune_threshold: float = 0.25
-    seed: int = 0
-
-    @classmethod
-    def preset(cls, kind: str, **overrides) -> "LoopClosureConfig":
-        """Per-dataset values: "replica"/"synthetic"/"generic" (p 50, interval 2, τ₁ 0.1, overlap 0.1),
-        "tum" (50, 4, 0.2, 0.2), "scannet"/"7scenes" (50, 3, 0.2, 0.2), "scannetpp" (33, 1, 0.2, 0.2)."""
-        table = {
-            "replica": (50.0, 2, 0.1, 0.1), "synthetic": (50.0, 2, 0.1, 0.1), "generic": (50.0, 2, 0.1, 0.1),
-            "tum": (50.0, 4, 0.2, 0.2), "scannet": (50.0, 3, 0.2, 0.2), "7scenes": (50.0, 3, 0.2, 0.2),
-            "scannetpp": (33.0, 1, 0.2, 0.2),
-        }
-        if kind not in table:
-            raise ValueError(f"LoopClosureConfig.preset: unknown dataset kind {kind!r} "
-                             f"(one of {', '.join(sorted(table))})")
-        p, interval, tau, omin = table[kind]
-        kw = dict(self_similarity_percentile=p, min_interval=interval, overlap_tau=tau, overlap_min=omin)
-        kw.update(overrides)
-        return cls(**kw)
 
 
 @dataclass
@@ -161,23 +110,18 @@ def apply_correction(submap, T: np.ndarray) -> None:
     Works for finished (dict of numpy) and active (lsw.kernels.Gaussians, updated on its device)
     submaps. ``T_correction`` is left as it is: T acts on the stored (local) coordinates."""
     T = check_rigid(T, "apply_correction: T")
-    R, t = T[:3, :3], T[:3, 3]
-    q_R = rotmat_to_quat(R)
     submap.keyframe_c2w = [T @ np.asarray(c, np.float64) for c in submap.keyframe_c2w]
     if getattr(submap, "first_c2w", None) is not None:
         submap.first_c2w = T @ np.asarray(submap.first_c2w, np.float64)
     g = submap.gaussians
     if g is None:
         return
+    moved = transform_gaussians(g if isinstance(g, dict) else {"means": g.means.numpy(), "quats": g.quats.numpy()}, T)
     if isinstance(g, dict):
-        means = np.asarray(g["means"], np.float64).reshape(-1, 3)
-        g["means"] = (means @ R.T + t).astype(np.float32)
-        g["quats"] = quat_multiply(q_R, np.asarray(g["quats"], np.float64)).astype(np.float32)
-        return
-    means = g.means.numpy().astype(np.float64)
-    quats = g.quats.numpy().astype(np.float64)
-    g.means.assign((means @ R.T + t).astype(np.float32))
-    g.quats.assign(quat_multiply(q_R, quats).astype(np.float32))
+        g["means"], g["quats"] = moved["means"], moved["quats"]
+    else:
+        g.means.assign(moved["means"])
+        g.quats.assign(moved["quats"])
 
 
 # ------------------------------------------------------------------------------- the closer
@@ -198,22 +142,24 @@ class LoopCloser:
         self.enabled = True
         if config is None:
             config = LoopClosureConfig()
-        if hasattr(config, "loop"):
-            self.enabled = bool(getattr(config.loop, "enabled", True))
-            closure = getattr(config.loop, "closure", None)
+        if isinstance(config, Config):
+            self.enabled = config.loop.enabled
             if registration_config is None:
-                registration_config = getattr(config.loop, "registration", None)
-            config = closure if isinstance(closure, LoopClosureConfig) else \
-                LoopClosureConfig(**{k: v for k, v in vars(closure or {}).items()
-                                     if k in LoopClosureConfig.__dataclass_fields__})
+                registration_config = config.loop.registration
+            config = config.loop.closure
+        if not isinstance(config, LoopClosureConfig):
+            raise TypeError(f"LoopCloser: config must be a lsw.config.Config or LoopClosureConfig, "
+                            f"got {type(config).__name__}")
         self.cfg: LoopClosureConfig = config
-        for name, ok in (("cross_statistic", config.cross_statistic in ("max", "percentile")),
-                         ("overlap_method", config.overlap_method in ("coverage", "reciprocal")),
-                         ("min_interval", config.min_interval >= 1),
-                         ("overlap_tau", config.overlap_tau > 0),
-                         ("self_similarity_percentile", 0 <= config.self_similarity_percentile <= 100)):
+        for name, value, ok in (
+                ("cross_statistic", config.cross_statistic, config.cross_statistic in ("max", "percentile")),
+                ("overlap_method", config.overlap_method, config.overlap_method in ("coverage", "reciprocal")),
+                ("min_interval", config.min_interval, config.min_interval >= 1),
+                ("overlap_tau", config.overlap_tau, config.overlap_tau > 0),
+                ("self_similarity_percentile", config.self_similarity_percentile,
+                 0 <= config.self_similarity_percentile <= 100)):
             if not ok:
-                raise ValueError(f"loop closure config: bad {name} = {getattr(config, name)!r}")
+                raise ValueError(f"loop closure config: bad {name} = {value!r}")
         self.intrinsics = intrinsics
         self.device = device
         self.registration_config = registration_config
@@ -298,9 +244,6 @@ class LoopCloser:
             older = self.submaps[-2]
             self.odometry_edges.append(Edge(len(self.submaps) - 2, len(self.submaps) - 1, np.eye(4),
                                             self._odometry_information(older, submap), False))
-
-    def accumulated_correction(self, submap_id: int) -> np.ndarray:
-        return np.array(self.submaps[self._node[int(submap_id)]].T_correction, dtype=np.float64)
 
     def _refresh_descriptors(self) -> None:
         for s in self.submaps:

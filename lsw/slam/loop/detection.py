@@ -32,6 +32,8 @@ import logging
 
 import numpy as np
 
+from lsw.config import LoopClosureConfig
+
 log = logging.getLogger(__name__)
 
 _BITS = 256  # ORB descriptor length in bits
@@ -139,13 +141,12 @@ def word_histogram(desc: np.ndarray, vocabulary: np.ndarray, size: int) -> np.nd
 class PlaceRecognizer:
     """Keyframe descriptor database.
 
-    ``config``: an object with the descriptor fields of ``LoopClosureConfig`` (orb_features,
+    ``config``: an object with the descriptor fields of ``lsw.config.LoopClosureConfig`` (orb_features,
     orb_image_width, vocab_size, vocab_iterations, bow_weight, thumb_width, thumb_height, seed).
     """
 
     def __init__(self, config=None):
         if config is None:
-            from lsw.slam.loop.closer import LoopClosureConfig
             config = LoopClosureConfig()
         self.cfg = config
         self._keys: list[tuple[int, int]] = []          # (submap_id, kf_index) per keyframe, in order
@@ -158,10 +159,6 @@ class PlaceRecognizer:
         self._cache: np.ndarray | None = None           # (N,D) descriptors of all keyframes, or None
 
     # ----------------------------------------------------------------------------- database
-    @property
-    def num_keyframes(self) -> int:
-        return len(self._keys)
-
     @property
     def submap_ids(self) -> list[int]:
         return list(self._by_submap)
@@ -369,32 +366,3 @@ def overlap_ratio(points_p: np.ndarray, points_q: np.ndarray, tau: float, max_po
             return 0.0
         return float(np.mean(dp[mutual] < tau))
     raise ValueError(f"overlap_ratio: method must be 'coverage' or 'reciprocal', got {method!r}")
-
-
-def information_from_points(points: np.ndarray) -> np.ndarray:
-    """(6,6) translation-first information Σ_k J_kᵀ J_k, J_k = [I, −[p_k]×], of point correspondences at
-    ``points`` (N,3) — Open3D's get_information_matrix_from_point_clouds reordered translation-first
-    (block [0:3,0:3] = N·I, the correspondence count)."""
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    n = len(p)
-    S = p.sum(0)
-    Sx = np.array([[0.0, -S[2], S[1]], [S[2], 0.0, -S[0]], [-S[1], S[0], 0.0]])
-    M = (p * p).sum() * np.eye(3) - p.T @ p            # Σ (|p|² I − p pᵀ) = Σ [p]×ᵀ[p]×
-    Om = np.zeros((6, 6))
-    Om[:3, :3] = n * np.eye(3)
-    Om[:3, 3:] = -Sx
-    Om[3:, :3] = Sx
-    Om[3:, 3:] = M
-    return 0.5 * (Om + Om.T)
-
-
-def correspondence_points(points_a: np.ndarray, points_b: np.ndarray, max_distance: float) -> np.ndarray:
-    """Points of ``points_a`` (N,3) whose nearest neighbour in ``points_b`` is within max_distance."""
-    from scipy.spatial import cKDTree
-
-    A = np.asarray(points_a, np.float64).reshape(-1, 3)
-    B = np.asarray(points_b, np.float64).reshape(-1, 3)
-    if len(A) == 0 or len(B) == 0:
-        return np.zeros((0, 3))
-    d, _ = cKDTree(B).query(A, k=1, distance_upper_bound=max_distance)
-    return A[d < max_distance]

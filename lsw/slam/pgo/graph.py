@@ -12,6 +12,38 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def rotmat_to_quat_b(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (M,3,3) -> unit quaternions (M,4) as (w, x, y, z), w >= 0.
+
+    The batched form of lsw.geometry.rotmat_to_quat (same branches on the trace and the largest diagonal
+    entry, same formulas), without its Python loop over matrices.
+    """
+    M = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    m00, m01, m02 = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    m10, m11, m12 = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
+    m20, m21, m22 = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
+    tr = m00 + m11 + m22
+    c0 = tr > 0
+    c1 = ~c0 & (m00 > m11) & (m00 > m22)
+    c2 = ~c0 & ~c1 & (m11 > m22)
+    c3 = ~(c0 | c1 | c2)
+    q = np.empty((M.shape[0], 4))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for c, arg, big, rest in (
+                (c0, tr + 1.0, 0, ((1, m21 - m12), (2, m02 - m20), (3, m10 - m01))),
+                (c1, 1.0 + m00 - m11 - m22, 1, ((0, m21 - m12), (2, m01 + m10), (3, m02 + m20))),
+                (c2, 1.0 + m11 - m00 - m22, 2, ((0, m02 - m20), (1, m01 + m10), (3, m12 + m21))),
+                (c3, 1.0 + m22 - m00 - m11, 3, ((0, m10 - m01), (1, m02 + m20), (2, m12 + m21)))):
+            if not c.any():
+                continue
+            s = np.sqrt(arg[c]) * 2
+            q[c, big] = 0.25 * s
+            for k, num in rest:
+                q[c, k] = num[c] / s
+        q /= np.linalg.norm(q, axis=1)[:, None]
+    q[q[:, 0] < 0] *= -1.0
+    return q
+
 
 def _rigid_errors(T: np.ndarray) -> np.ndarray:
     """Per-matrix rigidity error (M,) of (M,4,4) transforms (as lsw.geometry.rigid_error, batched); inf if not finite."""
@@ -80,6 +112,10 @@ class PoseGraph:
 
     def validate(self, tol: float = 1e-4) -> None:
         """Raise ValueError naming the first bad node or edge (shapes, indices, rigidity, finiteness)."""
+        self.validated_edge_arrays(tol)
+
+    def validated_edge_arrays(self, tol: float = 1e-4):
+        """:meth:`validate`, then return :meth:`edge_arrays` (stacked once for both)."""
         n = self.num_nodes
         if n == 0:
             raise ValueError("PoseGraph: no nodes")
@@ -91,11 +127,12 @@ class PoseGraph:
             raise ValueError(f"PoseGraph: pose of node {int(bad_nodes[0])} is not a rigid transform")
         E = len(self.edges)
         if E == 0:
-            return
+            return self.edge_arrays()
         for k, e in enumerate(self.edges):
             if e.T_ij.shape != (4, 4) or e.information.shape != (6, 6):
                 raise ValueError(f"PoseGraph: edge {k} ({e.i}->{e.j}) needs a 4x4 T_ij and a 6x6 information")
-        I, J, Z, Om, _ = self.edge_arrays()
+        arrays = self.edge_arrays()
+        I, J, Z, Om, _ = arrays
         bad = np.flatnonzero((I < 0) | (I >= n) | (J < 0) | (J >= n))
         if bad.size:
             k = int(bad[0])
@@ -114,6 +151,7 @@ class PoseGraph:
         if bad.size:
             k = int(bad[0])
             raise ValueError(f"PoseGraph: edge {k} ({I[k]}->{J[k]}) information is not a finite symmetric 6x6 matrix")
+        return arrays
 
     def edge_arrays(self):
         """Edges as arrays: I (E,) int64, J (E,) int64, Z (E,4,4), Omega (E,6,6), is_loop (E,) bool."""

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from lsw.slam.pgo.graph import PoseGraph
@@ -26,8 +25,10 @@ def _project_to_so3_batch(M: np.ndarray) -> np.ndarray:
 def _solve_reduced(AtWA: sp.spmatrix, rhs: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Solve the normal equations restricted to the unknowns ``keep``; rhs (n, k)."""
     A = sp.csc_matrix(AtWA)[keep][:, keep]
+    # Relax=3: relaxed supernodes no larger than a node's 3×3 block (as the solver's 6 for 6×6 blocks; ~1.7×
+    # faster on torus3D than SuperLU's default 10, same fill)
     lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                   options={"SymmetricMode": True})
+                   options={"SymmetricMode": True, "Relax": 3})
     return lu.solve(np.ascontiguousarray(rhs[keep]))
 
 
@@ -36,17 +37,17 @@ def _edge_weights(Om: np.ndarray, block: slice) -> np.ndarray:
     return np.where(w > 0, w, 1.0)
 
 
-def chordal_initialization(graph: PoseGraph, fixed_node: int = 0) -> np.ndarray:
+def chordal_initialization(graph: PoseGraph, fixed_node: int = 0, *, edge_arrays=None) -> np.ndarray:
     """Poses (N,4,4): rotations from the chordal relaxation, then translations by linear least squares.
 
     Rotations: minimise Σ_e w_e ‖R_j − R_i Z_e‖_F² over unconstrained 3×3 matrices with R_fixed given
     (w_e = mean diagonal of Ω_e's rotation block), which splits into three sparse linear problems (one per
     matrix row) sharing one factorisation; each result is projected onto SO(3) (SVD). Translations: with the
     rotations fixed, e_t = Z_Rᵀ(R_iᵀ(t_j − t_i) − z_t) is linear in t; minimise Σ e_tᵀ Ω_tt e_t with
-    t_fixed given.
+    t_fixed given. ``edge_arrays``: ``graph.edge_arrays()`` if the caller has it already.
     """
     N = graph.num_nodes
-    I, J, Z, Om, _ = graph.edge_arrays()
+    I, J, Z, Om, _ = graph.edge_arrays() if edge_arrays is None else edge_arrays
     E = len(I)
     P0 = graph.poses
     if E == 0:
@@ -106,14 +107,17 @@ def chordal_initialization(graph: PoseGraph, fixed_node: int = 0) -> np.ndarray:
     return P
 
 
-def spanning_tree_initialization(graph: PoseGraph, fixed_node: int = 0) -> np.ndarray:
+def spanning_tree_initialization(graph: PoseGraph, fixed_node: int = 0, *, edge_arrays=None) -> np.ndarray:
     """Poses (N,4,4) by composing measurements along a minimum spanning tree from ``fixed_node``.
 
     Odometry edges cost 1 and loop edges 2, so the tree is the odometry chain where it exists (BFS
     order from the fixed node). Nodes not connected to ``fixed_node`` keep their given poses.
+    ``edge_arrays``: ``graph.edge_arrays()`` if the caller has it already.
     """
+    import scipy.sparse.csgraph as csgraph  # here only: its import costs ~40 ms that `lsw pgo` need not pay
+
     N = graph.num_nodes
-    I, J, Z, _, loop = graph.edge_arrays()
+    I, J, Z, _, loop = graph.edge_arrays() if edge_arrays is None else edge_arrays
     P = graph.poses.copy()
     if len(I) == 0:
         return P

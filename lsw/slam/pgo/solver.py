@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from lsw.slam.pgo.graph import PoseGraph
+from lsw.slam.pgo.graph import PoseGraph, rotmat_to_quat_b
 
 log = logging.getLogger(__name__)
 
@@ -123,17 +123,18 @@ def so3_right_jacobian_inv_b(phi: np.ndarray) -> np.ndarray:
 
 def _quat_vec_b(R: np.ndarray) -> np.ndarray:
     """Vector part (x, y, z) of the unit quaternion (w >= 0) of each rotation (M,3,3)."""
-    from lsw.geometry import rotmat_to_quat
-    return rotmat_to_quat(R)[:, 1:]
+    return rotmat_to_quat_b(R)[:, 1:]
 
 
 # ----------------------------------------------------------------------------- residuals
 
 class _Edges:
-    """Edge arrays of a graph: I, J (E,), ZRt = Z_Rᵀ (E,3,3), zt (E,3), Om (E,6,6), loop (E,)."""
+    """Edge arrays of a graph: I, J (E,), ZRt = Z_Rᵀ (E,3,3), zt (E,3), Om (E,6,6), loop (E,).
 
-    def __init__(self, graph: PoseGraph, mask: np.ndarray | None = None):
-        I, J, Z, Om, loop = graph.edge_arrays()
+    ``arrays``: ``graph.edge_arrays()`` if the caller has it already (it stacks every edge's matrices)."""
+
+    def __init__(self, graph: PoseGraph, mask: np.ndarray | None = None, arrays=None):
+        I, J, Z, Om, loop = graph.edge_arrays() if arrays is None else arrays
         if mask is not None:
             I, J, Z, Om, loop = I[mask], J[mask], Z[mask], Om[mask], loop[mask]
         self.I, self.J, self.Om, self.loop = I, J, Om, loop
@@ -177,7 +178,10 @@ def pose_graph_objective(graph: PoseGraph, poses: np.ndarray | None = None, conv
     convention "theta": e = (Δt, Log ΔR) as in the module docstring; "g2o": e = (Δt, qvec(ΔR), w ≥ 0).
     """
     P = graph.poses if poses is None else np.asarray(poses, dtype=np.float64)
-    ed = _Edges(graph, mask)
+    return _objective(P, _Edges(graph, mask), convention)
+
+
+def _objective(P: np.ndarray, ed: _Edges, convention: str = "theta") -> float:
     if len(ed) == 0:
         return 0.0
     e = _residuals(P[:, :3, :3], P[:, :3, 3], ed)
@@ -267,12 +271,19 @@ def _node_ordering(n: int, vi: np.ndarray, vj: np.ndarray) -> np.ndarray:
     return np.asarray(lu.perm_c, dtype=np.int64)
 
 
+# SuperLU's relaxed supernodes (etree subtrees of fewer than ``Relax`` columns, default 10) must not be larger
+# than a 6-column node block: with the default, a leaf block plus part of its parent's block forms one, which
+# splits the parent's natural supernode (torus3D: 1.4 s per factorisation instead of 0.6 s, same fill).
+# Keep Relax <= 10 and leave PanelSize at its default: SuperLU sizes a statistics array by its built-in
+# defaults (20, 10), and a larger PanelSize writes past it.
+_SUPERLU_OPTIONS = {"SymmetricMode": True, "Relax": 6}
+
+
 def _solve(pattern: _SparsePattern, data: np.ndarray, rhs: np.ndarray):
     """(x, factorisation) of the system with CSC ``data``, or None if it is singular/non-finite."""
     A = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
     try:
-        lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
+        lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=_SUPERLU_OPTIONS)
     except RuntimeError:  # exactly singular
         return None
     x = lu.solve(rhs)
@@ -385,13 +396,31 @@ def _lm(R, t, ed: _Edges, fixed: int, max_iterations: int, mu: float | None,
     return R, t, iterations, converged, w
 
 
-def _warn_if_disconnected(graph: PoseGraph, fixed_node: int) -> None:
+def _component_labels(N: int, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Connected components of the undirected graph (N nodes, edges I-J): each node's smallest member id.
+
+    Vectorised union–find (scipy.sparse.csgraph would cost ~40 ms of import): hook the larger root of every
+    edge whose ends differ onto the smaller, then jump pointers to the roots; repeat until no edge differs.
+    Pointers only decrease, so there are no cycles; an odometry chain takes one round.
+    """
+    parent = np.arange(N)
+    while True:
+        pi, pj = parent[I], parent[J]
+        diff = pi != pj
+        if not diff.any():
+            return parent
+        np.minimum.at(parent, np.maximum(pi[diff], pj[diff]), np.minimum(pi[diff], pj[diff]))
+        while True:
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
+
+
+def _warn_if_disconnected(N: int, I: np.ndarray, J: np.ndarray, fixed_node: int) -> None:
     """Nodes not connected to the fixed node have no gauge: LM damping keeps them near their start."""
-    from scipy.sparse.csgraph import connected_components
-    I, J = np.array([e.i for e in graph.edges]), np.array([e.j for e in graph.edges])
-    N = graph.num_nodes
-    A = sp.csr_matrix((np.ones(len(I)), (I, J)), shape=(N, N))
-    n_comp, labels = connected_components(A, directed=False)
+    labels = _component_labels(N, I, J)
+    n_comp = int(np.count_nonzero(labels == np.arange(N)))
     if n_comp > 1:
         n_off = int((labels != labels[fixed_node]).sum())
         log.warning("pose graph has %d connected components: %d nodes are not connected to fixed node %d",
@@ -424,8 +453,7 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
     line-process run and to the re-solve each; ``iterations`` reports their sum).
     """
     t0 = time.perf_counter()
-    if validate:
-        graph.validate()
+    arrays = graph.validated_edge_arrays() if validate else graph.edge_arrays()  # stacked once, used below
     N = graph.num_nodes
     if not (0 <= fixed_node < N):
         raise ValueError(f"optimize_pose_graph: fixed_node {fixed_node} not in 0..{N - 1}")
@@ -433,20 +461,20 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
         raise ValueError(f"optimize_pose_graph: max_iterations must be >= 0, got {max_iterations}")
     E = len(graph.edges)
     if E:
-        _warn_if_disconnected(graph, fixed_node)
+        _warn_if_disconnected(N, arrays[0], arrays[1], fixed_node)
     from lsw.slam.pgo import initialisation as pgo_init
     if init == "file":
         P = graph.poses.copy()
     elif init == "chordal":
-        P = pgo_init.chordal_initialization(graph, fixed_node)
+        P = pgo_init.chordal_initialization(graph, fixed_node, edge_arrays=arrays)
     elif init in ("tree", "spanning_tree"):
-        P = pgo_init.spanning_tree_initialization(graph, fixed_node)
+        P = pgo_init.spanning_tree_initialization(graph, fixed_node, edge_arrays=arrays)
     else:
         raise ValueError(f"optimize_pose_graph: init must be 'file', 'chordal' or 'tree', got {init!r}")
     R, t = P[:, :3, :3].copy(), P[:, :3, 3].copy()
     weights = np.ones(E)
     kept = np.ones(E, dtype=bool)
-    ed_all = _Edges(graph)
+    ed_all = _Edges(graph, arrays=arrays)
     initial = float(_chi2_per_edge(_residuals(R, t, ed_all), ed_all.Om).sum()) if E else 0.0
     iterations, converged = 0, True
     if E and max_iterations > 0:
@@ -461,11 +489,11 @@ def optimize_pose_graph(graph: PoseGraph, robust: bool = False, fixed_node: int 
             kept = ~ed_all.loop | (weights >= edge_prune_threshold)
             log.info("line processes (mu=%.4g): kept %d of %d loop edges", mu_used,
                      int((kept & ed_all.loop).sum()), int(ed_all.loop.sum()))
-        ed = ed_all if kept.all() else _Edges(graph, kept)
+        ed = ed_all if kept.all() else _Edges(graph, kept, arrays)
         R, t, it2, converged, _ = _lm(R, t, ed, fixed_node, max_iterations, None, rel_tol, step_tol, lambda_init)
         iterations += it2
     P = np.tile(np.eye(4), (N, 1, 1))
     P[:, :3, :3] = R
     P[:, :3, 3] = t
-    objective = pose_graph_objective(graph, P, "theta", kept) if E else 0.0
+    objective = _objective(P, ed_all if kept.all() else _Edges(graph, kept, arrays)) if E else 0.0
     return PGOResult(P, iterations, objective, time.perf_counter() - t0, weights, kept, initial, converged)

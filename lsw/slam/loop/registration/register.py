@@ -33,75 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lsw.config import RegistrationConfig
 from lsw.geometry import invert_pose, rotation_angle_deg
 
 log = logging.getLogger(__name__)
-
-# Learning rates of the loop-closure table of the LoopSplat supplementary.
-# lr_exposure: the paper gives 0.1; with our Adam on (a, b) that makes b jump by ~0.1 per step and the
-# exposure oscillation drags the pose (tests/test_registration.py scene: 1.2-1.6 cm per-view error and 3x
-# the residual at 200 iterations vs 0.03-0.1 cm with 0.01), so the default here is 0.01.
-LR_PRESETS = {
-    "synthetic": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.01),   # Replica
-    "replica": dict(lr_rotation=0.003, lr_translation=0.001, lr_exposure=0.01),
-    "real": dict(lr_rotation=0.015, lr_translation=0.005, lr_exposure=0.01),        # TUM, ScanNet(++)
-}
-
-
-@dataclass
-class RegistrationConfig:
-    """3DGS registration settings. Learning-rate defaults are the paper's real-data values (TUM-RGBD,
-    ScanNet, ScanNet++); Replica/synthetic use lr_rotation 0.003, lr_translation 0.001
-    (``RegistrationConfig.preset("synthetic")``)."""
-    top_k: int = 2                     # keyframe pairs per loop (k)
-    method: str = "gauss_newton"       # "gauss_newton": LM on the dense-alignment normal equations, coarse
-                                       # to fine (lsw.slam.loop.registration.gauss_newton); "adam": the paper's gradient
-                                       # descent through the rasteriser's adjoint (iterations, lr_*, mode)
-    gn_levels: int = 3                 # gauss_newton: pyramid levels (factor 2 each)
-    gn_min_width: int = 40             # ... the coarsest level is at least this wide (pixels)
-    gn_iterations: int = 10            # ... evaluations (renders) per level, at most
-    gn_huber_color: float = 0.005      # ... Huber thresholds of the colour (0-1) and depth (m) residuals at
-    gn_huber_depth: float = 0.002      # full resolution (× the downscale factor on coarser levels): small,
-                                       # so the robust cost is close to the paper's L1 loss
-    gn_max_depth_step: float = 0.05    # ... no depth residual across a step > this × depth between neighbours
-    gn_damping: float = 1e-4           # ... initial Levenberg-Marquardt damping (× diag H)
-    gn_tol: float = 1e-4               # ... a level ends when a kept step is below this (m and rad)
-    iterations: int = 150              # adam: iterations per keyframe localisation (at most)
-    lr_rotation: float = 0.015         # pose_delta rotation part (rad)
-    lr_translation: float = 0.005      # pose_delta translation part (m, camera frame)
-    lr_exposure: float = 0.01          # exposure a (log gain) and b (offset); paper 0.1, see LR_PRESETS
-    optimize_exposure: bool = True
-    lr_decay: float = 1.0              # learning rates decay geometrically to lr·lr_decay at the end
-    color_weight: float = 1.0          # L = color_weight·L1(colour) + depth_weight·L1(depth)
-    depth_weight: float = 1.0
-    alpha_power: float = 3.0           # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
-    min_alpha: float = 0.0             # pixels with α ≤ min_alpha get weight 0
-    min_coverage: float = 0.2          # a view fails if Σ weight < this × its valid-depth pixels
-    image_downscale: int = 0           # integer downscale of the keyframe images before localising;
-                                       # 0 = auto: the smallest factor giving a width <= max_image_width
-    max_image_width: int = 320         # auto downscale target (640x480 -> 320x240: measured 0.04 cm / 0.01 deg)
-    check_every: int = 20              # read the best loss every N iterations (0 = never, no early stop)
-    mode: str = "auto"                 # "eager" | "capacity" | "graph" (CUDA graphs) | "auto": graph on CUDA
-                                       # (both methods; lsw.slam.loop.registration.adam_step / registration_gn)
-    streams: bool = True               # graph/capacity on CUDA: one CUDA stream per view (views overlap)
-    early_stop_rel: float = 0.0005     # a view's plateau: its best loss improved < this fraction in N its
-    plateau_lr_factor: float = 0.1     # at the first plateau the learning rates drop by this factor and the
-                                       # view goes on (fine phase); at the next one it stops (1 = stop at once)
-    max_residual: float = 0.5          # a view fits if its ε (weight-normalised loss) is ≤ this
-    correspondence_distance: float = 0.05   # information matrix: max distance of a correspondence (m)
-    information_max_points: int = 20000     # subsample P's centres for the information matrix (0 = all)
-    min_correspondences: int = 100     # success: at least this many centre correspondences
-    max_spread_deg: float = 5.0        # success: every used estimate within this of the fused rotation
-    max_spread_m: float = 0.10         # ... and within this of the fused translation
-    pose_rotation_weight: float = 0.5  # pair selection without descriptors: m per rad of view angle
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> "RegistrationConfig":
-        """Config with the paper's learning rates for ``name`` ('synthetic', 'replica', 'real')."""
-        if name not in LR_PRESETS:
-            raise ValueError(f"RegistrationConfig.preset: unknown preset {name!r} "
-                             f"(known: {', '.join(sorted(LR_PRESETS))})")
-        return cls(**{**LR_PRESETS[name], **overrides})
 
 
 @dataclass
@@ -129,9 +64,10 @@ class RegistrationResult:
     message: str = ""
 
 
-# the Adam path's plateau schedule and the pure NumPy parts (pair selection, fusion, information),
-# re-exported as part of this module's API
+# the Adam path's plateau schedule, the view and residual both methods share, and the pure NumPy parts
+# (pair selection, fusion, information), re-exported as part of this module's API
 from lsw.slam.loop.registration.adam import plateau_update  # noqa: E402,F401
+from lsw.slam.loop.registration.common import LocalizationView, render_residual  # noqa: E402,F401
 from lsw.slam.loop.registration.fusion import (  # noqa: E402,F401
     fuse_estimates, information_matrix, select_keyframe_pairs)
 
@@ -149,19 +85,6 @@ def _scaled_intrinsics(intrinsics, height: int, width: int):
 
 
 # ------------------------------------------------------------------------------ localisation
-@dataclass
-class LocalizationView:
-    """One keyframe to localise: gaussians (lsw.kernels.Gaussians, fixed, on the device), pinhole
-    (fx, fy, cx, cy) for its image, rgb (H,W,3) float32, depth (H,W) float32 m, c2w_init (4,4) in the
-    Gaussians' frame."""
-    gaussians: object
-    pinhole: tuple
-    rgb: np.ndarray
-    depth: np.ndarray
-    c2w_init: np.ndarray
-    levels: dict | None = None     # optional {factor: (rgb, depth)}: rgb/depth downscaled by factor (cache)
-
-
 def _kernel(name: str):
     """lsw.kernels.<name> (a function/class; robust to a submodule of the same name shadowing it)."""
     import lsw.kernels as K  # noqa: PLC0415
@@ -177,7 +100,8 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
     ε is the weight-normalised L1 loss at the returned pose (``render_residual``). A view with no valid
     depth, too little coverage, or whose loss never became finite, has ε = inf (and c2w_init).
 
-    ``cfg.method``: "gauss_newton" (lsw.slam.loop.registration.gauss_newton) or "adam" (lsw.slam.loop.registration.adam).
+    ``cfg.method``: "gauss_newton" (lsw.slam.loop.registration.gauss_newton) or "adam"
+    (lsw.slam.loop.registration.adam).
     ``cfg.mode`` for both: "eager" (default-mode renders, one host read each), "capacity" (fixed-capacity
     renders, no host read of their own), "graph" ("capacity" captured as CUDA graphs, on one stream per
     view with ``cfg.streams``) or "auto" (graph on CUDA, eager on the CPU)."""
@@ -190,24 +114,6 @@ def localize_keyframes(views, cfg: RegistrationConfig, device=None) -> list:
         return localize_views_gn(views, cfg, device)
     from lsw.slam.loop.registration.adam import localize_views_adam  # noqa: PLC0415
     return localize_views_adam(views, cfg, device)
-
-
-def render_residual(color, depth, alpha, rgb, target, n_valid: int, exposure, cfg: RegistrationConfig) -> float:
-    """ε of a render (host arrays: color (H,W,3), depth, alpha (H,W)) against a keyframe (rgb (H,W,3),
-    target depth (H,W), n_valid of its depths > 0): Σ w·(c_w·Σ_c|Î−I| + d_w·|D̂−D|) / Σ w (w = α^p, 0
-    without valid depth), so that a view that drifted off the other submap does not look good; inf if
-    the weight covers less than ``min_coverage`` of the valid-depth pixels. exposure (6,) or None."""
-    valid = target > 0
-    a = np.clip(alpha, 0.0, 1.0)
-    w = np.where(valid & (a > cfg.min_alpha), a ** cfg.alpha_power if cfg.alpha_power > 0 else 1.0, 0.0)
-    if exposure is not None:
-        ex = np.asarray(exposure, dtype=np.float64)
-        color = np.exp(ex[:3]) * color + ex[3:]
-    err = cfg.color_weight * np.abs(color - rgb).sum(-1) + cfg.depth_weight * np.abs(depth - target)
-    wsum = float(w.sum())
-    if wsum <= 0 or wsum < cfg.min_coverage * n_valid:
-        return float("inf")
-    return float((w * err).sum() / wsum)
 
 
 def localize_keyframe(gaussians, intrinsics, rgb, depth, c2w_init, cfg: RegistrationConfig,
@@ -304,7 +210,7 @@ def register_submaps(P, Q, intrinsics, cfg: RegistrationConfig | None = None, de
             c2w0 = T_init @ kfs[a]
             levels = None
             if cfg.method == "gauss_newton":
-                from lsw.slam.loop.registration.gauss_newton import pyramid_factors  # noqa: PLC0415
+                from lsw.slam.align import pyramid_factors  # noqa: PLC0415
                 levels = {f: S.keyframe_images(a, factor * f)
                           for f in pyramid_factors(depth.shape[1], cfg.gn_levels, cfg.gn_min_width) if f > 1}
             views.append(LocalizationView(gaussians_for(target, host_t, name), pinhole, rgb, depth, c2w0,

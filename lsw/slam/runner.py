@@ -1,0 +1,66 @@
+"""The one frame loop over a dataset, used by ``SLAM.run`` and ``lsw run``.
+
+    run = run_sequence(slam, dataset, checkpointer=RunCheckpointer(out, every=50), progress=bar_update)
+    if run.interrupted: ...             # Ctrl-C / SIGTERM: stopped after a frame, state saved
+
+Per frame: ``slam.step(frame)``, the frame's ground-truth pose appended to ``run.gts``, ``progress(result)``,
+then ``checkpointer.after_frame(...)`` (every N frames, and at once when a stop was asked). Ctrl-C and
+SIGTERM are deferred to the end of the current frame (``lsw.slam.checkpoint.InterruptGuard``: a second
+one aborts at once); the loop then stops without finishing the last submap, so the run can be resumed
+from the checkpoint. A signal during ``slam.finish()`` lets the run complete. Resuming:
+``run_sequence(ck.slam, dataset, **resume_point(ck), checkpointer=...)`` continues a run saved by
+``RunCheckpointer`` at the next frame, with the ground truth and wall time seen so far.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from lsw.slam.checkpoint import InterruptGuard, frames_from
+
+
+@dataclass
+class SequenceRun:
+    """What ``run_sequence`` did: ``gts`` the ground-truth c2w (or None) of every frame processed so far
+    (those of a resumed run included), ``wall_s`` the wall time of the loop (plus the resumed run's),
+    ``interrupted`` True when a signal stopped it before the end (``signum`` which one; the last
+    submap is then not finished)."""
+    gts: list = field(default_factory=list)
+    wall_s: float = 0.0
+    interrupted: bool = False
+    signum: int | None = None
+
+
+def resume_point(checkpoint) -> dict:
+    """Keyword arguments of :func:`run_sequence` (start, gts, wall_s) that continue the run saved in
+    ``checkpoint`` (an ``lsw.slam.checkpoint.Checkpoint`` written by ``RunCheckpointer``)."""
+    extra = checkpoint.extra
+    return {"start": int(extra["next_index"]), "gts": list(extra["gts"]), "wall_s": float(extra.get("wall_s", 0.0))}
+
+
+def run_sequence(slam, dataset, *, start: int = 0, gts: list | None = None, wall_s: float = 0.0,
+                 checkpointer=None, progress=None) -> SequenceRun:
+    """Step ``slam`` through the frames of ``dataset`` from position ``start`` and finish it (see the
+    module doc). ``gts``: ground truth of the frames before ``start`` (a resumed run; the list is
+    extended in place); ``wall_s``: their wall time; ``checkpointer``: an object with
+    ``after_frame(slam, frame_index, gts, wall_s, stop=)`` (``lsw.slam.checkpoint.RunCheckpointer``);
+    ``progress(result)``: called after every frame with its FrameResult."""
+    run = SequenceRun(gts=[] if gts is None else gts, wall_s=float(wall_s))
+    t0 = time.perf_counter()
+    with InterruptGuard() as interrupt:
+        for frame in frames_from(dataset, start):
+            result = slam.step(frame)
+            run.gts.append(frame.c2w_gt)
+            if progress is not None:
+                progress(result)
+            if checkpointer is not None:
+                checkpointer.after_frame(slam, frame.index, run.gts, wall_s + time.perf_counter() - t0,
+                                         stop=interrupt.requested)
+            if interrupt.requested:
+                break
+        run.interrupted = interrupt.requested   # a signal during finish() lets the run complete
+        if not run.interrupted:
+            slam.finish()
+    run.wall_s = wall_s + time.perf_counter() - t0
+    run.signum = interrupt.signum if run.interrupted else None
+    return run
