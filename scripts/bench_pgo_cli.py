@@ -9,9 +9,11 @@ Per graph, both tools start from the same initial guess: the chordal relaxation 
 (torus3D's file vertices lead LM into a local minimum, see ../shared/data/g2o/SOURCES.md), the file's vertices
 for parking-garage (``lsw pgo``'s default ``--init file``), as in scripts/bench_pgo.py:
 
-(a) ``lsw pgo IN OUT --init INIT``: the console script (``python -m lsw`` when it is not on PATH, or with
-    ``--lsw-src DIR`` the package in DIR, e.g. an older checkout for a before/after comparison), a subprocess
-    (children run in a temporary folder, so the checkout beside them is not imported by accident);
+(a) ``lsw pgo IN OUT --init INIT`` as a subprocess: the console script beside the interpreter (``python -m lsw``
+    when there is none; not a PATH lookup, which may find a wrapper such as a pyenv shim, ~0.15 s of shell per
+    run), or with ``--lsw-src DIR`` ``python -m lsw`` from DIR; ``--before-src DIR`` adds a third tool timed
+    the same way, e.g. a ``git archive`` of an older commit for a before/after comparison. Children run in a
+    temporary folder, so the checkout is not imported by accident from the working directory;
 (b) ``python scripts/bench_pgo_cli.py --gtsam IN OUT --init INIT``, a subprocess that imports only gtsam and
     NumPy: ``gtsam.readG2o(IN, is3D=True)``, a PriorFactorPose3 on the first (smallest) key at its file pose
     (lsw holds that vertex fixed; variances (1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4) as GTSAM's
@@ -150,10 +152,13 @@ def main(argv=None) -> int:
     env["PYTHONPYCACHEPREFIX"] = cache
     # tool -> (argv before "pgo ..." / script args, env, command as recorded)
     tools = {}
+    # the console script beside this interpreter (a PATH lookup may find a wrapper such as a pyenv shim, which
+    # adds ~0.15 s of shell to every run; the GTSAM child is started with this interpreter directly too)
+    script = Path(sys.executable).parent / "lsw"
     if args.lsw_src is not None:
         tools["lsw"] = ([sys.executable, "-m", "lsw"], _src_env(env, args.lsw_src), "python -m lsw")
-    elif shutil.which("lsw"):
-        tools["lsw"] = ([shutil.which("lsw")], env, "lsw")
+    elif script.is_file() and os.access(script, os.X_OK):
+        tools["lsw"] = ([str(script)], env, "lsw")
     else:
         tools["lsw"] = ([sys.executable, "-m", "lsw"], env, "python -m lsw")
     if args.before_src is not None:

@@ -10,7 +10,9 @@ from lsw.config import (PRESET_DIR, Check, Config, LoopClosureConfig, MappingCon
                         SubmapConfig, TrackingConfig, apply_overrides, load_config, validate)
 
 
-@pytest.mark.parametrize("name", ["base", "tum", "replica", "scannet", "scannetpp", "synthetic", "demo"])
+@pytest.mark.parametrize("name", ["base", "tum", "replica", "scannet", "scannetpp", "synthetic", "demo", "cpu",
+                                  "tum-paper", "replica-paper", "scannet-paper", "scannetpp-paper",
+                                  "synthetic-paper"])
 def test_every_preset_loads(name):
     cfg = load_config(name)
     assert cfg.name == name
@@ -19,7 +21,11 @@ def test_every_preset_loads(name):
 
 
 def test_paper_values():
-    rep, tum, spp, sn = (load_config(n) for n in ("replica", "tum", "scannetpp", "scannet"))
+    """The *-paper presets carry the supplementary's values (Adam tracking, every-N keyframes, no culling)."""
+    rep, tum, spp, sn = (load_config(n) for n in ("replica-paper", "tum-paper", "scannetpp-paper", "scannet-paper"))
+    for c in (rep, tum, spp, sn):
+        assert c.tracking.method == "adam" and not c.tracking.cull and not c.tracking.recovery
+        assert c.mapping.keyframe_selection == "every" and c.mapping.early_stop_window == 0
     assert (rep.tracking.lambda_color, rep.tracking.lr_rotation, rep.tracking.lr_translation,
             rep.tracking.iterations, rep.mapping.iterations) == (0.95, 0.0002, 0.002, 60, 100)
     assert (tum.tracking.lambda_color, tum.tracking.lr_rotation, tum.tracking.lr_translation,
@@ -31,6 +37,22 @@ def test_paper_values():
     assert sn.submaps.trigger == "interval" and sn.submaps.interval == 50
     assert spp.submaps.interval == 100
     assert tum.submaps.translation_threshold == 0.5 and tum.submaps.rotation_threshold_deg == 50.0
+
+
+@pytest.mark.parametrize("name", ["tum", "replica", "scannet", "scannetpp", "synthetic"])
+def test_fast_presets_are_the_paper_preset_plus_fast_overlay(name):
+    """``tum`` = ``tum-paper`` + fast.yaml: only the fast.yaml keys differ from the paper preset."""
+    import yaml
+    from lsw.config import PRESET_DIR
+    fast, paper = load_config(name).to_dict(), load_config(f"{name}-paper").to_dict()
+    overlay = yaml.safe_load((PRESET_DIR / "fast.yaml").read_text())
+    assert fast["tracking"]["method"] == "gn" and fast["tracking"]["cull"]
+    for section in ("tracking", "mapping", "submaps", "loop", "run"):
+        for key, value in fast[section].items():
+            if key in (overlay.get(section) or {}):
+                assert value == overlay[section][key], (section, key)
+            else:
+                assert value == paper[section][key], (section, key)
 
 
 def test_inheritance_chain_and_override_order(tmp_path):

@@ -117,7 +117,7 @@ def test_short_slam_run_writes_outputs(tmp_path, device):
     ts, c2w = read_tum_trajectory(out / "trajectory.txt")
     assert c2w.shape == (8, 4, 4) and np.all(np.isfinite(c2w))
     m = json.loads((out / "metrics.json").read_text())
-    assert m["frames"] == 8 and m["keyframes"] == 2 and m["ate"]["rmse"] < 0.05
+    assert m["frames"] == 8 and m["keyframes"] >= 2 and m["ate"]["rmse"] < 0.05
     assert m["keyframe_render"]["psnr"] > 15
     plys = sorted((out / "submaps").glob("*.ply"))
     assert plys

@@ -28,8 +28,17 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
+    import atexit
+    import gc
+
     from lsw.slam.pgo.g2o import read_g2o, write_g2o
     from lsw.slam.pgo.solver import optimize_pose_graph, pose_graph_objective
+
+    # At exit, the interpreter's last full garbage collection walks every object NumPy and SciPy created
+    # (~0.12 s, a tenth of a small graph's whole run); frozen objects are skipped. Registered here, it runs
+    # only as the process ends, after the output is written and closed.
+    atexit.unregister(gc.freeze)
+    atexit.register(gc.freeze)
 
     if args.max_iterations < 1:
         raise ValueError(f"--max-iterations must be >= 1, got {args.max_iterations}")

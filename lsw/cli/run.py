@@ -131,10 +131,7 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
         bar.close()
     metrics = collect_metrics(slam, gts, run.wall_s, dataset, cfg)
     if out is not None:
-        write_outputs(Path(out), slam, gts, metrics, cfg)
-        if cfg.run.plot:
-            from lsw.eval.report import write_report
-            write_report(Path(out), slam=slam, gt_c2w=gts)
+        write_outputs(Path(out), slam, gts, metrics, cfg)     # with run.plot: report.html and the figures
     if run.interrupted:
         raise RunInterrupted(ckpt.path if ckpt is not None else None, len(slam.results), run.signum)
     if ckpt is not None:

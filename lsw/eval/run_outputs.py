@@ -4,8 +4,9 @@
     write_outputs(out, slam, gts, metrics, cfg)                  # trajectory.txt, submaps/*.ply, ...
 
 Run folder: trajectory.txt (TUM format, loop corrections applied), submaps/submap_NNN.ply (standard 3DGS
-PLY in the corrected world frame, ``run.save_ply``), metrics.json, config.yaml, trajectory.png
-(``run.plot``; top view, rigidly aligned to the ground truth when there is one).
+PLY in the corrected world frame, ``run.save_ply``), metrics.json, config.yaml; with ``run.plot``
+report.html, its figures (lsw.eval.report) and trajectory.png (the report's top view, rigidly aligned to
+the ground truth when there is one, keyframes and loop edges marked).
 """
 from __future__ import annotations
 
@@ -93,9 +94,9 @@ def write_outputs(out: Path, slam, gts, metrics, cfg) -> None:
         json.dump(metrics, f, indent=1)
     with atomic_open(out / "config.yaml", "w") as f:
         f.write(dump_config(cfg))
-    if cfg.run.plot:
-        from lsw.eval.plots import plot_trajectory_top
-        from lsw.eval.report import aligned_errors
-        al = aligned_errors(est, gts)         # (rows, estimate aligned to the ground truth, gt, errors) or None
-        png = plot_trajectory_top(al[1], al[2]) if al is not None else plot_trajectory_top(est[:, :3, 3], None)
-        atomic_write_bytes(out / "trajectory.png", png)
+    if cfg.run.plot:   # the report and its figures; trajectory.png is the report's trajectory figure
+        from lsw.eval.report import write_report
+        write_report(out, slam=slam, gt_c2w=gts)
+        fig = out / "report_trajectory.png"
+        if fig.is_file():
+            atomic_write_bytes(out / "trajectory.png", fig.read_bytes())

@@ -269,9 +269,11 @@ def _retarget(slam, device: str) -> None:
 # --------------------------------------------------------------------------------- run helpers
 def frames_from(dataset, start: int = 0):
     """Iterate the frames of ``dataset`` whose position is >= ``start`` (positions 0..len-1), with the
-    dataset's own skipping and logging of bad frames; positions before ``start`` are not decoded."""
+    dataset's own skipping and logging of bad frames; positions before ``start`` are not decoded. From
+    the start, a dataset's ``iter_prefetch`` (decoding the next frames in background threads) is used."""
     if start <= 0:
-        yield from dataset
+        prefetch = getattr(dataset, "iter_prefetch", None)
+        yield from (prefetch() if prefetch is not None else dataset)
         return
     iterate = getattr(dataset, "_iterate", None)
     if iterate is None:  # a plain iterable of Frames

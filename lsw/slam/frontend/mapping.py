@@ -68,20 +68,25 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
         candidates = rng.choice(candidates, size=n_samples, replace=False)
     pts = backproject(depth, intr, c2w, candidates)
     cols = rgb.reshape(-1, 3)[candidates].astype(np.float32)
-    if existing_means.shape[0] > 0 and pts.shape[0] > 0:
-        d, _ = cKDTree(existing_means).query(pts, k=1, distance_upper_bound=cfg.min_distance)
+    tree = cKDTree(existing_means) if existing_means.shape[0] > 0 and pts.shape[0] > 0 else None
+    if tree is not None:
+        d, _ = tree.query(pts, k=1, distance_upper_bound=cfg.min_distance)
         keep = ~(d < cfg.min_distance)
         pts, cols = pts[keep], cols[keep]
     n = pts.shape[0]
-    allp = np.concatenate([existing_means.astype(np.float64), pts]) if existing_means.shape[0] else pts
+    n_all = existing_means.shape[0] + n
     if n == 0:
         scales = np.zeros((0,), np.float64)
-    elif allp.shape[0] < 2:
+    elif n_all < 2:
         scales = np.full(n, cfg.max_scale)
     else:
-        k = min(4, allp.shape[0])
-        d, _ = cKDTree(allp).query(pts, k=k)
-        d = np.asarray(d).reshape(n, k)[:, 1:]          # drop the point itself
+        # the k nearest of existing ∪ new (the point itself first, at 0): the k smallest of each set's k
+        # nearest — the same distances as one tree over the union, without rebuilding a tree of the submap
+        k = min(4, n_all)
+        parts = [np.asarray(cKDTree(pts).query(pts, k=min(k, n))[0]).reshape(n, -1)]
+        if tree is not None:
+            parts.append(np.asarray(tree.query(pts, k=min(k, existing_means.shape[0]))[0]).reshape(n, -1))
+        d = np.sort(np.concatenate(parts, axis=1), axis=1)[:, 1:k]      # drop the point itself
         scales = np.sqrt(np.mean(d ** 2, axis=1))
     scales = np.clip(scales, cfg.min_scale, cfg.max_scale)
     logit = math.log(cfg.opacity_init / (1.0 - cfg.opacity_init))
