@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import warp as wp
 
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
 from lsw.kernels import rasterize as render_mod
