@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from lsw.config_support import (FRACTION, NON_NEGATIVE, POSITIVE, PRESET_DIR, at_least,  # noqa: F401
+from lsw.config_support import (FRACTION, NON_NEGATIVE, POSITIVE, PRESET_DIR, Check, at_least,  # noqa: F401
                                 between, checked, load_raw, one_of, resolve_preset)
 
 
