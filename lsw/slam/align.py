@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lsw.geometry import se3_exp, se3_log
+from lsw.geometry import scale_pinhole, se3_exp, se3_log
 
 log = logging.getLogger(__name__)
 
@@ -35,10 +35,9 @@ def pyramid_factors(width: int, levels: int, min_width: int) -> list:
 
 
 def level_pinhole(pinhole, factor: int) -> tuple:
-    """(fx, fy, cx, cy) of an image block-downscaled by ``factor`` (pixel centres: (c + 0.5)/f − 0.5)."""
+    """(fx, fy, cx, cy) of an image block-downscaled by ``factor`` (lsw.geometry.scale_pinhole)."""
     fx, fy, cx, cy = (float(v) for v in pinhole)
-    f = float(factor)
-    return fx / f, fy / f, (cx + 0.5) / f - 0.5, (cy + 0.5) / f - 0.5
+    return scale_pinhole(fx, fy, cx, cy, 1, 1, 1.0 / float(factor))[:4]
 
 
 @dataclass

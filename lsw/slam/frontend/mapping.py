@@ -132,7 +132,7 @@ def is_keyframe(frame_index: int, c2w: np.ndarray, last_kf_c2w: np.ndarray | Non
 
 def _camera(intr, c2w):
     from lsw.kernels import Camera
-    return Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, invert_pose(c2w))
+    return Camera.from_intrinsics(intr, invert_pose(c2w))
 
 
 class Mapper:

@@ -58,7 +58,7 @@ class MappingStep:
         h, w = intr.height, intr.width
         d = self.device
         self.hw = (h, w)
-        self.cam = Camera(intr.fx, intr.fy, intr.cx, intr.cy, w, h, np.eye(4))
+        self.cam = Camera.from_intrinsics(intr, np.eye(4))
         self.rgb = wp.zeros((h, w), dtype=wp.vec3, device=d)
         self.depth = wp.zeros((h, w), dtype=float, device=d)
         self.weight = wp.zeros((h, w), dtype=float, device=d)

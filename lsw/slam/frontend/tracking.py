@@ -73,7 +73,7 @@ class TrackResult:
 
 def _camera(intr, T_cw):
     from lsw.kernels import Camera
-    return Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, T_cw)
+    return Camera.from_intrinsics(intr, T_cw)
 
 
 class Tracker:

@@ -34,7 +34,7 @@ import numpy as np
 import warp as wp
 
 from lsw.geometry import se3_exp
-from lsw.slam.align import AlignStep, AlignWeights, LevenbergMarquardt, level_pinhole, pyramid_factors
+from lsw.slam.align import AlignStep, AlignWeights, LevenbergMarquardt, pyramid_factors
 from lsw.slam.harness import StepHarness, resolve_mode
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ class GaussNewtonTracker:
             intr = self.intr
             hw = (intr.height // factor, intr.width // factor) if factor > 1 else (intr.height, intr.width)
             step = AlignStep(self.device, hw, self.weights, factor=factor)
-            step.camera_identity = Camera(*level_pinhole(self.pinhole, factor), hw[1], hw[0], np.eye(4))
+            step.camera_identity = Camera.from_intrinsics(intr, np.eye(4), scale=1.0 / factor)
             self.steps[factor] = step
             self.harnesses[factor] = StepHarness(self.device, self.mode, name=f"tracking (level 1/{factor})",
                                                  status_to_host=True)

@@ -74,7 +74,7 @@ class TrackingStep:
         h, w = intr.height, intr.width
         d = self.device
         self.hw = (h, w)
-        self.cam = Camera(intr.fx, intr.fy, intr.cx, intr.cy, w, h, np.eye(4))
+        self.cam = Camera.from_intrinsics(intr, np.eye(4))
         self.rgb = wp.zeros((h, w), dtype=wp.vec3, device=d)
         self.depth = wp.zeros((h, w), dtype=float, device=d)
         self.mask = wp.zeros((h, w), dtype=float, device=d)

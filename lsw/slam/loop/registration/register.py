@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsw.config import RegistrationConfig
-from lsw.geometry import invert_pose, rotation_angle_deg
+from lsw.geometry import invert_pose, rotation_angle_deg, scale_pinhole
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +80,8 @@ def _scaled_intrinsics(intrinsics, height: int, width: int):
     if abs(sx - sy) > 0.02 * max(sx, sy):
         raise ValueError(f"registration: keyframe image {width}x{height} is not a uniform scaling of "
                          f"the intrinsics' {intrinsics.width}x{intrinsics.height}")
-    return (intrinsics.fx * sx, intrinsics.fy * sy, (intrinsics.cx + 0.5) * sx - 0.5,
-            (intrinsics.cy + 0.5) * sy - 0.5)
+    return scale_pinhole(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width,
+                         intrinsics.height, (sx, sy))[:4]
 
 
 # ------------------------------------------------------------------------------ localisation
