@@ -104,12 +104,6 @@ class PoseGraph:
     def num_nodes(self) -> int:
         return int(self.poses.shape[0])
 
-    def add_edge(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray | None = None,
-                 is_loop: bool = False) -> Edge:
-        e = Edge(i, j, T_ij, np.eye(6) if information is None else information, is_loop)
-        self.edges.append(e)
-        return e
-
     def validate(self, tol: float = 1e-4) -> None:
         """Raise ValueError naming the first bad node or edge (shapes, indices, rigidity, finiteness)."""
         self.validated_edge_arrays(tol)
