@@ -92,6 +92,14 @@ def _scatter_kernel(means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=w
     out_colors[o] = colors[i]
 
 
+def gaussian_buffers(n: int, device):
+    """A ``Gaussians`` of ``n`` zeroed rows (no gradients): the fixed buffers ``FrustumCuller.write`` fills."""
+    from lsw.kernels.types import Gaussians  # noqa: PLC0415
+    return Gaussians(wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=wp.vec3, device=device),
+                     wp.zeros(n, dtype=wp.vec4, device=device), wp.zeros(n, dtype=float, device=device),
+                     wp.zeros(n, dtype=wp.vec3, device=device))
+
+
 class FrustumCuller:
     """Reusable scratch for ``count`` + ``write`` (flags and offsets grow with the number of Gaussians)."""
 

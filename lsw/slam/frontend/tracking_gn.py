@@ -86,17 +86,14 @@ class GaussNewtonTracker:
 
     # ---------------------------------------------------------------------------- buffers
     def _load_gaussians(self, gaussians, T_cw0) -> int:
-        from lsw.kernels import Gaussians  # noqa: PLC0415
+        from lsw.kernels.cull import gaussian_buffers  # noqa: PLC0415
         cfg, intr = self.cfg, self.intr
         kept = self.culler.count(gaussians, T_cw0, self.pinhole, intr.width, intr.height, cfg.cull_margin,
                                  cull=cfg.cull)
         need = _round_up(1.25 * kept, 1024)
         if self.g_cam is None or kept > self.n_cap or self.n_cap > 2 * need:
-            d = self.device
             self.n_cap = need
-            self.g_cam = Gaussians(wp.zeros(need, dtype=wp.vec3, device=d), wp.zeros(need, dtype=wp.vec3, device=d),
-                                   wp.zeros(need, dtype=wp.vec4, device=d), wp.zeros(need, dtype=float, device=d),
-                                   wp.zeros(need, dtype=wp.vec3, device=d))
+            self.g_cam = gaussian_buffers(need, self.device)
             self.generation += 1
         self.culler.write(gaussians, kept, self.g_cam)
         return kept

@@ -106,7 +106,7 @@ class TrackingStep:
         """Copy the frame and the camera-frame Gaussians (culled to the widened frustum of T_cw0 when
         ``tracking.cull``; lsw.kernels.cull) into the fixed buffers; reset δ, Adam and the bookkeeping.
         Returns True when the Gaussian buffers were reallocated (a captured graph is stale)."""
-        from lsw.kernels import Gaussians
+        from lsw.kernels.cull import gaussian_buffers
         intr, cfg = self.intr, self.cfg
         n = self.culler.count(gaussians, T_cw0, (intr.fx, intr.fy, intr.cx, intr.cy), intr.width, intr.height,
                               cfg.cull_margin, cull=cfg.cull)
@@ -114,11 +114,8 @@ class TrackingStep:
         need = _round_up(1.25 * n, 1024) if self.pad else n
         stale = n > self.n_cap or (self.n_cap > 2 * need if self.pad else n != self.n_cap)
         if self.g is None or stale:
-            d = self.device
             self.n_cap = need
-            self.g = Gaussians(wp.zeros(need, dtype=wp.vec3, device=d), wp.zeros(need, dtype=wp.vec3, device=d),
-                               wp.zeros(need, dtype=wp.vec4, device=d), wp.zeros(need, dtype=float, device=d),
-                               wp.zeros(need, dtype=wp.vec3, device=d))
+            self.g = gaussian_buffers(need, self.device)
             self.generation += 1
             grown = True
         self.n = n
