@@ -21,8 +21,9 @@ def add_parser(subparsers) -> None:
                               description="Run SLAM on DATASET_DIR and write trajectory, submaps, metrics and a plot.")
     p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", default=None,
                    help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder (not with --resume)")
-    p.add_argument("--config", default=None, help="preset name (tum, replica, scannet, scannetpp, synthetic, demo) "
-                   "or YAML file; default: chosen from the dataset kind")
+    p.add_argument("--config", default=None, help="preset name (tum, replica, scannet, scannetpp, synthetic: the fast "
+                   "front end; tum-paper, replica-paper, ...: the paper's settings; cpu; demo) or YAML file; "
+                   "default: chosen from the dataset kind")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default cpu; with --resume "
                    "the saved one)")
     p.add_argument("--out", default=None, help="output folder (must be empty unless --overwrite); required "
