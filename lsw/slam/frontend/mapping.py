@@ -68,7 +68,16 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
         candidates = rng.choice(candidates, size=n_samples, replace=False)
     pts = backproject(depth, intr, c2w, candidates)
     cols = rgb.reshape(-1, 3)[candidates].astype(np.float32)
-    tree = cKDTree(existing_means) if existing_means.shape[0] > 0 and pts.shape[0] > 0 else None
+    # only existing means within r of a new point can change a result (the min_distance test, or a scale
+    # below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within sqrt(3)·max_scale),
+    # so the tree holds those inside the new points' bounding box grown by r — the same results, a smaller tree
+    r = max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
+    near = existing_means
+    if existing_means.shape[0] > 0 and pts.shape[0] > 0:
+        lo, hi = pts.min(axis=0) - r, pts.max(axis=0) + r
+        inside = np.all((existing_means >= lo) & (existing_means <= hi), axis=1)
+        near = existing_means[inside]
+    tree = cKDTree(near) if near.shape[0] > 0 and pts.shape[0] > 0 else None
     if tree is not None:
         d, _ = tree.query(pts, k=1, distance_upper_bound=cfg.min_distance)
         keep = ~(d < cfg.min_distance)
@@ -81,13 +90,15 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
         scales = np.full(n, cfg.max_scale)
     else:
         # the k nearest of existing ∪ new (the point itself first, at 0): the k smallest of each set's k
-        # nearest — the same distances as one tree over the union, without rebuilding a tree of the submap
+        # nearest (missing ones +inf: beyond r, so the scale clips to max_scale either way)
         k = min(4, n_all)
         parts = [np.asarray(cKDTree(pts).query(pts, k=min(k, n))[0]).reshape(n, -1)]
         if tree is not None:
-            parts.append(np.asarray(tree.query(pts, k=min(k, existing_means.shape[0]))[0]).reshape(n, -1))
-        d = np.sort(np.concatenate(parts, axis=1), axis=1)[:, 1:k]      # drop the point itself
-        scales = np.sqrt(np.mean(d ** 2, axis=1))
+            parts.append(np.asarray(tree.query(pts, k=min(k, near.shape[0]))[0]).reshape(n, -1))
+        d = np.concatenate(parts + [np.full((n, k), np.inf)], axis=1)
+        d = np.sort(d, axis=1)[:, 1:k]      # drop the point itself
+        with np.errstate(invalid="ignore", over="ignore"):
+            scales = np.sqrt(np.mean(d ** 2, axis=1))
     scales = np.clip(scales, cfg.min_scale, cfg.max_scale)
     logit = math.log(cfg.opacity_init / (1.0 - cfg.opacity_init))
     return {
