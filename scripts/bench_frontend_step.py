@@ -80,20 +80,26 @@ def main(argv=None) -> int:
     def sync():
         wp.synchronize_device(device)
 
+    def time_tracking(tracker):
+        """Seconds of ``--repeat`` tracked frames (after one untimed frame: module loads, capture) and the
+        last result."""
+        tracker.track(g_true, rgb, depth, c2w_init)
+        sync()
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            res = tracker.track(g_true, rgb, depth, c2w_init)
+            sync()
+            times.append(time.perf_counter() - t0)
+        return times, res
+
     report = {"device": str(device), "device_name": getattr(device, "name", str(device)), "size": [w, h],
               "n": args.n, "track_iters": args.track_iters, "map_iters": args.map_iters,
               "keyframes": args.keyframes, "modes": {}}
     poses, params = {}, {}
     for mode in modes:
         tr = Tracker(cfg.tracking, intr, device, mode=mode)
-        tr.track(g_true, rgb, depth, c2w_init)            # first frame: module loads, capture
-        sync()
-        times = []
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            res = tr.track(g_true, rgb, depth, c2w_init)
-            sync()
-            times.append(time.perf_counter() - t0)
+        times, res = time_tracking(tr)
         poses[mode] = res.c2w
         err = invert_pose(c2w_true) @ res.c2w
         mp = Mapper(cfg.mapping, intr, device, seed=0, mode=mode)
@@ -113,14 +119,7 @@ def main(argv=None) -> int:
         params[mode] = g.numpy()
         # the same frame with the Gauss–Newton tracker (tracking.method: gn, its preset defaults)
         tr_gn = Tracker(cfg_gn.tracking, intr, device, mode=mode)
-        tr_gn.track(g_true, rgb, depth, c2w_init)
-        sync()
-        gtimes = []
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            res_gn = tr_gn.track(g_true, rgb, depth, c2w_init)
-            sync()
-            gtimes.append(time.perf_counter() - t0)
+        gtimes, res_gn = time_tracking(tr_gn)
         err_gn = invert_pose(c2w_true) @ res_gn.c2w
         report["modes"][mode] = {
             "gn_tracking_s_median": float(np.median(gtimes)), "gn_evaluations": int(res_gn.iterations),

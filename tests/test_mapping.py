@@ -11,6 +11,8 @@ from lsw.geometry import invert_pose, make_pose, so3_exp
 from lsw.io.types import Intrinsics
 from lsw.slam.frontend.mapping import Mapper, is_keyframe
 
+from helpers import tiny_capacity_at_begin
+
 _INTR = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
 
 
@@ -53,20 +55,6 @@ def _optimise(device, mapper, params, sub, iterations, perturb=0.1):
     return g.numpy(), loss
 
 
-def _tiny_capacity_at_begin(monkeypatch):
-    """Every StepHarness.begin sets a far too small fixed capacity: the next renders overflow."""
-    from lsw.slam.harness import StepHarness
-    begin = StepHarness.begin
-
-    def tiny_begin(self, count=0, key=None):
-        begin(self, count, key)
-        if self.fixed is not None:
-            self.fixed.set_capacity(16)
-            self.invalidate()
-
-    monkeypatch.setattr(StepHarness, "begin", tiny_begin)
-
-
 def test_mapping_harness_modes_match_eager_and_recover_from_overflow(device, rng, monkeypatch):
     """The same MappingStep through the harness: fixed capacity and captured (APIC on the CPU) update the
     Gaussians as the eager path does; a capacity overflow is detected at the next status read, the harness
@@ -90,7 +78,7 @@ def test_mapping_harness_modes_match_eager_and_recover_from_overflow(device, rng
     assert np.abs(ge["colors"] - np.clip(params["colors"] + 0.1, 0, 1)).max() > 1e-4   # the update did something
     # a far too small capacity: seen at the next status read, raised; the update goes on with it
     mc = runs["capacity"][2]
-    _tiny_capacity_at_begin(monkeypatch)
+    tiny_capacity_at_begin(monkeypatch)
     mc.CHECK_EVERY = 2
     g, loss = _optimise(device, mc, params, sub, 7)
     assert np.isfinite(loss) and mc.n_overflows == 1 and mc.harness.capacity >= mc._max_count > 16

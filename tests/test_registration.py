@@ -9,6 +9,8 @@ from lsw.config import RegistrationConfig
 from lsw.geometry import invert_pose, make_pose, rotation_angle_deg, se3_exp, so3_exp
 from lsw.slam.loop.registration.register import fuse_estimates, information_matrix, select_keyframe_pairs
 
+from helpers import tiny_capacity_at_begin
+
 
 def _perturb(T, rng, rot_sigma, trans_sigma):
     xi = np.concatenate([rng.normal(0, trans_sigma, 3), rng.normal(0, rot_sigma, 3)])
@@ -394,21 +396,6 @@ def test_registration_capacity_and_graph_modes_match_eager(device):
         assert res.success and np.linalg.norm(E[:3, 3]) < 0.01 and rotation_angle_deg(E[:3, :3]) < 0.5
 
 
-def _tiny_capacity_at_begin(monkeypatch):
-    """Every StepHarness.begin sets a far too small fixed capacity (16 intersections): the next renders
-    overflow; the capacity the harness raises after the overflow is kept until the next begin."""
-    from lsw.slam.harness import StepHarness
-    begin = StepHarness.begin
-
-    def tiny_begin(self, count=0, key=None):
-        begin(self, count, key)
-        if self.fixed is not None:
-            self.fixed.set_capacity(16)
-            self.invalidate()
-
-    monkeypatch.setattr(StepHarness, "begin", tiny_begin)
-
-
 def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, caplog):
     import logging
 
@@ -417,7 +404,7 @@ def test_registration_capacity_overflow_reruns_eagerly(device, monkeypatch, capl
     cfg = dict(iterations=20, check_every=10, method="adam")
     eager = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="eager", **cfg),
                              device=device)
-    _tiny_capacity_at_begin(monkeypatch)                   # far too small: every view overflows
+    tiny_capacity_at_begin(monkeypatch)                   # far too small: every view overflows
     with caplog.at_level(logging.INFO, logger="lsw.slam.loop.registration.register"):
         res = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity", **cfg),
                                device=device)
@@ -432,7 +419,7 @@ def test_gauss_newton_capacity_mode_matches_eager_and_survives_overflow(device, 
     P, Q, intr, T_PQ = _mode_pair(device)
     runs = {mode: register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode=mode), device=device)
             for mode in ("eager", "capacity")}
-    _tiny_capacity_at_begin(monkeypatch)
+    tiny_capacity_at_begin(monkeypatch)
     runs["overflow"] = register_submaps(P, Q, intr, RegistrationConfig.preset("synthetic", mode="capacity"),
                                         device=device)
     e = runs["eager"]

@@ -143,12 +143,8 @@ class Tracker:
         above the ratio the frame is reported as a tracking failure (``ok`` False, the initial pose).
         Costs one forward render per frame; needs a converged map (with very few mapping iterations the
         running level is 4–7 cm and the same jump gives ~3×, not reported)."""
-        out = self._render_depth(gaussians, T_cw)
-        a, d = out.alpha.numpy(), out.depth.numpy()
-        cov = (a > 0.5) & (depth > 0)
-        if int(cov.sum()) < 10:
-            return float("nan")
-        return float(np.median(np.abs(d[cov] / a[cov] - depth[cov])))
+        from lsw.slam.frontend.tracking_gn import median_depth_residual
+        return median_depth_residual(self._render_depth(gaussians, T_cw), depth)
 
     def _loss_of(self, out, rgb_wp, depth_wp, mask_wp) -> float:
         """Tracking loss (one host read) of a render output."""
@@ -200,18 +196,11 @@ class Tracker:
             best_loss = init_loss
         elif self.cfg.jump_residual_ratio > 0:
             resid = self._depth_residual(gaussians, T_best, depth)
-            level = float(np.median(self._residuals)) if self._residuals else None
-            if level is not None and resid > self.cfg.jump_residual_ratio * max(level, 1e-4):
-                log.warning("tracking: median depth residual %.3g m is %.1f× its running level %.3g m (sudden "
-                            "jump?); reporting a tracking failure", resid, resid / max(level, 1e-4), level)
+            if self._jumped(resid):
                 c2w, ok, best_loss = np.array(c2w_init, dtype=np.float64), False, init_loss
             elif np.isfinite(resid):
                 self._residuals = (self._residuals + [resid])[-10:]
-        # running level of the initial loss (what the next frame's init loss is compared to)
-        if np.isfinite(init_loss):
-            self._n_losses += 1
-            w = 1.0 / min(self._n_losses, 20)
-            self.running_loss = init_loss if self.running_loss is None else (1 - w) * self.running_loss + w * init_loss
+        self._update_running_loss(init_loss)
         return TrackResult(c2w=c2w, loss=float(best_loss), init_loss=float(init_loss), ok=ok,
                            reinitialised=reinit, iterations=self.cfg.iterations)
 
@@ -251,10 +240,7 @@ class Tracker:
                 self._residuals = (self._residuals + [resid])[-10:]
             if np.isfinite(res.loss):
                 self._final_losses = (self._final_losses + [res.loss])[-10:]
-        if np.isfinite(init_loss):
-            self._n_losses += 1
-            w = 1.0 / min(self._n_losses, 20)
-            self.running_loss = init_loss if self.running_loss is None else (1 - w) * self.running_loss + w * init_loss
+        self._update_running_loss(init_loss)
         return TrackResult(c2w=c2w, loss=float(loss), init_loss=float(init_loss), ok=ok, reinitialised=reinit,
                            iterations=res.evaluations)
 
@@ -274,12 +260,23 @@ class Tracker:
         if self.cfg.jump_residual_ratio <= 0:
             return float("nan"), False
         resid = self._gn.depth_residual()
+        return resid, self._jumped(resid)
+
+    def _jumped(self, resid: float) -> bool:
+        """The jump check: ``resid`` above ``jump_residual_ratio`` × the median of the last frames' (logged)."""
         level = float(np.median(self._residuals)) if self._residuals else None
         if level is not None and resid > self.cfg.jump_residual_ratio * max(level, 1e-4):
-            log.warning("tracking: median depth residual %.3g m is %.1fx its running level %.3g m (sudden jump?)",
-                        resid, resid / max(level, 1e-4), level)
-            return resid, True
-        return resid, False
+            log.warning("tracking: median depth residual %.3g m is %.1fx its running level %.3g m (sudden jump?); "
+                        "a tracking failure", resid, resid / max(level, 1e-4), level)
+            return True
+        return False
+
+    def _update_running_loss(self, init_loss: float) -> None:
+        """Running level of the initial loss (what the next frame's init loss is compared to)."""
+        if np.isfinite(init_loss):
+            self._n_losses += 1
+            w = 1.0 / min(self._n_losses, 20)
+            self.running_loss = init_loss if self.running_loss is None else (1 - w) * self.running_loss + w * init_loss
 
     def _optimise(self, gaussians, T_cw0, rgb_np, depth_np, mask_np):
         """Optimise δ (T_cw = exp(δ)·T_cw0) for ``iterations`` steps; (best T_cw, best loss, ok)."""

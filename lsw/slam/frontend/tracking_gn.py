@@ -53,6 +53,16 @@ class GNResult:
     exposure: np.ndarray     # (6,) a_rgb, b_rgb (zeros without gn_exposure)
 
 
+def median_depth_residual(out, depth: np.ndarray) -> float:
+    """Median |D̂/α − D| [m] of a render ``out`` against ``depth`` (same size) over pixels with valid depth
+    and α > 0.5 (NaN if < 10 such): the tracker's jump-check statistic."""
+    a, d = out.alpha.numpy(), out.depth.numpy()
+    cov = (a > 0.5) & (depth > 0)
+    if int(cov.sum()) < 10:
+        return float("nan")
+    return float(np.median(np.abs(d[cov] / a[cov] - depth[cov])))
+
+
 def _round_up(x: float, step: int) -> int:
     return int(np.ceil(max(x, 1.0) / step) * step)
 
@@ -102,10 +112,9 @@ class GaussNewtonTracker:
         """(step, harness) of a pyramid level, created on first use."""
         if factor not in self.steps:
             from lsw.kernels import Camera  # noqa: PLC0415
-            intr = self.intr
-            hw = (intr.height // factor, intr.width // factor) if factor > 1 else (intr.height, intr.width)
-            step = AlignStep(self.device, hw, self.weights, factor=factor)
-            step.camera_identity = Camera.from_intrinsics(intr, np.eye(4), scale=1.0 / factor)
+            cam = Camera.from_intrinsics(self.intr, np.eye(4), scale=1.0 / factor)
+            step = AlignStep(self.device, (cam.height, cam.width), self.weights, factor=factor)
+            step.camera_identity = cam
             self.steps[factor] = step
             self.harnesses[factor] = StepHarness(self.device, self.mode, name=f"tracking (level 1/{factor})",
                                                  status_to_host=True)
@@ -141,12 +150,8 @@ class GaussNewtonTracker:
         pixels with valid depth and α > 0.5 (NaN if < 10 such): the jump check of ``Tracker``."""
         step, depth = self._coarse
         delta = wp.array(np.asarray(self._final_delta, np.float32), dtype=float, device=self.device)
-        out = self.harnesses[self.factors[0]].eager(self.g_cam, step.camera_identity, pose_delta=delta)
-        a, d = out.alpha.numpy(), out.depth.numpy()
-        cov = (a > 0.5) & (depth > 0)
-        if int(cov.sum()) < 10:
-            return float("nan")
-        return float(np.median(np.abs(d[cov] / a[cov] - depth[cov])))
+        return median_depth_residual(self.harnesses[self.factors[0]].eager(self.g_cam, step.camera_identity,
+                                                                           pose_delta=delta), depth)
 
     # ------------------------------------------------------------------------------ track
     def track(self, gaussians, rgb: np.ndarray, depth: np.ndarray, T_cw0: np.ndarray) -> GNResult:
@@ -202,8 +207,8 @@ class GaussNewtonTracker:
                 evaluations += 1
             delta, expo = lm.delta, lm.expo
             loss = lm.cur[3]
-            st = h.status(synced=True) if h.fixed is not None else None
-            if st is not None and st.count > 0:
+            st = h.status(synced=True)          # count -1 in eager mode
+            if st.count > 0:
                 self.counts[f] = st.count
         if ok and cfg.gn_exposure:
             self.expo = expo

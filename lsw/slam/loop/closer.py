@@ -366,12 +366,7 @@ class LoopCloser:
         t1 = time.perf_counter()
         report.candidates = self.detect(submap.id)
         report.seconds["detect"] = time.perf_counter() - t1
-        t2 = time.perf_counter()
-        added = self._register_candidates(report.candidates)
-        report.seconds["register"] = time.perf_counter() - t2
-        if added:
-            self._run_pgo(report)
-        return self._finish_report(report)
+        return self._register_and_optimise(report)
 
     def finalize(self) -> LoopClosureReport:
         """Offline mode: detect over all pairs (each submap against the earlier ones), register, one
@@ -383,6 +378,10 @@ class LoopCloser:
         for s in self.submaps[1:]:
             report.candidates.extend(self.detect(s.id))
         report.seconds["detect"] = time.perf_counter() - t1
+        return self._register_and_optimise(report)
+
+    def _register_and_optimise(self, report: LoopClosureReport) -> LoopClosureReport:
+        """Register the report's candidates; if any loop edge was added, run PGO; finish the report."""
         t2 = time.perf_counter()
         added = self._register_candidates(report.candidates)
         report.seconds["register"] = time.perf_counter() - t2
