@@ -2,6 +2,9 @@
 preset enables it) and write the trajectory (TUM), submaps (3DGS PLY), metrics.json and a plot.
 
 Outputs in DIR: trajectory.txt, submaps/submap_NNN.ply, metrics.json, trajectory.png, config.yaml.
+While a run (or ``--resume``) writes DIR it holds DIR/.lsw-run.lock (lsw.io.run_lock: a second run on the
+same DIR is refused); every file is written atomically (lsw.io.atomic), so a full disk or a read-only DIR
+stops the run with one line and leaves the last checkpoint and the files already written intact.
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the interrupted run in RUN_DIR from its checkpoint.pkl (same dataset, "
                         "config and options) and write its outputs there")
+    add_viz_arguments(p)
     p.set_defaults(func=run)
 
     d = subparsers.add_parser("demo", help="generate the synthetic loop scene and run SLAM on it (< 5 min on CPU)",
@@ -50,6 +54,7 @@ def add_parser(subparsers) -> None:
     d.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     d.add_argument("--overwrite", action="store_true")
     d.add_argument("--no-progress", action="store_true")
+    add_viz_arguments(d)
     d.set_defaults(func=run_demo)
 
 
@@ -70,21 +75,64 @@ def _prepare_out(out, overwrite: bool) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
+    from lsw.io.run_lock import LOCK_NAME
+    if out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()) and not overwrite:
         raise ValueError(f"--out {out}: folder is not empty (pass --overwrite to write into it)")
     out.mkdir(parents=True, exist_ok=True)
     (out / "submaps").mkdir(exist_ok=True)
     return out
 
 
+def add_viz_arguments(p) -> None:
+    """--rrd / --viz / --viz-every (lsw.viz.rerun_log; the optional viz extra)."""
+    p.add_argument("--rrd", default=None, metavar="FILE", help="write a rerun recording of the run (input and "
+                   "rendered images, trajectories, map, scalars, loop closures; needs lsw[viz])")
+    p.add_argument("--viz", nargs="?", const="", default=None, metavar="URL|web",
+                   help="stream the run to a live rerun viewer: spawn one (without a display, or with 'web': "
+                        "serve the web viewer on port 9090, data on 9876), or connect to URL (needs lsw[viz])")
+    p.add_argument("--viz-every", type=int, default=1, metavar="N",
+                   help="with --rrd / --viz: log images, the render and the map every N-th frame (default 1)")
+
+
+def check_viz_arguments(args) -> bool:
+    """Whether --rrd / --viz were given; bad values or a missing viz extra: one-line errors before any work."""
+    if getattr(args, "rrd", None) is None and getattr(args, "viz", None) is None:
+        return False
+    if args.rrd is not None and args.viz is not None:
+        raise ValueError("--rrd and --viz: give one (a file, or a live viewer)")
+    if args.viz_every < 1:
+        raise ValueError(f"--viz-every must be >= 1, got {args.viz_every}")
+    if args.rrd is not None and not Path(args.rrd).resolve().parent.is_dir():
+        raise FileNotFoundError(f"--rrd {args.rrd}: folder {Path(args.rrd).resolve().parent} does not exist")
+    from lsw.viz import require
+    require("rerun", "--rrd" if args.rrd is not None else "--viz")
+    return True
+
+
+def make_viz_logger(args):
+    """The RerunLogger that --rrd / --viz ask for, or None."""
+    if not check_viz_arguments(args):
+        return None
+    from lsw.viz.rerun_log import RerunLogger
+    if args.rrd is not None:
+        return RerunLogger.to_file(args.rrd, every=args.viz_every)
+    logger = RerunLogger.live(args.viz or None, every=args.viz_every)
+    if logger.viewer_url:
+        web, grpc = logger.ports
+        print(f"lsw run: rerun web viewer at {logger.viewer_url} (on a remote machine forward both ports: "
+              f"ssh -N -L {web}:localhost:{web} -L {grpc}:localhost:{grpc} HOST)", file=sys.stderr)
+    return logger
+
+
 def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_every=0, resume=None,
-             run_info=None) -> tuple[object, dict]:
+             run_info=None, observers=()) -> tuple[object, dict]:
     """Run SLAM over ``dataset``; if ``out`` is a folder, write the outputs there. Returns (slam, metrics).
 
     Checkpoints (``lsw.slam.checkpoint``): with ``out``, the state is saved to ``out/checkpoint.pkl``
     every ``checkpoint_every`` frames and on Ctrl-C / SIGTERM (which stop after the current frame, write
     the partial outputs and raise ``RunInterrupted``); ``resume`` (a ``Checkpoint``) continues from one.
-    ``run_info`` (dataset path and options) is stored in the checkpoints for ``lsw run --resume``."""
+    ``run_info`` (dataset path and options) is stored in the checkpoints for ``lsw run --resume``;
+    ``observers``: SLAMObservers (lsw.slam.system) added to the SLAM, e.g. an lsw.viz RerunLogger."""
     import warp as wp
 
     from lsw.eval.run_outputs import ate_summary, collect_metrics, write_outputs
@@ -97,6 +145,8 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
         slam, where = resume.slam, resume_point(resume)
     else:
         slam, where = SLAM(cfg, dataset.intrinsics, device=device), {}
+    for obs in observers:
+        slam.add_observer(obs)
     gts = where.setdefault("gts", [])
     ckpt = RunCheckpointer(out, checkpoint_every or 0, run_info) if out is not None else None
     bar = None
@@ -171,6 +221,7 @@ def run(args) -> int:
     _quiet_warp()
     from lsw.config import load_config
     from lsw.io.datasets import open_dataset
+    check_viz_arguments(args)
     if args.resume is not None:
         return _resume(args)
     if args.dataset is None or args.out is None:
@@ -185,20 +236,24 @@ def run(args) -> int:
         raise FileNotFoundError(f"DATASET_DIR {args.dataset}: no such folder")
     ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames)
     cfg = load_config(args.config or default_preset(ds), overrides=args.overrides)
-    out = _prepare_out(args.out, args.overwrite)
-    device = args.device or "cpu"
-    info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
-            "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
-    return _run_and_report(ds, cfg, device, args, out, info, resume=None)
+    from lsw.io.run_lock import RunLock
+    with RunLock(args.out):        # one writer per --out (refused while another run writes it)
+        out = _prepare_out(args.out, args.overwrite)
+        device = args.device or "cpu"
+        info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
+                "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
+        return _run_and_report(ds, cfg, device, args, out, info, resume=None)
 
 
 def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:
     """run_slam + the summary; Ctrl-C / SIGTERM: exit code 130 / 143 with the state saved; out of memory:
     one line."""
     from lsw.slam import checkpoint
+    logger = make_viz_logger(args)
     try:
         _, m = run_slam(ds, cfg, device=device, progress=not args.no_progress, out=out,
-                        checkpoint_every=info["checkpoint_every"], resume=resume, run_info=info)
+                        checkpoint_every=info["checkpoint_every"], resume=resume, run_info=info,
+                        observers=[logger] if logger is not None else [])
     except checkpoint.RunInterrupted as exc:
         print(f"lsw run: {exc}; continue with: lsw run --resume {out}", file=sys.stderr)
         return exc.exit_code
@@ -206,6 +261,19 @@ def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:
         if not checkpoint.is_out_of_memory(exc):
             raise
         raise checkpoint.out_of_memory_error(exc, device, out / checkpoint.CHECKPOINT_NAME) from None
+    except OSError as exc:     # a full disk / read-only folder (lsw.io.atomic): say what can be resumed
+        from lsw.io.atomic import WRITE_ERRNOS
+        ck_path = out / checkpoint.CHECKPOINT_NAME
+        if exc.errno not in WRITE_ERRNOS or not ck_path.is_file():
+            raise
+        frames = checkpoint.checkpoint_info(ck_path)["frames"]
+        raise type(exc)(exc.errno, f"{exc.strerror}; the last checkpoint ({ck_path}, {frames} frames) is intact: "
+                                   f"once the folder is writable, continue with 'lsw run --resume {out}'") from None
+    finally:
+        if logger is not None:
+            logger.close()
+    if args.rrd is not None:
+        print(f"lsw run: rerun recording {args.rrd} (open with: rerun {args.rrd})", file=sys.stderr)
     print(f"lsw run: {ds.name} ({ds.kind}, preset {cfg.name}) -> {out}")
     print(format_metrics(m))
     return 0
@@ -221,16 +289,20 @@ def _resume(args) -> int:
     if given:
         raise ValueError(f"--resume continues with the saved dataset, config and options; do not pass "
                          f"{', '.join(given)}")
-    ck, ds = checkpoint.open_resume(args.resume, device=args.device)
-    info = dict(ck.extra["run"])
-    if args.checkpoint_every is not None:
-        if args.checkpoint_every < 0:
-            raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-        info["checkpoint_every"] = args.checkpoint_every
-    out = Path(args.resume)
-    print(f"lsw run: resuming {out} at frame {ck.extra['next_index']} of {len(ds)} "
-          f"({len(ck.slam.results)} frames done)", file=sys.stderr)
-    return _run_and_report(ds, ck.slam.cfg, ck.slam.device, args, out, info, resume=ck)
+    from lsw.io.run_lock import RunLock
+    if not Path(args.resume).is_dir():
+        raise FileNotFoundError(f"--resume {args.resume}: no such folder")
+    with RunLock(args.resume, create=False):     # not while another run (or resume) writes the folder
+        ck, ds = checkpoint.open_resume(args.resume, device=args.device)
+        info = dict(ck.extra["run"])
+        if args.checkpoint_every is not None:
+            if args.checkpoint_every < 0:
+                raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+            info["checkpoint_every"] = args.checkpoint_every
+        out = Path(args.resume)
+        print(f"lsw run: resuming {out} at frame {ck.extra['next_index']} of {len(ds)} "
+              f"({len(ck.slam.results)} frames done)", file=sys.stderr)
+        return _run_and_report(ds, ck.slam.cfg, ck.slam.device, args, out, info, resume=ck)
 
 
 def run_demo(args) -> int:
@@ -239,6 +311,7 @@ def run_demo(args) -> int:
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence
     cfg = load_config("demo", overrides=args.overrides)
+    check_viz_arguments(args)
     tmp = None
     if args.out is None:
         tmp = tempfile.TemporaryDirectory(prefix="lsw_demo_")
@@ -255,7 +328,13 @@ def run_demo(args) -> int:
     ds = open_dataset(scene)
     print(f"lsw demo: {len(ds)} frames {ds.intrinsics.width}x{ds.intrinsics.height}, running SLAM "
           f"(preset demo) on {args.device} ...", file=sys.stderr)
-    _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out)
+    logger = make_viz_logger(args)
+    try:
+        _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out,
+                        observers=[logger] if logger is not None else [])
+    finally:
+        if logger is not None:
+            logger.close()
     print(f"lsw demo: done in {time.perf_counter() - t0:.1f} s" + (f", outputs in {out}" if tmp is None else ""))
     print(format_metrics(m))
     if tmp is not None:

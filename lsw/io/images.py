@@ -2,15 +2,41 @@
 
 Every failure is a one-line error naming the file: FileNotFoundError for a missing file,
 ValueError for an empty, unreadable/corrupt file or an unexpected dtype / channel count.
+
+Files are untrusted: before anything is decoded, the size the header declares (PNG IHDR, JPEG SOFn,
+TIFF first IFD, OpenEXR ``dataWindow``; :func:`declared_size`) is checked against
+
+- ``MAX_IMAGE_PIXELS`` (``LSW_MAX_IMAGE_PIXELS`` in the environment, default 2^26 = 67 Mpixel, e.g.
+  8192 x 8192; also passed to OpenCV as ``OPENCV_IO_MAX_IMAGE_PIXELS`` unless that is set), and
+- what the file size can hold: a PNG cannot decode to more than ~1032 times its compressed bytes
+  (deflate's limit; ``_MAX_RATIO``), other formats are allowed 4096 times.
+
+So a 1 kB file declaring 100000 x 100000 pixels is refused, not handed to a decoder that allocates for
+it. Truncated PNG / JPEG files are refused (decoders fill them with grey silently), and OpenCV's own
+errors (``cv2.error``) become ValueErrors naming the file.
 """
 from __future__ import annotations
 
+import os
+import struct
 from pathlib import Path
 
 import numpy as np
 
+def _env_pixels(default: int = 1 << 26) -> int:
+    try:
+        value = int(os.environ.get("LSW_MAX_IMAGE_PIXELS", default))
+    except ValueError:
+        return default
+    return value if value > 0 else default
+
+
+MAX_IMAGE_PIXELS = _env_pixels()
+_MAX_RATIO = {"png": 1100, "jpeg": 4096, "tiff": 4096, "exr": 4096}
+
 
 def _cv2():
+    os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_IMAGE_PIXELS))
     import cv2
 
     return cv2
@@ -26,10 +52,117 @@ def _imread(path, flags) -> np.ndarray:
     # np.fromfile + imdecode: handles non-ASCII paths and never returns a partial image silently
     buf = np.fromfile(str(path), dtype=np.uint8)
     _check_complete(path, buf)
-    img = cv2.imdecode(buf, flags)
+    _check_declared_size(path, buf)
+    try:
+        img = cv2.imdecode(buf, flags)
+    except cv2.error as exc:
+        first = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
+        raise ValueError(f"{path}: cannot decode image ({first.strip()[:200]})") from None
     if img is None or img.size == 0:
         raise ValueError(f"{path}: cannot decode image (corrupt or unsupported format)")
     return img
+
+
+def declared_size(buf) -> tuple[str, int, int, int] | None:
+    """(format, width, height, decoded bytes per pixel) that the header of an encoded image declares
+    (PNG, JPEG, TIFF, OpenEXR), or None for another format or a header too short/corrupt to say."""
+    b = bytes(buf[:65536]) if not isinstance(buf, bytes) else buf[:65536]
+    try:
+        if b.startswith(b"\x89PNG\r\n\x1a\n") and b[12:16] == b"IHDR":
+            w, h, depth, ctype = struct.unpack(">IIBB", b[16:26])
+            channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(ctype, 4)
+            return "png", w, h, channels * max(1, depth // 8)
+        if b.startswith(b"\xff\xd8"):
+            return _jpeg_size(b)
+        if b[:4] in (b"II*\x00", b"MM\x00*"):
+            return _tiff_size(b)
+        if b.startswith(b"\x76\x2f\x31\x01"):
+            return _exr_size(b)
+    except struct.error:
+        return None
+    return None
+
+
+def _jpeg_size(b: bytes):
+    i = 2
+    while i + 9 < len(b):
+        if b[i] != 0xFF:               # garbage between segments: skip to the next marker, as libjpeg does
+            i = b.find(b"\xff", i)
+            if i < 0:
+                return None
+            continue
+        marker = b[i + 1]
+        if marker == 0xFF:             # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", b[i + 2:i + 4])
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            _, h, w, ncomp = struct.unpack(">BHHB", b[i + 4:i + 10])
+            return "jpeg", w, h, max(1, ncomp)
+        if marker == 0xDA or length < 2:   # start of scan before a frame header / corrupt
+            return None
+        i += 2 + length
+    return None
+
+
+def _tiff_size(b: bytes):
+    e = "<" if b[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(e + "I", b[4:8])
+    (n,) = struct.unpack(e + "H", b[ifd:ifd + 2])
+    tags = {}
+    for k in range(min(n, 512)):
+        tag, typ, count = struct.unpack(e + "HHI", b[ifd + 2 + 12 * k:ifd + 10 + 12 * k])
+        field = b[ifd + 10 + 12 * k:ifd + 14 + 12 * k]
+        if typ == 3:
+            tags[tag] = struct.unpack(e + "H", field[:2])[0]
+        elif typ == 4:
+            tags[tag] = struct.unpack(e + "I", field)[0]
+    if 256 not in tags or 257 not in tags:
+        return None
+    bits = tags.get(258, 8) if tags.get(277, 1) == 1 else 8     # several samples: the first offset is a pointer
+    return "tiff", tags[256], tags[257], max(1, tags.get(277, 1)) * max(1, bits // 8)
+
+
+def _exr_size(b: bytes):
+    i = 8
+    while i < len(b):
+        end = b.index(b"\0", i)
+        name = b[i:end]
+        if not name:
+            return None
+        tend = b.index(b"\0", end + 1)
+        typ = b[end + 1:tend]
+        (size,) = struct.unpack("<i", b[tend + 1:tend + 5])
+        value = b[tend + 5:tend + 5 + size]
+        if name == b"dataWindow" and typ == b"box2i" and size == 16:
+            x0, y0, x1, y1 = struct.unpack("<iiii", value)
+            return "exr", x1 - x0 + 1, y1 - y0 + 1, 4
+        if size < 0:
+            return None
+        i = tend + 5 + size
+    return None
+
+
+def _check_declared_size(path, buf: np.ndarray) -> None:
+    """Refuse a header that declares more pixels than MAX_IMAGE_PIXELS or than the file can hold."""
+    try:
+        info = declared_size(buf)
+    except ValueError:     # bytes.index: no terminator in an EXR header
+        info = None
+    if info is None:
+        return
+    fmt, w, h, bpp = info
+    if w <= 0 or h <= 0:
+        raise ValueError(f"{path}: {fmt.upper()} header declares an empty image ({w}x{h})")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{path}: {fmt.upper()} header declares {w}x{h} pixels, more than the limit of "
+                         f"{MAX_IMAGE_PIXELS} (set LSW_MAX_IMAGE_PIXELS to raise it)")
+    if w * h * bpp > _MAX_RATIO[fmt] * buf.size + 65536:
+        raise ValueError(f"{path}: {fmt.upper()} header declares {w}x{h} pixels ({w * h * bpp} bytes decoded) but "
+                         f"the file has only {buf.size} bytes (corrupt or truncated)")
 
 
 def _check_complete(path, buf: np.ndarray) -> None:

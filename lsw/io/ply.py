@@ -9,7 +9,8 @@ spherical harmonic), so a viewer's ``0.5 + C0 * f_dc`` gives back the colour.
 
 The reader checks the header (format, one vertex element, property types, the required
 properties) and that the vertex count fits the file size before allocating; extra float
-properties (``f_rest_*`` etc.) are ignored. Means, log scales, quaternions and opacity logits
+properties (``f_rest_*`` etc.) are ignored; a vertex with a NaN / inf in a required property is
+an error (ValueError naming the file and the first such vertex). Means, log scales, quaternions and opacity logits
 round-trip bit-exactly; colours too wherever float32 allows (see :func:`f_dc_to_rgb`).
 """
 from __future__ import annotations
@@ -139,6 +140,12 @@ def read_gaussians_ply(path) -> dict:
     def cols(keys):
         return np.stack([rec[k].astype(np.float32) for k in keys], axis=1)
 
+    finite = np.ones(n, dtype=bool)
+    for k in REQUIRED:
+        finite &= np.isfinite(rec[k])
+    if not finite.all():      # NaN / inf would render as garbage or poison an optimiser: never silently
+        raise ValueError(f"{path}: {int((~finite).sum())} of {n} vertices have non-finite values "
+                         f"(first: vertex {int(np.flatnonzero(~finite)[0])})")
     f_dc = cols(["f_dc_0", "f_dc_1", "f_dc_2"])
     return {
         "means": cols(["x", "y", "z"]),

@@ -29,8 +29,16 @@ the payload length and its SHA-256 before it unpickles anything, so a truncated 
 one-line ``ValueError``. Writes are atomic (temporary file in the same folder, fsync, ``os.replace``):
 a crash or kill during a save leaves the previous checkpoint intact.
 
-**Security**: a checkpoint is a Python pickle, and unpickling runs code chosen by whoever wrote the
-file. Only load checkpoints you wrote yourself (the SHA-256 guards against truncation, not tampering).
+**Security**: a checkpoint is data, not code. The payload is read by a restricted unpickler
+(``lsw.slam.checkpoint_unpickler.StateUnpickler``) that resolves only the (module, name) pairs in an explicit allow-list: the lsw
+state classes (``SLAM``, submaps, tracker, mapper, loop closer and their records, the config dataclasses),
+this module's array/device rebuilders, the two default loop-closure functions, NumPy's array, dtype and
+random-generator reconstructors and Warp's scalar/vector/matrix types. Anything else — ``builtins.eval`` /
+``exec`` / ``getattr``, ``os.system``, ``subprocess``, dotted names, any other module — is refused with a
+one-line ``ValueError`` before it is even imported, so a crafted ``__reduce__`` never runs. The magic,
+versions, length and SHA-256 of the payload are checked before any byte is unpickled (the SHA-256 guards
+against truncation and corruption; it is not a signature: the restriction is what makes a stranger's file
+safe to open).
 
 Determinism. On CPU the pipeline is deterministic: every random choice is drawn from seeded numpy
 Generators (mapping: ``run.seed``; loop detection/registration: ``loop.closure.seed``), set iteration is
@@ -38,17 +46,11 @@ over integers only, and Warp runs CPU kernels serially, so float atomics (``wp.a
 rasterizer adjoints and the loss reductions) accumulate in a fixed order. Two CPU runs with the same
 inputs and seed give bit-identical trajectories, and a run killed at frame k and resumed from its
 checkpoint gives the same trajectory bit for bit (``tests/test_determinism.py``, ``tests/test_checkpoint.py``).
-On CUDA the order in which threads' float ``wp.atomic_add``s land is not fixed, and float addition is
-not associative: the composite adjoints (``lsw/kernels/composite.py``, ``composite_staged.py``,
-``composite_pixel.py``: many pixels adding into one Gaussian's ``g_pix`` / ``g_conic_o`` / ``g_color``),
-the pose-gradient reduction (``project.py``: ``cam_grad``), the loss and SSIM sums (``losses.py``,
-``ssim.py``) and the exposure gradients of registration (``exposure.py``) differ in their last bits from
-run to run (relative ~1e-7 per sum). Those differences feed the Adam steps and the best-iteration choice of tracking, and grow
-through tracking → mapping → the next frame, so two GPU runs of the same sequence are not bit-identical
-(the forward render itself, the radix sort of the intersections and every host-side step are). The size
-of the GPU difference is measured by the lead (run the same sequence twice with ``--device cuda:0`` and
-compare the two ``trajectory.txt``); a GPU run resumed from a checkpoint is only as close to the
-uninterrupted run as two uninterrupted GPU runs are to each other.
+On CUDA, float ``wp.atomic_add``s (composite adjoints, pose / exposure gradients, loss and SSIM sums)
+land in no fixed order, so two GPU runs differ in their last bits and the differences grow through
+tracking and mapping (measured: up to 3.7 mm on a small scene, ``bench_results/determinism_h200.json``);
+``run.deterministic: true`` replaces them with order-independent reductions (``lsw.kernels.deterministic``)
+and makes repeated CUDA runs, and so a resumed one, bit-identical to each other.
 """
 from __future__ import annotations
 
@@ -67,6 +69,8 @@ from pathlib import Path
 
 import numpy as np
 import warp as wp
+
+from lsw.slam.checkpoint_unpickler import StateUnpickler, check_stream
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +143,11 @@ class _CheckpointPickler(pickle.Pickler):
                                     str(obj.device))
         if isinstance(obj, type):  # classes pickle by reference (never an instance check on a class)
             return NotImplemented
+        if isinstance(obj, np.ndarray) and type(obj) is np.ndarray and obj.dtype != object \
+                and not (obj.flags.c_contiguous or obj.flags.f_contiguous):
+            # as a contiguous copy: pickled through numpy's _frombuffer (sized by the bytes in the file), the
+            # only array reconstructor the restricted unpickler allows
+            return np.ascontiguousarray(obj).__reduce_ex__(pickle.HIGHEST_PROTOCOL)
         if isinstance(obj, self._caches):
             return _dropped_cache, ()
         if isinstance(obj, wp.Device):
@@ -155,35 +164,46 @@ class Checkpoint:
     header: dict = field(default_factory=dict)
 
 
+_HEADER_RESERVE = 4096     # bytes of the header line a save reserves (JSON padded with blanks, then "\n")
+
+
 def save_checkpoint(slam, path, extra: dict | None = None) -> Path:
     """Write the full state of ``slam`` (an ``lsw.slam.system.SLAM``) and ``extra`` (a picklable dict)
     to ``path`` atomically. Returns the Path. The state is only read (host copies of device arrays),
     so a save between two frames does not change the run. Raises ValueError if something in the
     state cannot be pickled (naming its type)."""
-    from lsw.io.atomic import atomic_open
+    from lsw.io.atomic import HashingWriter, atomic_open
 
     path = Path(path)
-    buf = io.BytesIO()
-    try:
-        _CheckpointPickler(buf).dump({"slam": slam, "extra": dict(extra or {})})
-    except (pickle.PicklingError, TypeError, AttributeError) as exc:
-        raise ValueError(f"checkpoint {path}: the SLAM state cannot be saved ({exc})") from None
-    payload = buf.getvalue()
-    header = {
-        "format": FORMAT_VERSION,
-        "lsw_version": _lsw_version(),
-        "frames": int(getattr(slam, "_n_frames", len(getattr(slam, "results", [])))),
-        "submaps": len(getattr(slam, "submaps", [])),
-        "device": str(getattr(slam, "device", "")),
-        "config": str(getattr(getattr(slam, "cfg", None), "name", "")),
-        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "payload_bytes": len(payload),
-        "payload_sha256": hashlib.sha256(payload).hexdigest(),
-    }
     with atomic_open(path, "wb") as f:
+        # the header (payload size and hash) precedes the payload: reserve its line, stream the pickle
+        # straight into the file (hashed on the way; no in-memory copy of the state, which glibc would keep
+        # in the heap after the first large saves), then fill the line in
         f.write(MAGIC)
-        f.write(json.dumps(header, sort_keys=True).encode("utf-8") + b"\n")
-        f.write(payload)
+        header_at = f.tell()
+        f.write(b" " * (_HEADER_RESERVE - 1) + b"\n")
+        out = HashingWriter(f)
+        try:
+            _CheckpointPickler(out).dump({"slam": slam, "extra": dict(extra or {})})
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            raise ValueError(f"checkpoint {path}: the SLAM state cannot be saved ({exc})") from None
+        header = {
+            "format": FORMAT_VERSION,
+            "lsw_version": _lsw_version(),
+            "frames": int(getattr(slam, "_n_frames", len(getattr(slam, "results", [])))),
+            "submaps": len(getattr(slam, "submaps", [])),
+            "device": str(getattr(slam, "device", "")),
+            "config": str(getattr(getattr(slam, "cfg", None), "name", "")),
+            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "payload_bytes": out.size,
+            "payload_sha256": out.sha256.hexdigest(),
+        }
+        line = json.dumps(header, sort_keys=True).encode("utf-8")
+        if len(line) >= _HEADER_RESERVE:
+            raise ValueError(f"checkpoint {path}: header of {len(line)} bytes does not fit its {_HEADER_RESERVE}")
+        f.seek(header_at)
+        f.write(line.ljust(_HEADER_RESERVE - 1) + b"\n")   # JSON allows the trailing blanks
+        f.seek(0, io.SEEK_END)
     return path
 
 
@@ -210,8 +230,11 @@ def _read(path) -> tuple[dict, bytes]:
             raise ValueError(f"checkpoint {path}: written by lsw {ver}, this is lsw {_lsw_version()} "
                              f"(checkpoints are only read by the version that wrote them)")
         n = header.get("payload_bytes")
-        if not isinstance(n, int) or n < 0:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise ValueError(f"checkpoint {path}: corrupt header (payload_bytes)")
+        have = path.stat().st_size - f.tell()
+        if have != n:       # checked before reading: a declared size never decides an allocation
+            raise ValueError(f"checkpoint {path}: truncated or padded (payload {have} bytes, header says {n})")
         payload = f.read(n + 1)
     if len(payload) != n:
         raise ValueError(f"checkpoint {path}: truncated or padded (payload {len(payload)} bytes, header says {n})")
@@ -230,19 +253,25 @@ def read_checkpoint(path, device=None) -> Checkpoint:
     """Load a checkpoint written by :func:`save_checkpoint`: the SLAM object (arrays on ``device``,
     default the device it was saved on), its ``extra`` dict and its header.
 
-    Only load checkpoints you wrote yourself: this unpickles the file (see the module docstring)."""
+    The payload is read by the restricted unpickler (see the module doc's Security paragraph): a file
+    that names any global outside the allow-list is refused with a ValueError before it runs."""
     header, payload = _read(path)
+    check_stream(payload, path)     # declared lengths against the bytes there, before any allocation
     _load_state.device = str(wp.get_device(device)) if device is not None else None
     try:
-        data = pickle.loads(payload)
+        data = StateUnpickler(io.BytesIO(payload), path).load()
     except ValueError as exc:
-        raise ValueError(f"checkpoint {path}: {exc}") from None
-    except Exception as exc:  # a class that moved/renamed since, ...
-        raise ValueError(f"checkpoint {path}: cannot be restored ({type(exc).__name__}: {exc})") from None
+        text = (str(exc).splitlines() or [""])[0][:300]
+        raise ValueError(text if text.startswith("checkpoint ") else f"checkpoint {path}: {text}") from None
+    except Exception as exc:  # a class that moved/renamed since, a corrupt pickle stream, ...
+        first = (str(exc).splitlines() or [""])[0][:200]
+        raise ValueError(f"checkpoint {path}: cannot be restored ({type(exc).__name__}: {first})") from None
     finally:
         _load_state.device = None
-    if not isinstance(data, dict) or "slam" not in data:
-        raise ValueError(f"checkpoint {path}: unexpected payload")
+    slam_type = type(data.get("slam")) if isinstance(data, dict) else None
+    if (getattr(slam_type, "__module__", None), getattr(slam_type, "__qualname__", None)) != ("lsw.slam.system", "SLAM") \
+            or not isinstance(data.get("extra", {}), dict):
+        raise ValueError(f"checkpoint {path}: unexpected payload (not the state of an lsw SLAM run)")
     slam = data["slam"]
     if device is not None:
         _retarget(slam, str(wp.get_device(device)))
@@ -250,7 +279,7 @@ def read_checkpoint(path, device=None) -> Checkpoint:
 
 
 def load_checkpoint(path, device=None):
-    """The ``SLAM`` saved in ``path`` (see :func:`read_checkpoint`; only load checkpoints you wrote)."""
+    """The ``SLAM`` saved in ``path`` (see :func:`read_checkpoint`)."""
     return read_checkpoint(path, device=device).slam
 
 
@@ -383,14 +412,35 @@ def open_resume(run_dir, device=None):
         with contextlib.suppress(OSError):
             stale.unlink()
     ck = read_checkpoint(path, device=device)
-    info = ck.extra.get("run") or {}
-    if "dataset" not in info or "next_index" not in ck.extra:
+    info = ck.extra.get("run")
+    if not isinstance(info, dict) or not isinstance(info.get("dataset"), str) or "next_index" not in ck.extra:
         raise ValueError(f"{path}: not a checkpoint of 'lsw run' (no dataset information)")
-    ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"))
+    _check_run_extra(path, ck.extra)
+    try:
+        ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"))
+    except (ValueError, OSError) as exc:
+        raise type(exc)(f"--resume {run_dir}: {exc}") from None
     if "dataset_len" in info and len(ds) != info["dataset_len"]:
         raise ValueError(f"--resume {run_dir}: dataset {info['dataset']} now has {len(ds)} frames, the run "
                          f"started with {info['dataset_len']}")
     return ck, ds
+
+
+def _check_run_extra(path, extra: dict) -> None:
+    """The types of what ``RunCheckpointer`` stores (a ValueError naming ``path`` otherwise)."""
+    info = extra["run"]
+
+    def count(v, lo, none=False):
+        return (v is None and none) or (isinstance(v, int) and not isinstance(v, bool) and v >= lo)
+    problems = [k for k, ok in (("run.stride", count(info.get("stride", 1), 1)),
+                                ("run.max_frames", count(info.get("max_frames"), 1, none=True)),
+                                ("run.dataset_len", count(info.get("dataset_len", 0), 0)),
+                                ("run.checkpoint_every", count(info.get("checkpoint_every", 0), 0)),
+                                ("next_index", count(extra.get("next_index"), 0)),
+                                ("gts", isinstance(extra.get("gts", []), list)),
+                                ("wall_s", isinstance(extra.get("wall_s", 0.0), (int, float)))) if not ok]
+    if problems:
+        raise ValueError(f"{path}: corrupt run information ({', '.join(problems)})")
 
 
 def is_out_of_memory(exc: BaseException) -> bool:

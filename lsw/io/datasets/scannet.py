@@ -38,7 +38,7 @@ class ScanNetDataset(RGBDDataset):
                 dropped.append(pose_path)
                 continue
             records.append(FrameRecord(p, root / "depth" / f"{p.stem}.png", float(int(p.stem))
-                                       if p.stem.isdigit() else float(len(records)), c2w, err))
+                                       if p.stem.isdecimal() else float(len(records)), c2w, err))
         if dropped:
             log.warning("%s: dropped %d frames with non-finite poses (first: %s)", root, len(dropped), dropped[0])
         if not records:

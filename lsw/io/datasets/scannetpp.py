@@ -27,15 +27,23 @@ from lsw.io.types import Intrinsics
 
 SCANNETPP_DEPTH_SCALE = 1000.0
 _P = np.diag([1.0, -1.0, -1.0, 1.0])
+_MAX_JSON_BYTES = 256 << 20   # the transforms of ~10^5 frames
 
 
 def _load_json(path):
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: file not found")
+    size = path.stat().st_size
+    if size > _MAX_JSON_BYTES:
+        raise ValueError(f"{path}: {size} bytes is too large for a ScanNet++ index (limit {_MAX_JSON_BYTES})")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid JSON (nested too deeply)") from None
+    except ValueError as e:   # e.g. an integer of more than 4300 digits
         raise ValueError(f"{path}: not valid JSON ({e})") from None
 
 
@@ -56,11 +64,15 @@ class ScanNetPPDataset(RGBDDataset):
             K = Intrinsics(meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"], meta["w"], meta["h"])
         except KeyError as e:
             raise ValueError(f"{tpath}: missing key {e}") from None
-        except ValueError as e:
-            raise ValueError(f"{tpath}: {e}") from None
+        except (ValueError, TypeError, OverflowError) as e:   # TypeError: a list / null / object for a number
+            raise ValueError(f"{tpath}: bad camera intrinsics ({e})") from None
         keys = {"train": ["frames"], "test": ["test_frames"], "all": ["frames", "test_frames"]}[split]
         lists_path = dslr / "train_test_lists.json"
         lists = _load_json(lists_path) if lists_path.is_file() else None
+        if lists is not None and not (isinstance(lists, dict) and all(
+                isinstance(lists.get(k, []), list) and all(isinstance(n, str) for n in lists.get(k, []))
+                for k in ("train", "test"))):
+            raise ValueError(f"{lists_path}: expected {{\"train\": [names], \"test\": [names]}}")
         records = []
         for key in keys:
             frames = meta.get(key, [])

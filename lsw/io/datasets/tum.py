@@ -84,13 +84,10 @@ def nearest(sorted_stamps: np.ndarray, t: float) -> tuple[int, float]:
 
 def load_intrinsics_yaml(path) -> tuple[Intrinsics, float | None]:
     """Read an intrinsics.yaml (safe_load) -> (Intrinsics, depth_scale or None); ValueError naming the file."""
-    import yaml
+    from lsw.config_support import read_yaml_file
 
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml_file(path)     # safe_load with size / nesting / alias bounds, errors naming the file
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping with keys {', '.join(_YAML_KEYS)}")
     missing = [k for k in _YAML_KEYS if k not in data]
