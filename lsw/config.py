@@ -46,7 +46,8 @@ class TrackingConfig:
     inlier_refresh_every: int = checked(0, NON_NEGATIVE)   # recompute the inlier mask every N iterations (0: only at init)
     reinit_loss_ratio: float = checked(50.0, POSITIVE)     # init loss > ratio × running average → RGB-D odometry re-init
     reinit_with_odometry: bool = True
-    first_pose_from_gt: bool = True    # first frame takes its ground-truth pose when it has one
+    first_pose_from_gt: bool = False   # True: the first frame takes its ground-truth pose (default: identity,
+                                       # no ground truth inside SLAM; evaluation aligns the trajectory)
     cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.frontend.tracking)
     jump_residual_ratio: float = checked(4.0, NON_NEGATIVE)  # lsw: failure if the median depth residual > ratio ×
                                                              # its running level (0: off)
@@ -259,6 +260,9 @@ class RunConfig:
     seed: int = checked(0, NON_NEGATIVE)
     save_ply: bool = True
     plot: bool = True
+    deterministic: bool = False   # CUDA: order-independent reductions instead of float atomics (loss sums, pose /
+                                  # exposure gradients, per-Gaussian gradients): repeatable runs, some speed
+                                  # cost (lsw.kernels.deterministic); no effect on the CPU (deterministic already)
 
 
 @dataclass

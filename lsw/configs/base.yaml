@@ -11,7 +11,7 @@ tracking:
   # M_a = α³ soft alpha mask: always applied by lsw.kernels.tracking_loss
   reinit_loss_ratio: 50.0  # re-initialise with RGB-D odometry when init loss > 50× running average
   reinit_with_odometry: true
-  first_pose_from_gt: true
+  first_pose_from_gt: false  # the first camera is the origin: no ground truth inside SLAM (ATE aligns rigidly)
   cuda_graph: true         # CUDA only: one tracking iteration captured as a CUDA graph and replayed (lsw option)
   jump_residual_ratio: 4.0  # lsw: report a tracking failure when the median depth residual > 4x its running level
   # Gauss-Newton tracking, frustum culling, failure recovery (lsw options)
@@ -79,3 +79,4 @@ run:
   seed: 0
   save_ply: true
   plot: true
+  deterministic: false     # CUDA: repeatable runs (ordered / fixed-point reductions, no float atomics); CPU: always

@@ -11,6 +11,7 @@ from __future__ import annotations
 import warp as wp
 
 from lsw.kernels.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, pixel_of
+from lsw.kernels.deterministic import fixed_add, fixed_value
 from lsw.kernels.types import RASTER_MODULE
 from lsw.kernels.warp_lanes import (lane_id, warp_all, warp_any, warp_bcast4, warp_bcast_int, warp_max, warp_sum3,
                                     warp_sum4, warp_width)
@@ -100,8 +101,11 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
                                     d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
                                     d_alpha: wp.array2d(dtype=float),
                                     g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
-                                    g_color: wp.array(dtype=wp.vec3)):
-    """As composite_adjoint_kernel, warp-staged (batches of 32 entries walked back to front)."""
+                                    g_color: wp.array(dtype=wp.vec3), det: int, fixed: wp.array(dtype=wp.int64),
+                                    flag: int):
+    """As composite_adjoint_kernel, warp-staged (batches of 32 entries walked back to front). ``det``
+    (lsw.kernels.deterministic): instead of float atomics into g_*, order-independent split fixed-point adds
+    into ``fixed`` (10 slots per Gaussian, flag word ``flag``), moved into g_* by fixed_to_grads_kernel."""
     tid = wp.tid()
     tile, u, v = pixel_of(tid, tiles_x)
     inside = u < width and v < height
@@ -177,7 +181,34 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
             acc_pix = warp_sum3(acc_pix)
             acc_c = warp_sum3(acc_c)
             if leader:
-                wp.atomic_add(g_conic_o, g, acc_co)
-                wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
-                wp.atomic_add(g_color, g, acc_c)
+                if det != 0:
+                    for q in range(4):
+                        fixed_add(fixed, 10 * g + q, flag, acc_co[q])
+                    for q in range(3):
+                        fixed_add(fixed, 10 * g + 4 + q, flag, acc_pix[q])
+                        fixed_add(fixed, 10 * g + 7 + q, flag, acc_c[q])
+                else:
+                    wp.atomic_add(g_conic_o, g, acc_co)
+                    wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
+                    wp.atomic_add(g_color, g, acc_c)
         top -= nb
+
+
+GRAD_SLOTS = 10   # fixed-point slots per Gaussian: conic_o (4), pix x, y, depth (3), colour (3)
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def fixed_to_grads_kernel(fixed: wp.array(dtype=wp.int64), flag: int, g_pix: wp.array(dtype=wp.vec4),
+                          g_conic_o: wp.array(dtype=wp.vec4), g_color: wp.array(dtype=wp.vec3)):
+    """g_* += the fixed-point sums of the deterministic adjoint (one thread per Gaussian); clears its slots
+    (the flag word is cleared by deterministic.clear_flag_kernel after this kernel)."""
+    g = wp.tid()
+    b = GRAD_SLOTS * g
+    g_conic_o[g] = g_conic_o[g] + wp.vec4(fixed_value(fixed, b, flag), fixed_value(fixed, b + 1, flag),
+                                          fixed_value(fixed, b + 2, flag), fixed_value(fixed, b + 3, flag))
+    g_pix[g] = g_pix[g] + wp.vec4(fixed_value(fixed, b + 4, flag), fixed_value(fixed, b + 5, flag), 0.0,
+                                  fixed_value(fixed, b + 6, flag))
+    g_color[g] = g_color[g] + wp.vec3(fixed_value(fixed, b + 7, flag), fixed_value(fixed, b + 8, flag),
+                                      fixed_value(fixed, b + 9, flag))
+    for k in range(2 * GRAD_SLOTS):
+        fixed[2 * b + k] = wp.int64(0)

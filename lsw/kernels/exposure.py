@@ -9,11 +9,14 @@ so ``params = 0`` is the identity and the gain ``exp(a_c)`` stays positive. ``ap
 recorded on the active ``wp.Tape`` with a hand-written adjoint (``tape.record_func``): the per-pixel
 part of the backward pass is one thread per pixel, and the 6 parameter gradients are reduced by a
 fixed number of grid-stride threads that each issue only 6 atomic adds (an automatic adjoint would
-issue 6 same-address atomics per pixel, which serialise on a GPU).
+issue 6 same-address atomics per pixel, which serialise on a GPU); with ``lsw.kernels.deterministic`` on,
+each thread writes its 6 partial sums to its own slot and a second kernel adds them in thread order.
 """
 from __future__ import annotations
 
 import warp as wp
+
+from lsw.kernels.deterministic import deterministic, ordered_sum_kernel
 
 # Threads of the parameter-gradient reduction; each sums a strided subset of the pixels.
 _REDUCE_THREADS = 1024
@@ -40,8 +43,8 @@ def _exposure_backward_color(params: wp.array(dtype=float), adj_out: wp.array2d(
 
 @wp.kernel
 def _exposure_backward_params(color: wp.array2d(dtype=wp.vec3), params: wp.array(dtype=float),
-                              adj_out: wp.array2d(dtype=wp.vec3), n_threads: int,
-                              adj_params: wp.array(dtype=float)):
+                              adj_out: wp.array2d(dtype=wp.vec3), n_threads: int, ordered: int,
+                              partials: wp.array(dtype=float), adj_params: wp.array(dtype=float)):
     t = wp.tid()
     h = color.shape[0]
     w = color.shape[1]
@@ -57,12 +60,29 @@ def _exposure_backward_params(color: wp.array2d(dtype=wp.vec3), params: wp.array
         sa = sa + wp.cw_mul(g, c)
         sb = sb + g
         k += n_threads
-    wp.atomic_add(adj_params, 0, wp.exp(params[0]) * sa[0])
-    wp.atomic_add(adj_params, 1, wp.exp(params[1]) * sa[1])
-    wp.atomic_add(adj_params, 2, wp.exp(params[2]) * sa[2])
-    wp.atomic_add(adj_params, 3, sb[0])
-    wp.atomic_add(adj_params, 4, sb[1])
-    wp.atomic_add(adj_params, 5, sb[2])
+    if ordered != 0:     # this thread's slot; ordered_sum_kernel adds the slots in thread order
+        partials[6 * t + 0] = wp.exp(params[0]) * sa[0]
+        partials[6 * t + 1] = wp.exp(params[1]) * sa[1]
+        partials[6 * t + 2] = wp.exp(params[2]) * sa[2]
+        partials[6 * t + 3] = sb[0]
+        partials[6 * t + 4] = sb[1]
+        partials[6 * t + 5] = sb[2]
+    else:
+        wp.atomic_add(adj_params, 0, wp.exp(params[0]) * sa[0])
+        wp.atomic_add(adj_params, 1, wp.exp(params[1]) * sa[1])
+        wp.atomic_add(adj_params, 2, wp.exp(params[2]) * sa[2])
+        wp.atomic_add(adj_params, 3, sb[0])
+        wp.atomic_add(adj_params, 4, sb[1])
+        wp.atomic_add(adj_params, 5, sb[2])
+
+
+def _partials(params: wp.array, n_threads: int) -> wp.array:
+    """Per-thread slots of the ordered parameter-gradient reduction, kept on ``params`` (capturable once made)."""
+    buf = getattr(params, "_lsw_exposure_partials", None)
+    if buf is None or buf.shape[0] < 6 * n_threads:
+        buf = wp.zeros(6 * n_threads, dtype=float, device=params.device)
+        params._lsw_exposure_partials = buf
+    return buf
 
 
 def _check_image(a, name: str):
@@ -103,9 +123,14 @@ def apply_exposure(color: wp.array, params: wp.array, out: wp.array | None = Non
                           outputs=[color.grad], device=color.device)
             if params.requires_grad:
                 n_threads = min(_REDUCE_THREADS, color.shape[0] * color.shape[1])
+                ordered = int(deterministic(color.device))
+                partials = _partials(params, n_threads) if ordered else params.grad
                 wp.launch(_exposure_backward_params, dim=n_threads,
-                          inputs=[color, params, out.grad, n_threads], outputs=[params.grad],
+                          inputs=[color, params, out.grad, n_threads, ordered, partials], outputs=[params.grad],
                           device=color.device)
+                if ordered:
+                    wp.launch(ordered_sum_kernel, dim=6, inputs=[partials, n_threads, 6], outputs=[params.grad],
+                              device=color.device)
 
         tape.record_func(backward, [a for a in (color, params, out) if a.requires_grad])
     return out

@@ -10,13 +10,16 @@ then *accumulates* into ``.grad`` of the prediction-side arrays that have ``requ
 The inputs must keep their values until ``tape.backward()`` has run (the adjoints re-read them).
 
 Reduction: forward kernels run one thread per (strip of ``_ROWS`` rows, column) and issue one
-atomic add per thread, which keeps the atomic traffic on a single address small on CUDA.
+atomic add per thread, which keeps the atomic traffic on a single address small on CUDA; with
+``lsw.kernels.deterministic`` on, that add is an order-independent fixed-point one (same value every run).
 The derivative of ``|x|`` at ``x = 0`` is taken as 0 (as PyTorch does).
 """
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
+
+from lsw.kernels.deterministic import add_scalar, finish_scalar, scalar_sink
 
 # All adjoints in this module are hand-written: no auto-adjoint code needs compiling.
 wp.set_module_options({"enable_backward": False})
@@ -129,7 +132,7 @@ def _pix_weight(weight: wp.array2d(dtype=float), use_weight: int, i: int, j: int
 @wp.kernel
 def _l1_rgb_fwd(pred: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec3),
                 weight: wp.array2d(dtype=float), use_weight: int, scale: float, rows: int,
-                out: wp.array(dtype=float)):
+                det: int, fixed: wp.array(dtype=wp.int64), out: wp.array(dtype=float)):
     s, j = wp.tid()
     h = pred.shape[0]
     acc = float(0.0)
@@ -137,7 +140,7 @@ def _l1_rgb_fwd(pred: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec
         i = s * rows + r
         if i < h:
             acc += _pix_weight(weight, use_weight, i, j) * _abs3(pred[i, j] - target[i, j])
-    wp.atomic_add(out, 0, scale * acc)
+    add_scalar(out, det, fixed, scale * acc)
 
 
 @wp.kernel
@@ -161,8 +164,10 @@ def _launch_l1(fwd, bwd, dtype, pred, target, out, weight, scale):
     w_arr = weight if weight is not None else dummy(dev)
     use_w = int(weight is not None)
     h, w = pred.shape
-    wp.launch(fwd, dim=(_strips(h), w), inputs=[pred, target, w_arr, use_w, scale, _ROWS],
+    det, fixed = scalar_sink(out)
+    wp.launch(fwd, dim=(_strips(h), w), inputs=[pred, target, w_arr, use_w, scale, _ROWS, det, fixed],
               outputs=[out], device=dev, record_tape=False)
+    finish_scalar(det, fixed, out)
     if wants_grad(out) and _has_grad(pred):
         def backward():
             wp.launch(bwd, dim=(h, w), inputs=[pred, target, w_arr, use_w, scale, out.grad],
@@ -185,7 +190,7 @@ def l1_rgb(pred, target, out, weight=None, scale: float = 1.0):
 @wp.kernel
 def _l1_depth_fwd(pred: wp.array2d(dtype=float), target: wp.array2d(dtype=float),
                   weight: wp.array2d(dtype=float), use_weight: int, scale: float, rows: int,
-                  out: wp.array(dtype=float)):
+                  det: int, fixed: wp.array(dtype=wp.int64), out: wp.array(dtype=float)):
     s, j = wp.tid()
     h = pred.shape[0]
     acc = float(0.0)
@@ -195,7 +200,7 @@ def _l1_depth_fwd(pred: wp.array2d(dtype=float), target: wp.array2d(dtype=float)
             t = target[i, j]
             if t > 0.0:
                 acc += _pix_weight(weight, use_weight, i, j) * wp.abs(pred[i, j] - t)
-    wp.atomic_add(out, 0, scale * acc)
+    add_scalar(out, det, fixed, scale * acc)
 
 
 @wp.kernel
@@ -225,7 +230,8 @@ def l1_depth(pred, target, out, weight=None, scale: float = 1.0):
 def _track_fwd(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
                alpha: wp.array2d(dtype=float), rgb: wp.array2d(dtype=wp.vec3),
                depth_obs: wp.array2d(dtype=float), mask: wp.array2d(dtype=float), use_mask: int,
-               lambda_c: float, scale: float, rows: int, out: wp.array(dtype=float)):
+               lambda_c: float, scale: float, rows: int,
+               det: int, fixed: wp.array(dtype=wp.int64), out: wp.array(dtype=float)):
     s, j = wp.tid()
     h = color.shape[0]
     acc = float(0.0)
@@ -237,7 +243,7 @@ def _track_fwd(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
                 a = alpha[i, j]
                 res = lambda_c * _abs3(color[i, j] - rgb[i, j]) + (1.0 - lambda_c) * wp.abs(depth[i, j] - d)
                 acc += _pix_weight(mask, use_mask, i, j) * a * a * a * res
-    wp.atomic_add(out, 0, scale * acc)
+    add_scalar(out, det, fixed, scale * acc)
 
 
 @wp.kernel
@@ -292,9 +298,11 @@ def tracking_loss(render_out, rgb, depth, inlier_mask, lambda_c: float, out, sca
     m_arr = inlier_mask if inlier_mask is not None else dummy(dev)
     use_m = int(inlier_mask is not None)
     h, w = shp
+    det, fixed = scalar_sink(out)
     wp.launch(_track_fwd, dim=(_strips(h), w),
-              inputs=[color, rdepth, alpha, rgb, depth, m_arr, use_m, lambda_c, scale, _ROWS],
+              inputs=[color, rdepth, alpha, rgb, depth, m_arr, use_m, lambda_c, scale, _ROWS, det, fixed],
               outputs=[out], device=dev, record_tape=False)
+    finish_scalar(det, fixed, out)
     targets = [a for a in (color, rdepth, alpha) if _has_grad(a)]
     if wants_grad(out) and targets:
         def backward():
@@ -314,7 +322,7 @@ def tracking_loss(render_out, rgb, depth, inlier_mask, lambda_c: float, out, sca
 # ----------------------------------------------------------------------------------------------
 @wp.kernel
 def _iso_fwd(log_scales: wp.array(dtype=wp.vec3), factor: float, chunk: int,
-             out: wp.array(dtype=float)):
+             det: int, fixed: wp.array(dtype=wp.int64), out: wp.array(dtype=float)):
     t = wp.tid()
     n = log_scales.shape[0]
     acc = float(0.0)
@@ -325,7 +333,7 @@ def _iso_fwd(log_scales: wp.array(dtype=wp.vec3), factor: float, chunk: int,
             s = wp.vec3(wp.exp(l[0]), wp.exp(l[1]), wp.exp(l[2]))
             m = (s[0] + s[1] + s[2]) / 3.0
             acc += wp.abs(s[0] - m) + wp.abs(s[1] - m) + wp.abs(s[2] - m)
-    wp.atomic_add(out, 0, factor * acc)
+    add_scalar(out, det, fixed, factor * acc)
 
 
 @wp.kernel
@@ -360,9 +368,11 @@ def isotropic_reg(log_scales, out, scale: float = 1.0):
         return
     dev = log_scales.device
     factor = scale / k
+    det, fixed = scalar_sink(out)
     wp.launch(_iso_fwd, dim=(k + _ISO_CHUNK - 1) // _ISO_CHUNK,
-              inputs=[log_scales, factor, _ISO_CHUNK], outputs=[out], device=dev,
+              inputs=[log_scales, factor, _ISO_CHUNK, det, fixed], outputs=[out], device=dev,
               record_tape=False)
+    finish_scalar(det, fixed, out)
     if wants_grad(out) and _has_grad(log_scales):
         def backward():
             wp.launch(_iso_bwd, dim=k, inputs=[log_scales, factor, out.grad],

@@ -316,9 +316,11 @@ POSE_CHUNK = 256   # Gaussians summed per thread of pose_reduce_kernel
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
 def pose_reduce_kernel(pose_partial: wp.array(dtype=float), touched: wp.array(dtype=int), n: int,
-                       cam_grad: wp.array(dtype=float)):
+                       ordered: int, chunk_sums: wp.array(dtype=float), cam_grad: wp.array(dtype=float)):
     """cam_grad[k] += Σ_i pose_partial[12 i + k] over visible Gaussians: one thread per (chunk, k), so the
-    same-address atomics are n/POSE_CHUNK per component instead of n."""
+    same-address atomics are n/POSE_CHUNK per component instead of n. ``ordered`` (lsw.kernels.deterministic):
+    no atomics, the chunk's sum goes to chunk_sums[12 chunk + k] and ``ordered_sum_kernel`` adds the chunks in
+    order (the same bits every run)."""
     t = wp.tid()
     k = t % 12
     chunk = t / 12
@@ -328,4 +330,7 @@ def pose_reduce_kernel(pose_partial: wp.array(dtype=float), touched: wp.array(dt
     for i in range(i0, i1):
         if touched[i] > 0:
             acc += pose_partial[12 * i + k]
-    wp.atomic_add(cam_grad, k, acc)
+    if ordered != 0:
+        chunk_sums[t] = acc
+    else:
+        wp.atomic_add(cam_grad, k, acc)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lsw.kernels import binning, composite, composite_pixel, composite_staged, project
+from lsw.kernels import binning, composite, composite_pixel, composite_staged, deterministic, project
 from lsw.kernels.launch import MAX_CPU_PARTS, Launcher, active_tape, capturing, part_dim, run_parts
 from lsw.kernels.types import Camera, Gaussians
 
@@ -121,6 +121,10 @@ class Renderer:
                     if staged else (composite_pixel.composite_kernel, composite_pixel.composite_adjoint_kernel))
         self._launch_composite = Launcher(fwd, d, block_dim=tile_block)
         self._launch_composite_adj = Launcher(adj, d, block_dim=tile_block)
+        self._staged = bool(staged)
+        self._launch_staged_adj = self._launch_composite_adj if staged else None   # deterministic mode's adjoint
+        self._fixed = None   # split fixed-point gradient sums of the deterministic adjoint (lsw.kernels.deterministic)
+        self._chunk_sums = None   # per-chunk pose-gradient sums of the deterministic pose reduction
         # tile-major path: on the CPU the tiles are split over a few host threads (Warp runs one CPU kernel
         # on one thread and releases the GIL while it runs); part k takes tiles k, k + parts, ...
         self._max_parts = max(1, min(_MAX_CPU_PARTS, os.cpu_count() or 1)) if d.is_cpu and self.tile_major else 1
@@ -338,11 +342,18 @@ class Renderer:
         return self._check_status(self._status_host.numpy())
 
     # ------------------------------------------------------------------------------------ backward
+    def _g_dummy(self) -> wp.array:
+        """Stand-in fixed-point array of the staged adjoint when the deterministic mode is off."""
+        if getattr(self, "_fixed_dummy", None) is None:
+            self._fixed_dummy = wp.zeros(1, dtype=wp.int64, device=self.device)
+        return self._fixed_dummy
+
     def _backward(self, ctx):
         """Adjoint of the last forward: reads color/depth/alpha .grad, adds into the parameters' .grad."""
         n, g, camera = ctx["n"], ctx["g"], ctx["camera"]
         d = self.device
         h, w = camera.height, camera.width
+        det = deterministic.deterministic(d)     # CUDA launches (the CPU's tile-major adjoint is in a fixed order)
         if n > 0 and ctx["count"] > 0:
             # g_pix / g_conic_o / g_color are zero here: the projection adjoint consumes (and clears) them
             n_tiles = self._tiles_x * self._tiles_y
@@ -350,7 +361,7 @@ class Renderer:
                       self._depth.grad, self._alpha.grad]
             outs = [self._g_pix, self._g_conic_o, self._g_color]
             lists = [self._ranges, self._values, self._pix, self._conic_o, g.colors]
-            if self.tile_major:
+            if self.tile_major and not det:
                 parts = self._parts(n_tiles)
                 scratch = [self._state, self._grad_in]
                 part_outs = [outs] + self._g_parts[:parts - 1]
@@ -359,6 +370,24 @@ class Renderer:
                     for k in range(parts)])
                 for extra in part_outs[1:]:
                     self._launch_accumulate(n, outs + extra)
+            elif det:
+                # order-independent per-Gaussian sums (the staged kernel, whatever ``staged`` says: the same
+                # per-pixel results), then moved into g_* by one thread per Gaussian
+                slots = composite_staged.GRAD_SLOTS * self._cap_n
+                if self._fixed is None or self._fixed.shape[0] != 2 * slots + 1:
+                    self._fixed = wp.zeros(2 * slots + 1, dtype=wp.int64, device=d)
+                if self._launch_staged_adj is None:
+                    self._launch_staged_adj = Launcher(composite_staged.composite_staged_adjoint_kernel, d,
+                                                       block_dim=composite.TILE_PIXELS)
+                self._launch_staged_adj(n_tiles * composite.TILE_PIXELS,
+                                        lists + common + outs + [1, self._fixed, 2 * slots])
+                wp.launch(composite_staged.fixed_to_grads_kernel, dim=n, inputs=[self._fixed, 2 * slots] + outs,
+                          device=d, record_tape=False)
+                wp.launch(deterministic.clear_flag_kernel, dim=1, inputs=[self._fixed, 2 * slots], device=d,
+                          record_tape=False)
+            elif self._staged:
+                self._launch_composite_adj(n_tiles * composite.TILE_PIXELS,
+                                           lists + common + outs + [0, self._g_dummy(), 0])
             else:
                 self._launch_composite_adj(n_tiles * composite.TILE_PIXELS, lists + common + outs)
             flags = 0
@@ -383,8 +412,17 @@ class Renderer:
                                      + [self._pose_partial if ctx["pose_grad"] else self._cam.grad])
             if ctx["pose_grad"]:
                 n_chunks = (n + project.POSE_CHUNK - 1) // project.POSE_CHUNK
+                ordered = deterministic.deterministic(d)
+                if ordered and (self._chunk_sums is None or self._chunk_sums.shape[0] < 12 * n_chunks):
+                    self._chunk_sums = wp.zeros(12 * ((self._cap_n + project.POSE_CHUNK - 1) // project.POSE_CHUNK),
+                                                dtype=float, device=d)
+                sums = self._chunk_sums if ordered else self._cam.grad
                 wp.launch(project.pose_reduce_kernel, dim=12 * n_chunks,
-                          inputs=[self._pose_partial, self._touched, n, self._cam.grad], device=d, record_tape=False)
+                          inputs=[self._pose_partial, self._touched, n, int(ordered), sums, self._cam.grad],
+                          device=d, record_tape=False)
+                if ordered:
+                    wp.launch(deterministic.ordered_sum_kernel, dim=12, inputs=[sums, n_chunks, 12],
+                              outputs=[self._cam.grad], device=d, record_tape=False)
                 delta = ctx["delta"]
                 wp.launch(project.pose_kernel, dim=1, inputs=[delta, ctx["R0"], ctx["t0"], self._cam, self._status],
                           adj_inputs=[delta.grad, wp.mat33d(), wp.vec3d(), self._cam.grad, None], adjoint=True,

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from lsw.kernels.deterministic import add_scalar, finish_scalar, scalar_sink
 from lsw.kernels.losses import (_ROWS, _has_grad, active_tape, check_image, check_out,
                                 check_scalar, dummy, wants_grad)
 
@@ -136,8 +137,9 @@ def _ssim_v_sum(hx: wp.array2d(dtype=wp.vec3), hy: wp.array2d(dtype=wp.vec3),
                 hxx: wp.array2d(dtype=wp.vec3), hyy: wp.array2d(dtype=wp.vec3),
                 hxy: wp.array2d(dtype=wp.vec3), win: wp.array(dtype=float),
                 mask: wp.array2d(dtype=float), use_mask: int, factor: float, rows: int,
-                out: wp.array(dtype=float)):
-    """Vertical pass, SSIM map and its masked sum Σ m·Σ_c(1 − S), times factor, into out."""
+                det: int, fixed: wp.array(dtype=wp.int64), out: wp.array(dtype=float)):
+    """Vertical pass, SSIM map and its masked sum Σ m·Σ_c(1 − S), times factor, into out (a float atomic,
+    or with ``det`` the order-independent fixed-point add of lsw.kernels.deterministic)."""
     s, j = wp.tid()
     h = hx.shape[0]
     acc = float(0.0)
@@ -156,7 +158,7 @@ def _ssim_v_sum(hx: wp.array2d(dtype=wp.vec3), hy: wp.array2d(dtype=wp.vec3),
             for c in range(3):
                 val += 1.0 - _ssim_c(mx[c], my[c], exx[c], eyy[c], exy[c])
             acc += m * val
-    wp.atomic_add(out, 0, factor * acc)
+    add_scalar(out, det, fixed, factor * acc)
 
 
 @wp.kernel
@@ -258,9 +260,11 @@ def _forward(pred, target, mask, factor: float, out, sc: _Scratch, win):
     m_arr = mask if mask is not None else dummy(dev)
     wp.launch(_stats_h, dim=(h, w), inputs=[pred, target, win], outputs=sc.h5, device=dev,
               record_tape=False)
+    det, fixed = scalar_sink(out)
     wp.launch(_ssim_v_sum, dim=((h + _ROWS - 1) // _ROWS, w),
-              inputs=[*sc.h5, win, m_arr, int(mask is not None), factor, _ROWS], outputs=[out],
+              inputs=[*sc.h5, win, m_arr, int(mask is not None), factor, _ROWS, det, fixed], outputs=[out],
               device=dev, record_tape=False)
+    finish_scalar(det, fixed, out)
 
 
 def ssim_loss(pred, target, out, scale: float = 1.0, mask=None):

@@ -5,6 +5,7 @@
         result = slam.step(frame)          # FrameResult: pose, flags, timings
     timestamps, c2w = slam.trajectory()    # (N,), (N,4,4) world poses (loop corrections applied)
     slam.submaps                           # list[Submap]; the last one is active (on the device)
+    SLAM(config, intrinsics, observers=[obs])   # obs.on_frame / on_loop_closure / on_finish (SLAMObserver)
 
 Per frame (``step``):
  1. first frame: pose = ground truth (if given and ``tracking.first_pose_from_gt``) or identity;
@@ -25,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from lsw.geometry import project_to_so3
+from lsw.kernels.deterministic import set_deterministic
 from lsw.slam.checkpoint import RunInterrupted
 from lsw.slam.frontend.mapping import Mapper, is_keyframe
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
@@ -54,11 +56,33 @@ class FrameResult:
     loop_report: object = None  # what LoopCloser.on_submap_finished returned, if it ran
 
 
+class SLAMObserver:
+    """What a SLAM tells its observers (``SLAM(..., observers=[obs])``, ``slam.add_observer(obs)``), e.g. a
+    logger (lsw.viz.rerun_log.RerunLogger). Every method is optional: an observer defines the ones it
+    needs; a plain callable is taken as ``on_frame``. Observers run synchronously inside the frame loop
+    (the active submap's device Gaussians are those the frame was tracked against) and are not saved in
+    checkpoints.
+    - ``on_frame(slam, frame, result)``: after each ``step``; ``frame`` the dataset Frame, ``result`` its
+      FrameResult, ``slam.last_input`` its (rgb, depth) at the working resolution (``slam.intrinsics``);
+    - ``on_loop_closure(slam, report)``: the loop closer ran on a finished submap (LoopClosureReport),
+      corrections already applied; during a step it comes before that frame's ``on_frame``;
+    - ``on_finish(slam)``: end of the sequence, after ``finish``."""
+
+    def on_frame(self, slam, frame, result) -> None: ...
+
+    def on_loop_closure(self, slam, report) -> None: ...
+
+    def on_finish(self, slam) -> None: ...
+
+
 class SLAM:
     """Gaussian-splatting RGB-D SLAM front end (LoopSplat/Gaussian-SLAM) with an optional loop closer."""
 
-    def __init__(self, config, intrinsics, device="cpu"):
+    def __init__(self, config, intrinsics, device="cpu", observers=()):
         config.validate()           # a Config built or changed in Python: bad values fail here, not mid-run
+        # run.deterministic: process-wide switch of the kernels' reductions (CUDA launches), set before any
+        # renderer / CUDA graph is built (lsw.kernels.deterministic)
+        set_deterministic(config.run.deterministic)
         self.cfg = config
         self.input_intrinsics = intrinsics
         f = int(config.run.downscale)
@@ -75,6 +99,35 @@ class SLAM:
         self._last_kf = None                       # (frame counter, c2w) of the last keyframe
         self.loop_closer = self._make_loop_closer()
         self.loop_reports = []
+        self.observers = list(observers)           # SLAMObserver-like objects or on_frame callables
+
+    # ------------------------------------------------------------------------------- observers
+    def add_observer(self, observer) -> None:
+        """Add a SLAMObserver-like object (or an ``on_frame(slam, frame, result)`` callable)."""
+        self.observers.append(observer)
+
+    def _notify(self, event: str, *args) -> None:
+        for obs in self.__dict__.get("observers", ()):
+            fn = getattr(obs, event, None)
+            if fn is None and event == "on_frame" and callable(obs):
+                fn = obs
+            if fn is not None:
+                fn(self, *args)
+
+    @property
+    def last_input(self):
+        """(rgb (H,W,3) float32, depth (H,W) float32 m) of the last stepped frame at the working resolution."""
+        return self._prev
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["observers"] = []                    # loggers / callbacks are not part of the SLAM state
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.__dict__.setdefault("observers", [])
+        set_deterministic(self.cfg.run.deterministic)     # a resumed run keeps its reductions (see __init__)
 
     # ------------------------------------------------------------------------- loop-closure hook
     def _make_loop_closer(self):
@@ -175,6 +228,7 @@ class SLAM:
                              tracking_loss=loss, tracking_iterations=iters, tracking_s=tracking_s,
                              mapping_s=mapping_s, loop_s=loop_s, n_gaussians=len(active), loop_report=report)
         self.results.append(result)
+        self._notify("on_frame", frame, result)
         return result
 
     def _start_submap(self, j: int, c2w: np.ndarray) -> None:
@@ -193,6 +247,7 @@ class SLAM:
         report = self.loop_closer.on_submap_finished(sm)
         self.loop_reports.append(report)
         self._apply_corrections(report)
+        self._notify("on_loop_closure", report)
         return report
 
     def finish(self) -> None:
@@ -205,6 +260,8 @@ class SLAM:
                 report = self.loop_closer.finalize()
                 self.loop_reports.append(report)
                 self._apply_corrections(report)
+                self._notify("on_loop_closure", report)
+            self._notify("on_finish")
 
     # ----------------------------------------------------------------------------- whole runs
     def run(self, dataset, progress=None, checkpointer=None) -> list[FrameResult]:
