@@ -16,3 +16,19 @@ def tiny_capacity_at_begin(monkeypatch):
             self.invalidate()
 
     monkeypatch.setattr(StepHarness, "begin", tiny_begin)
+
+
+def tiny_lsw_run(root):
+    """A real ``lsw run`` (library path of the CLI) on the tiny synthetic scene, 8 frames with few
+    iterations, under the folder ``root``: (scene folder, run folder, SLAM, per-frame ground-truth c2w)."""
+    from lsw.cli.run import _prepare_out, run_slam
+    from lsw.config import load_config
+    from lsw.io import synthetic as synth
+    from lsw.io.datasets import open_dataset
+    scene = synth.generate_sequence(root / "scene", size="tiny", seed=0)
+    ds = open_dataset(scene, max_frames=8)
+    cfg = load_config("demo", overrides=["tracking.iterations=10", "mapping.iterations=8",
+                                         "mapping.new_submap_iterations=15", "mapping.keyframe_every=4"])
+    out = _prepare_out(root / "run", overwrite=False)
+    slam, _ = run_slam(ds, cfg, device="cpu", progress=False, out=out)
+    return scene, out, slam, [ds[i].c2w_gt for i in range(len(ds))]

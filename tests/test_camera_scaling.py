@@ -68,7 +68,7 @@ def test_downsampled_keyframe_same_image_on_every_path(device):
     h, w = sm.keyframe_depth[0].shape
     ref = np.clip(render_keyframe(g, INTR, sm, 0).color.numpy(), 0, 1)           # evaluate_keyframes
     cams = {"keyframes": keyframe_camera(INTR, sm, 0),
-            "refine / map_loss": camera_for_image(INTR, w, h, c2w),
+            "refine (camera_for_image)": camera_for_image(INTR, w, h, c2w),
             "lsw eval at run.downscale": Camera.from_intrinsics(INTR.scaled(sm.keyframe_scale), invert_pose(c2w))}
     for name, cam in cams.items():
         assert cam == cams["keyframes"], name

@@ -1,4 +1,4 @@
-"""Global map: merging corrected submaps, refinement on keyframes, TSDF mesh of rendered depth."""
+"""Global map: merging corrected submaps, TSDF mesh of rendered depth (refinement: test_refine.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from lsw.geometry import make_pose, quat_to_rotmat, so3_exp
 from lsw.io.types import Intrinsics
-from lsw.eval.global_map import extract_mesh, map_loss, merge_submaps, refine_global_map, write_global_map
+from lsw.eval.global_map import extract_mesh, merge_submaps, write_global_map
 from lsw.slam.submap import Submap
 
 INTR = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
@@ -89,30 +89,6 @@ def test_extract_mesh_of_a_plane(device):
     # the mesh spans the visible part of the plane (≈ ±1.2 m × ±0.9 m at 2 m)
     assert np.ptp(v[:, 0]) > 1.5 and np.ptp(v[:, 1]) > 1.0
     assert c.shape == v.shape and 0.05 < c.mean() < 0.95
-
-
-def test_refine_global_map_lowers_the_loss(device, rng):
-    from lsw.eval.global_map import render_views, to_device
-    truth = _plane(z=2.0, half=1.5, step=0.05)
-    kfs = []
-    g_true = to_device(truth, device)
-    for c2w in (np.eye(4), make_pose(so3_exp([0.0, 0.08, 0.0]), [0.15, 0.0, 0.0])):
-        color, depth, alpha = render_views(g_true, INTR, c2w)
-        kfs.append((np.clip(color, 0, 1).astype(np.float32), depth, c2w))
-    start = {k: v.copy() for k, v in truth.items()}
-    start["colors"] = np.clip(start["colors"] + rng.normal(0, 0.15, start["colors"].shape), 0, 1).astype(np.float32)
-    start["means"][:, 2] += rng.normal(0, 0.01, len(start["means"])).astype(np.float32)
-    from lsw.config import MappingConfig
-    cfg = MappingConfig(lr_colors=0.01)
-    before = map_loss(start, kfs, INTR, device, cfg)
-    hist = []
-    out = refine_global_map(start, kfs, INTR, iterations=25, device=device, mapping_cfg=cfg, losses=hist)
-    after = map_loss(out, kfs, INTR, device, cfg)
-    assert len(hist) == 25 and set(out) == set(start) and len(out["means"]) == len(start["means"])
-    assert after < 0.8 * before, (before, after)
-    # zero iterations returns an equal copy
-    same = refine_global_map(start, kfs, INTR, iterations=0, device=device)
-    np.testing.assert_array_equal(same["colors"], start["colors"])
 
 
 def test_extract_mesh_refuses_a_huge_grid():

@@ -8,26 +8,15 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from helpers import tiny_lsw_run
 
 from lsw.geometry import make_pose, so3_exp
-from lsw.io import synthetic as synth
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """A real `lsw run` on the tiny synthetic scene (8 frames, few iterations): (scene, out, slam, gts)."""
-    from lsw.cli.run import _prepare_out, run_slam
-    from lsw.config import load_config
-    from lsw.io.datasets import open_dataset
-    root = tmp_path_factory.mktemp("report")
-    scene = synth.generate_sequence(root / "scene", size="tiny", seed=0)
-    ds = open_dataset(scene, max_frames=8)
-    cfg = load_config("demo", overrides=["tracking.iterations=10", "mapping.iterations=8",
-                                         "mapping.new_submap_iterations=15", "mapping.keyframe_every=4"])
-    out = _prepare_out(root / "run", overwrite=False)
-    slam, _ = run_slam(ds, cfg, device="cpu", progress=False, out=out)
-    gts = [ds[i].c2w_gt for i in range(len(ds))]
-    return scene, out, slam, gts
+    return tiny_lsw_run(tmp_path_factory.mktemp("report"))
 
 
 def _check_self_contained(text: str):
@@ -95,8 +84,8 @@ def test_lsw_eval_on_run_folder(tiny_run, capsys):
     from lsw.cli import main
     scene, out, _, _ = tiny_run
     before = json.loads((out / "metrics.json").read_text())
-    rc = main(["eval", str(out), "--dataset", str(scene), "--mesh-points", "5000", "--refine-iterations", "5",
-               "--voxel-size", "0.03"])
+    rc = main(["eval", str(out), "--dataset", str(scene), "--mesh-points", "5000", "--refine-iterations", "20",
+               "--voxel-size", "0.03", "--mesh-views", "3", "--no-lpips"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "ATE RMSE (rigid)" in printed and "F1" in printed and "PSNR" in printed
@@ -110,9 +99,11 @@ def test_lsw_eval_on_run_folder(tiny_run, capsys):
     assert ev["render_submaps"]["n"] == before["keyframes"]
     assert ev["render_submaps"]["psnr"] == pytest.approx(before["keyframe_render"]["psnr"], abs=0.05)
     assert ev["render_submaps"]["depth_l1"] == pytest.approx(before["keyframe_render"]["depth_l1"], abs=1e-3)
-    assert ev["render_global"]["psnr"] > 15 and ev["refine_iterations"] == 5
+    assert ev["render_global"]["psnr"] > 12 and ev["refine"]["iterations"] == 20 and ev["render_global"]["n"] == 8
     rec = ev["reconstruction"]
-    assert 0.0 <= rec["f1"] <= 1.0 and 0 < rec["accuracy"] < 0.5 and rec["reference_culled_to_views"]
+    assert 0.0 <= rec["f1"] <= 1.0 and 0 < rec["accuracy"] < 0.5
+    assert rec["culled_to_views"]["reference_culled_to_views"]
+    assert 0.0 < rec["culled_to_views"]["f1"] <= 1.0 and rec["depth_l1_views"] >= 1 and rec["depth_l1"] < 0.5
     assert ev["mesh"]["faces"] > 100
     from lsw.io.mesh import read_mesh
     from lsw.io.ply import read_gaussians_ply
@@ -120,7 +111,8 @@ def test_lsw_eval_on_run_folder(tiny_run, capsys):
     assert len(read_gaussians_ply(out / "global_map.ply")["means"]) == ev["global_map"]["gaussians"]
     text = (out / "report.html").read_text()
     _check_self_contained(text)
-    assert "F1" in text and f"{rec['f1']:.3f}" in text and "Rendered vs input keyframes" in text
+    assert "F1" in text and f"{rec['f1']:.3f}" in text and "Rendered vs input views" in text
+    assert "refined global map" in text
 
 
 def test_lsw_eval_bad_input(tmp_path, capsys):
@@ -142,10 +134,11 @@ def test_lsw_eval_without_keyframe_records(tiny_run, tmp_path):
     for name in ("trajectory.txt", "config.yaml"):
         shutil.copy(out / name, d / name)
     (d / "metrics.json").write_text(json.dumps({"frames": 8}))
-    assert main(["eval", str(d), "--dataset", str(scene), "--no-mesh", "--no-report"]) == 0
+    assert main(["eval", str(d), "--dataset", str(scene), "--no-mesh", "--no-report", "--refine-iterations", "0",
+                 "--no-lpips"]) == 0
     ev = json.loads((d / "metrics.json").read_text())["eval"]
-    assert "render_submaps" not in ev and ev["render_global"]["n"] == 2
-    assert [r["row"] for r in ev["render_global"]["per_keyframe"]] == [0, 4]
+    assert "render_submaps" not in ev and ev["render_global"]["n"] == 8      # every frame, from the global map
+    assert [r["row"] for r in ev["render_global"]["per_view"]] == list(range(8))
     assert "mesh" not in ev and not (d / "report.html").exists()
 
 

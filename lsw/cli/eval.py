@@ -1,24 +1,46 @@
-"""``lsw eval RUN_DIR [--dataset DIR] [--gt-mesh M] [--device D]``: evaluate a finished run folder
-(``lsw.eval.run_eval.evaluate_run``: ATE/RPE, rendering on the keyframes, TSDF mesh and F1) and print the
-results; writes them into RUN_DIR/metrics.json (key "eval") and RUN_DIR/report.html.
+"""``lsw eval RUN_DIR [RUN_DIR ...] [--dataset DIR] [--refine-iterations N] [--holdout-every K] [--device D]``:
+evaluate finished run folders with the LoopSplat protocol (``lsw.eval.run_eval.evaluate_run``: ATE/RPE,
+global-map refinement, PSNR/SSIM/LPIPS on every training view and on held-out views, TSDF mesh and F1),
+print the results and write RUN_DIR/eval.md + eval.json (paper-style table), metrics.json (key "eval"),
+global_map.ply, mesh.ply and report.html. With several run folders the runs are set side by side in one
+table at the end (``--table PATH`` also writes it as markdown).
 """
 from __future__ import annotations
 
+import sys
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("eval", help="evaluate a run folder (ATE/RPE, rendering, TSDF mesh, F1)",
-                              description="Evaluate RUN_DIR written by `lsw run`: trajectory, rendering and "
-                                          "reconstruction metrics into RUN_DIR/metrics.json, mesh.ply, report.html.")
-    p.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `lsw run`")
-    p.add_argument("--dataset", default=None, help="the dataset folder the run used (ground truth, keyframe images)")
+    p = subparsers.add_parser("eval", help="evaluate run folders (ATE/RPE, refined global map PSNR/SSIM/LPIPS, mesh)",
+                              description="Evaluate RUN_DIR(s) written by `lsw run` as the LoopSplat paper does: "
+                                          "trajectory, global-map refinement and rendering on every frame, "
+                                          "novel views, TSDF mesh and reconstruction metrics. Writes eval.md, "
+                                          "eval.json, metrics.json, global_map.ply, mesh.ply, report.html into "
+                                          "each RUN_DIR (all at the end: Ctrl-C leaves a run folder as it was).")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="output folder(s) of `lsw run`")
+    p.add_argument("--dataset", default=None, help="the dataset folder the run used (default: the one recorded in "
+                                                   "metrics.json)")
     p.add_argument("--gt-mesh", default=None, help="reference mesh (default: mesh.ply inside the dataset folder)")
     p.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default cpu)")
-    p.add_argument("--voxel-size", type=float, default=0.02, help="TSDF voxel size in metres (default 0.02)")
-    p.add_argument("--no-mesh", action="store_true", help="skip the TSDF mesh and reconstruction metrics")
-    p.add_argument("--refine-iterations", type=int, default=0,
-                   help="refine the merged global map on the keyframes for N iterations (default 0)")
-    p.add_argument("--f1-threshold", type=float, default=0.05, help="distance threshold of precision/recall/F1 [m]")
+    p.add_argument("--refine-iterations", type=int, default=30000, metavar="N",
+                   help="global-map refinement iterations, 3DGS recipe (default 30000 as the paper; 0: no "
+                        "refinement, the merged submaps are evaluated)")
+    p.add_argument("--refine-downscale", type=int, default=1, metavar="F",
+                   help="integer factor by which the refinement images are box-downscaled (default 1: full)")
+    p.add_argument("--holdout-every", type=int, default=0, metavar="K",
+                   help="hold every K-th frame out of the refinement and score it as a novel view (default 0: "
+                        "off; ScanNet++ uses its test split)")
+    p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    p.add_argument("--voxel-size", type=float, default=0.01, metavar="M",
+                   help="TSDF voxel size in metres (default 0.01, the paper's marching cubes)")
+    p.add_argument("--no-mesh", action="store_true", help="skip writing the mesh and the reconstruction metrics")
+    p.add_argument("--mesh-views", type=int, default=1000, metavar="N",
+                   help="novel views of the mesh depth L1 (NICE-SLAM protocol; default 1000, 0: skip)")
+    p.add_argument("--f1-threshold", type=float, default=0.05,
+                   help="distance threshold [m] of the view-culled F1 (the paper's vertex F1 uses 1 cm)")
     p.add_argument("--mesh-points", type=int, default=200000, help="points sampled on each mesh (default 200000)")
+    p.add_argument("--table", default=None, metavar="PATH", help="also write the side-by-side table (markdown)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-report", action="store_true", help="do not (re)write report.html")
     p.set_defaults(func=run)
 
@@ -29,21 +51,37 @@ def format_eval(ev: dict) -> str:
     rows = [(k, v) for s, k, v in metrics_rows({"eval": ev}) if s == "eval"]
     rows += [(f"time: {k}", f"{v:.2f} s") for k, v in (ev.get("timing") or {}).items()]
     if not rows:
-        return "  (nothing to evaluate: pass --dataset DIR for ground truth and keyframe images)"
+        return "  (nothing to evaluate: pass --dataset DIR for ground truth and images)"
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 
 
 def run(args) -> int:
+    from pathlib import Path
+
+    from lsw.eval.eval_table import markdown_table, table_row
     from lsw.eval.run_eval import evaluate_run
-    ev, views = evaluate_run(args.run_dir, dataset=args.dataset, gt_mesh=args.gt_mesh, device=args.device,
-                             voxel_size=args.voxel_size, mesh=not args.no_mesh,
-                             refine_iterations=args.refine_iterations, f1_threshold=args.f1_threshold,
-                             mesh_points=args.mesh_points)
-    print(f"lsw eval: {args.run_dir}" + (f" against {ev['dataset']}" if ev.get("dataset") else ""))
-    print(format_eval(ev))
-    if not args.no_report:
-        from lsw.eval.report import write_report
-        p = write_report(args.run_dir, views=views)
-        print(f"  report: {p}")
+    named = []
+    for run_dir in args.run_dirs:
+        ev, views = evaluate_run(run_dir, dataset=args.dataset, gt_mesh=args.gt_mesh, device=args.device,
+                                 voxel_size=args.voxel_size, mesh=not args.no_mesh,
+                                 refine_iterations=args.refine_iterations, refine_downscale=args.refine_downscale,
+                                 holdout_every=args.holdout_every, lpips=not args.no_lpips,
+                                 f1_threshold=args.f1_threshold, mesh_points=args.mesh_points,
+                                 mesh_views=args.mesh_views,
+                                 progress=not args.no_progress and sys.stderr.isatty())
+        print(f"lsw eval: {run_dir}" + (f" against {ev['dataset']}" if ev.get("dataset") else ""))
+        print(format_eval(ev))
+        print(f"  table: {Path(run_dir) / 'eval.md'}")
+        if not args.no_report:
+            from lsw.eval.report import write_report
+            p = write_report(run_dir, views=views)
+            print(f"  report: {p}")
+        named.append((str(run_dir), table_row(ev)))
+    table = markdown_table(named)
+    if len(named) > 1:
+        print("\n" + table, end="")
+    if args.table:
+        from lsw.io.atomic import atomic_write_text
+        print(f"  side-by-side table: {atomic_write_text(args.table, table)}")
     return 0

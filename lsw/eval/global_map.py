@@ -1,16 +1,14 @@
-"""The global map: merge the loop-corrected submaps, refine the merged map, extract a TSDF mesh.
+"""The global map: merge the loop-corrected submaps, render them for TSDF fusion, extract a TSDF mesh.
 
 - :func:`merge_submaps` concatenates the host Gaussians of every submap after applying its
   ``T_correction`` (means ← R μ + t, quats ← q_R ⊗ q); with ``dedup_radius > 0`` a Gaussian of a
   later submap whose mean lies within that radius of a Gaussian already kept (from an earlier
   submap) is dropped (scipy cKDTree), which thins the double layer where submaps overlap. Off by
   default: overlapping submaps were each optimised to explain their own keyframes, so dropping
-  Gaussians changes the rendering near borders; refinement (below) repairs that.
-- :func:`refine_global_map` optimises the merged map on the keyframes (estimated, corrected poses)
-  with the mapping loss of ``lsw.slam.frontend.mapping.Mapper.optimise``:
-  λc((1−λs)·mean L1 + λs·(1−SSIM)) + λd·mean L1_depth + λr·iso-reg, Adam with the mapping learning
-  rates, a keyframe drawn uniformly per iteration. Only keyframes are used (memory bounded: at most
-  ``max_cached_keyframes`` keyframe images stay on the device, the rest are uploaded when drawn).
+  Gaussians changes the rendering near borders.
+  (The paper's global-map refinement, a fresh 3DGS map on the TSDF mesh vertices, is lsw.eval.refine.)
+- :func:`rendered_frames` yields, per submap keyframe, the alpha-normalised depth and colour rendered
+  from the submap's own (corrected) Gaussians at its corrected pose: the input of a TSDF fusion.
 - :func:`extract_mesh` fuses, per submap, the depth and colour *rendered* from the submap's own
   (corrected) Gaussians at its keyframes' corrected poses into one ``lsw.kernels.tsdf.TSDFVolume``.
   The renderer returns accumulated depth Σ T_i α_i z_i and colour Σ T_i α_i c_i (black background);
@@ -138,114 +136,6 @@ def render_views(gaussians, intrinsics, c2w, *, scale: float = 1.0, alpha_min: f
     return out.color.numpy(), depth, alpha
 
 
-# ----------------------------------------------------------------------------------- refinement
-def _mapping_cfg(cfg):
-    if cfg is not None:
-        return cfg
-    from lsw.config import MappingConfig
-    return MappingConfig()
-
-
-def map_loss(gaussians: dict, keyframes, intrinsics, device="cpu", mapping_cfg=None) -> float:
-    """Mean over ``keyframes`` of the mapping loss (without the iso-reg term's tape) — the quantity
-    :func:`refine_global_map` lowers. For tests and diagnostics."""
-    import warp as wp
-    from lsw.kernels import isotropic_reg, l1_depth, l1_rgb, ssim_loss
-    from lsw.kernels.rasterize import render
-    cfg = _mapping_cfg(mapping_cfg)
-    g = to_device(_check_gaussians(gaussians), device)
-    total = 0.0
-    for rgb, depth, c2w in keyframes:
-        h, w = depth.shape
-        loss = wp.zeros(1, dtype=float, device=device)
-        out = render(g, camera_for_image(intrinsics, w, h, c2w))
-        _add_mapping_loss(out, *_upload(rgb, depth, device), g, loss, cfg, h, w,
-                          max(int((depth > 0).sum()), 1), l1_rgb, ssim_loss, l1_depth, isotropic_reg)
-        total += float(loss.numpy()[0])
-    return total / max(len(keyframes), 1)
-
-
-def _upload(rgb, depth, device):
-    import warp as wp
-    return (wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=device),
-            wp.array(np.ascontiguousarray(depth, np.float32), dtype=float, device=device))
-
-
-def _add_mapping_loss(out, rgb_wp, depth_wp, g, loss, cfg, h, w, n_valid, l1_rgb, ssim_loss, l1_depth,
-                      isotropic_reg):
-    c = cfg.lambda_color
-    l1_rgb(out.color, rgb_wp, loss, scale=c * (1.0 - cfg.lambda_ssim) / (3.0 * h * w))
-    if cfg.lambda_ssim > 0:
-        ssim_loss(out.color, rgb_wp, loss, scale=c * cfg.lambda_ssim)
-    l1_depth(out.depth, depth_wp, loss, scale=cfg.lambda_depth / n_valid)
-    if cfg.lambda_reg > 0:
-        isotropic_reg(g.log_scales, loss, scale=cfg.lambda_reg)
-
-
-def refine_global_map(gaussians: dict, keyframes, intrinsics, iterations: int = 100, device="cpu",
-                      mapping_cfg=None, seed: int = 0, max_cached_keyframes: int = 64,
-                      prune_opacity: float | None = None, losses: list | None = None) -> dict:
-    """Optimise a merged Gaussian map on its keyframes; returns the refined host dict.
-
-    gaussians: host dict (world frame); keyframes: a sequence (``len`` and indexing; may load
-    lazily) of (rgb (H,W,3) float32, depth (H,W) m, c2w (4,4) world) — images may be downsampled
-    copies (camera: :func:`camera_for_image`);
-    iterations: Adam steps, one keyframe drawn uniformly (``seed``) per step; mapping_cfg: a
-    ``MappingConfig`` (loss weights and learning rates; default: its defaults); prune_opacity: drop
-    Gaussians with opacity below it afterwards (None = keep all); losses: if a list, the loss of
-    every iteration is appended (one host read per iteration).
-    """
-    import warp as wp
-    from lsw.kernels import Adam, isotropic_reg, l1_depth, l1_rgb, ssim_loss
-    from lsw.kernels.rasterize import render
-    g_host = _check_gaussians(gaussians)
-    extra = {k: v for k, v in g_host.items() if k not in GAUSSIAN_KEYS}
-    if int(iterations) != iterations or iterations < 0:
-        raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
-    if len(g_host["means"]) == 0 or iterations == 0 or len(keyframes) == 0:
-        return {k: np.asarray(v).copy() for k, v in g_host.items()}
-    cfg = _mapping_cfg(mapping_cfg)
-    rng = np.random.default_rng(seed)
-    g = to_device(g_host, device, requires_grad=True)
-    opt = Adam([(g.means, cfg.lr_means), (g.log_scales, cfg.lr_log_scales), (g.quats, cfg.lr_quats),
-                (g.opacity_logits, cfg.lr_opacity), (g.colors, cfg.lr_colors)])
-    cache: dict = {}
-    loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
-    for _ in range(int(iterations)):
-        k = int(rng.integers(len(keyframes)))
-        if k in cache:
-            imgs, depth, c2w, n_valid = cache[k]
-        else:
-            rgb, depth, c2w = keyframes[k]
-            if np.shape(rgb)[:2] != np.shape(depth) or np.shape(rgb)[2:] != (3,) or np.shape(c2w) != (4, 4):
-                raise ValueError(f"keyframes[{k}]: rgb {np.shape(rgb)}, depth {np.shape(depth)}, c2w "
-                                 f"{np.shape(c2w)} do not fit (expected (H,W,3), (H,W), (4,4))")
-            n_valid = max(int((np.asarray(depth) > 0).sum()), 1)
-            imgs = _upload(rgb, depth, device)
-            if len(cache) < max_cached_keyframes:
-                cache[k] = (imgs, depth, c2w, n_valid)
-        h, w = np.shape(depth)
-        cam = camera_for_image(intrinsics, w, h, c2w)
-        loss.zero_()
-        g.zero_grad()
-        tape = wp.Tape()
-        with tape:
-            out = render(g, cam)
-            _add_mapping_loss(out, imgs[0], imgs[1], g, loss, cfg, h, w, n_valid, l1_rgb, ssim_loss, l1_depth,
-                              isotropic_reg)
-        tape.backward(loss)
-        opt.step()
-        tape.zero()
-        if losses is not None:
-            losses.append(float(loss.numpy()[0]))
-    res = g.numpy()
-    res.update({k: np.asarray(v).copy() for k, v in extra.items()})
-    if prune_opacity is not None:
-        keep = 1.0 / (1.0 + np.exp(-res["opacity_logits"])) >= prune_opacity
-        res = {k: np.ascontiguousarray(v[keep]) for k, v in res.items()}
-    return res
-
-
 # ------------------------------------------------------------------------------------------ mesh
 def mesh_bounds(means: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) box: 0.1 / 99.9 percentiles of the means per axis ± margin (robust to stray means)."""
@@ -255,6 +145,27 @@ def mesh_bounds(means: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarra
     lo = np.percentile(m, 0.1, axis=0) - margin
     hi = np.percentile(m, 99.9, axis=0) + margin
     return lo, hi
+
+
+def rendered_frames(submaps, intrinsics, device="cpu", alpha_min: float = 0.5, keyframe_poses=None):
+    """Yield (depth (H,W) m, rgb (H,W,3) [0,1], c2w (4,4) world) per keyframe of every submap, rendered
+    from the submap's corrected Gaussians at the full ``intrinsics`` resolution (pose ``T_correction ·
+    keyframe_c2w``, or ``keyframe_poses[i]`` per submap); depth and colour divided by alpha where
+    alpha > ``alpha_min``, depth 0 elsewhere; views with no valid depth are skipped."""
+    submaps = list(submaps)
+    if keyframe_poses is not None and len(keyframe_poses) != len(submaps):
+        raise ValueError(f"keyframe_poses: {len(keyframe_poses)} entries for {len(submaps)} submaps")
+    for i, sm in enumerate(submaps):
+        gw = world_gaussians(sm)
+        poses = sm.world_keyframe_c2w() if keyframe_poses is None else np.asarray(keyframe_poses[i], np.float64)
+        if len(gw["means"]) == 0 or len(poses) == 0:
+            continue
+        g = to_device(gw, device)
+        for c2w in poses:
+            color, depth, alpha = render_views(g, intrinsics, c2w, alpha_min=alpha_min)
+            if (depth > 0).any():
+                yield depth, np.clip(color / np.maximum(alpha, 1e-6)[..., None], 0.0, 1.0).astype(np.float32), \
+                    np.asarray(c2w, np.float64)
 
 
 def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, trunc: float | None = None,
@@ -288,18 +199,9 @@ def extract_mesh(submaps, intrinsics, device="cpu", voxel_size: float = 0.02, tr
         raise ValueError(f"voxel_size: {voxel_size} m over a {np.round(hi - lo, 2).tolist()} m box needs "
                          f"{n_nodes:.3g} TSDF nodes (limit {max_nodes:.3g}); use a larger voxel size")
     vol = TSDFVolume(lo, hi, voxel_size, trunc, device=device)
-    for i, (sm, gw) in enumerate(zip(submaps, worlds)):
-        poses = sm.world_keyframe_c2w() if keyframe_poses is None else np.asarray(keyframe_poses[i], np.float64)
-        if len(gw["means"]) == 0 or len(poses) == 0:
-            continue
-        g = to_device(gw, device)
-        for c2w in poses:
-            color, depth, alpha = render_views(g, intrinsics, c2w, alpha_min=alpha_min)
-            if not (depth > 0).any():
-                continue
-            rgb = np.clip(color / np.maximum(alpha, 1e-6)[..., None], 0.0, 1.0).astype(np.float32)
-            vol.integrate(depth, rgb, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, c2w,
-                          depth_max=depth_max)
+    for depth, rgb, c2w in rendered_frames(submaps, intrinsics, device, alpha_min, keyframe_poses):
+        vol.integrate(depth, rgb, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, c2w,
+                      depth_max=depth_max)
     v, f, c = vol.extract_mesh()
     log.info("extract_mesh: %d frames fused into %s nodes at %.3g m -> %d vertices, %d faces",
              vol.num_integrated, "x".join(map(str, vol.shape)), voxel_size, len(v), len(f))

@@ -1,11 +1,13 @@
 """Evaluation metrics (NumPy / SciPy only; trimesh imported lazily for mesh sampling).
 
 - Trajectories: ``associate`` (timestamps), ``umeyama_alignment``, ``ate`` (RMSE of positions
-  after rigid or Sim(3) alignment, metres), ``ate_tum_files``, ``rpe`` (relative pose error per frame delta).
+  after rigid or Sim(3) alignment, metres), ``ate_tum_files``, ``rpe`` (relative pose error per frame
+  delta), ``pose_alignment`` (rigid alignment of whole poses, for maps).
 - Images: ``psnr`` (dB, images in [0,1]), ``ssim`` (11x11 Gaussian window, sigma 1.5, C1=0.01²,
   C2=0.03², equal to scikit-image's ``structural_similarity(gaussian_weights=True, sigma=1.5,
-  use_sample_covariance=False, data_range=1, channel_axis=-1)``), ``depth_l1`` (metres, over
-  pixels with gt > 0).
+  use_sample_covariance=False, data_range=1, channel_axis=-1)``), ``ms_ssim`` (pytorch_msssim's
+  multi-scale SSIM, what LoopSplat's evaluator reports as SSIM), ``depth_l1`` (metres, over pixels
+  with gt > 0).
 - Reconstruction: ``reconstruction_metrics`` (accuracy, completion, precision, recall, F1 at a
   distance threshold between point sets, via scipy cKDTree), ``sample_mesh_points``.
 """
@@ -77,6 +79,25 @@ def umeyama_alignment(src, dst, with_scale: bool = False) -> tuple[np.ndarray, f
     T[:3, :3] = s * R
     T[:3, 3] = mu_d - s * R @ mu_s
     return T, s
+
+
+def pose_alignment(est_c2w, gt_c2w, axis_length: float = 1.0) -> np.ndarray:
+    """Rigid T (4,4) with gt ≈ T · est for associated poses (N,4,4), using orientations as well as
+    positions: Umeyama on each camera's centre and the tips of its three axes at ``axis_length`` m.
+    Well-posed for a single pose or a straight trajectory, where the position-only alignment of
+    :func:`ate` leaves the rotation about the path undetermined; used to bring maps (meshes, held-out
+    ground-truth views) from the estimate's frame into the ground-truth frame."""
+    E = np.asarray(est_c2w, np.float64).reshape(-1, 4, 4)
+    G = np.asarray(gt_c2w, np.float64).reshape(-1, 4, 4)
+    if len(E) != len(G) or len(E) == 0:
+        raise ValueError(f"pose_alignment: need the same non-zero number of poses, got {len(E)} and {len(G)}")
+
+    def pts(P):
+        tips = P[:, None, :3, 3] + axis_length * np.swapaxes(P[:, :3, :3], 1, 2)   # (N,3 axes,3)
+        return np.concatenate([P[:, :3, 3], tips.reshape(-1, 3)])
+
+    T, _ = umeyama_alignment(pts(E), pts(G))
+    return T
 
 
 def ate(est_c2w, gt_c2w, sim3: bool = False, align: bool = True) -> dict:
@@ -195,6 +216,59 @@ def ssim(pred, gt, data_range: float = 1.0) -> float:
         S = ((2 * mx * my + C1) * (2 * vxy + C2)) / ((mx * mx + my * my + C1) * (vx + vy + C2))
         vals.append(S[5:-5, 5:-5].mean())
     return float(np.mean(vals))
+
+
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+
+
+def _valid_blur(x, win):
+    """'valid' separable correlation of (C,H,W) with the 1-D window along H then W."""
+    from scipy.ndimage import correlate1d
+    r = len(win) // 2
+    y = correlate1d(x, win, axis=1, mode="constant")[:, r:x.shape[1] - r]
+    return correlate1d(y, win, axis=2, mode="constant")[:, :, r:x.shape[2] - r]
+
+
+def _ssim_cs(X, Y, win, C1, C2):
+    mu1, mu2 = _valid_blur(X, win), _valid_blur(Y, win)
+    s11 = _valid_blur(X * X, win) - mu1 ** 2
+    s22 = _valid_blur(Y * Y, win) - mu2 ** 2
+    s12 = _valid_blur(X * Y, win) - mu1 * mu2
+    cs = (2 * s12 + C2) / (s11 + s22 + C2)
+    ssim_map = (2 * mu1 * mu2 + C1) / (mu1 ** 2 + mu2 ** 2 + C1) * cs
+    return ssim_map.reshape(len(X), -1).mean(axis=1), cs.reshape(len(X), -1).mean(axis=1)
+
+
+def ms_ssim(pred, gt, data_range: float = 1.0) -> float:
+    """Multi-scale SSIM of (H,W,C) images as ``pytorch_msssim.ms_ssim`` computes it (LoopSplat's and
+    Gaussian-SLAM's evaluators): 11-tap Gaussian window σ 1.5, 'valid' filtering, 5 scales with weights
+    MS_SSIM_WEIGHTS, 2×2 average pooling between them (zero padding of 1 on odd sides, counted in the
+    average), contrast-structure terms (ReLU) of the first 4 scales and SSIM of the last, per channel,
+    then the mean over channels. Needs min(H, W) > 160."""
+    p, g = _pair("ms_ssim", pred, gt)
+    if p.ndim == 2:
+        p, g = p[..., None], g[..., None]
+    if p.ndim != 3 or min(p.shape[:2]) <= 160:
+        raise ValueError(f"ms_ssim: need (H,W[,C]) images larger than 160x160, got {np.shape(pred)}")
+    x = np.arange(11, dtype=np.float64) - 5
+    win = np.exp(-(x ** 2) / (2 * 1.5 ** 2))
+    win /= win.sum()
+    C1, C2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    X, Y = np.moveaxis(p, -1, 0), np.moveaxis(g, -1, 0)
+    terms = []
+    for level in range(len(MS_SSIM_WEIGHTS)):
+        s, cs = _ssim_cs(X, Y, win, C1, C2)
+        if level == len(MS_SSIM_WEIGHTS) - 1:
+            terms.append(np.maximum(s, 0.0))
+            break
+        terms.append(np.maximum(cs, 0.0))
+        pad = [(0, 0)] + [(d % 2, d % 2) for d in X.shape[1:]]
+        X, Y = (np.pad(a, pad) for a in (X, Y))
+        h, w = X.shape[1] // 2 * 2, X.shape[2] // 2 * 2
+        X, Y = (0.25 * (a[:, 0:h:2, 0:w:2] + a[:, 1:h:2, 0:w:2] + a[:, 0:h:2, 1:w:2] + a[:, 1:h:2, 1:w:2])
+                for a in (X, Y))
+    val = np.prod(np.stack(terms) ** np.asarray(MS_SSIM_WEIGHTS)[:, None], axis=0)
+    return float(val.mean())
 
 
 def depth_l1(pred, gt) -> float:

@@ -16,8 +16,9 @@ its submaps and the loop edges / loop-closure timings are read from ``slam.loop_
 ``slam.loop_reports``; those two are also merged into metrics.json (keys ``loop_edges``,
 ``loop_candidates``, ``loop_timing``) so a later report from the files alone still has them.
 
-PNG files written: report_trajectory.png, report_ate.png, report_views.png, report_timing.png
-(each only when its data exists).
+PNG files written: report_trajectory.png, report_ate.png, report_views.png (inputs next to the renders:
+the refined global map's after ``lsw eval``), report_view_metrics.png (PSNR and LPIPS of every view,
+after ``lsw eval``), report_timing.png (each only when its data exists).
 """
 from __future__ import annotations
 
@@ -232,20 +233,40 @@ def metrics_rows(m: dict) -> list:
                  ("eval", "ATE RMSE (Sim(3))", _fmt(g(tr, "ate_sim3", "rmse"), ".2f", 100, " cm")),
                  ("eval", "RPE translation RMSE (1 frame)", _fmt(g(tr, "rpe", "trans_rmse"), ".2f", 100, " cm")),
                  ("eval", "RPE rotation RMSE (1 frame)", _fmt(g(tr, "rpe", "rot_rmse"), ".3f", 1, " deg"))]
-    for key, label in (("render_submaps", "submap maps"), ("render_global", "global map")):
+    ref = ev.get("refine") or {}
+    glob = "refined global map" if ref else "global map"
+    for key, label, what in (("render_submaps", "submap maps", "keyframes"), ("render_global", glob, "views"),
+                             ("render_novel", f"{glob}, novel", "held-out views")):
         r = ev.get(key)
         if r:
-            rows += [("eval", f"PSNR ({label}, {r.get('n', '?')} keyframes)", _fmt(r.get("psnr"), ".2f", 1, " dB")),
-                     ("eval", f"SSIM ({label})", _fmt(r.get("ssim"), ".3f")),
-                     ("eval", f"depth L1 ({label})", _fmt(r.get("depth_l1"), ".2f", 100, " cm"))]
+            rows += [("eval", f"PSNR ({label}, {r.get('n', '?')} {what})", _fmt(r.get("psnr"), ".2f", 1, " dB")),
+                     ("eval", f"SSIM ({label})", _fmt(r.get("ssim"), ".3f"))]
+            if r.get("ms_ssim") is not None:
+                rows.append(("eval", f"MS-SSIM ({label})", _fmt(r.get("ms_ssim"), ".3f")))
+            if r.get("lpips") is not None:
+                rows.append(("eval", f"LPIPS ({label})", _fmt(r.get("lpips"), ".3f")))
+            if r.get("depth_l1") is not None:
+                rows.append(("eval", f"depth L1 ({label})", _fmt(r.get("depth_l1"), ".2f", 100, " cm")))
+    if ref:
+        rows.append(("eval", "refinement", f"{ref.get('iterations')} iterations on {ref.get('train_views', '?')} "
+                                           f"views, {ref.get('gaussians_initial', '?')} → "
+                                           f"{ref.get('gaussians_final', '?')} Gaussians"))
     rec = ev.get("reconstruction")
     if rec:
-        thr = _fmt(rec.get("threshold"), ".0f", 100, " cm")
-        rows += [("eval", "accuracy", _fmt(rec.get("accuracy"), ".2f", 100, " cm")),
-                 ("eval", "completion", _fmt(rec.get("completion"), ".2f", 100, " cm")),
-                 ("eval", f"precision / recall (< {thr})", f"{_fmt(rec.get('precision'), '.3f')} / "
-                                                            f"{_fmt(rec.get('recall'), '.3f')}"),
-                 ("eval", f"F1 (< {thr})", _fmt(rec.get("f1"), ".3f"))]
+        if rec.get("error"):
+            rows.append(("eval", "mesh metrics", f"not computed: {rec['error']}"))
+        else:
+            thr = _fmt(rec.get("f1_threshold"), ".0f", 100, " cm")
+            rows += [("eval", "mesh depth L1 (novel views)", _fmt(rec.get("depth_l1"), ".2f", 100, " cm")),
+                     ("eval", "accuracy", _fmt(rec.get("accuracy"), ".2f", 100, " cm")),
+                     ("eval", "completion", _fmt(rec.get("completion"), ".2f", 100, " cm")),
+                     ("eval", f"precision / recall (vertices, < {thr})", f"{_fmt(rec.get('precision'), '.3f')} / "
+                                                                         f"{_fmt(rec.get('recall'), '.3f')}"),
+                     ("eval", f"F1 (vertices, < {thr})", _fmt(rec.get("f1"), ".3f"))]
+        cv = rec.get("culled_to_views") or {}
+        if cv:
+            thr_c = _fmt(cv.get("threshold"), ".0f", 100, " cm")
+            rows.append(("eval", f"F1 (reference culled to the views, < {thr_c})", _fmt(cv.get("f1"), ".3f")))
     mesh = ev.get("mesh")
     if mesh:
         rows.append(("eval", "TSDF mesh", f"{mesh.get('vertices', '?')} vertices, {mesh.get('faces', '?')} faces "
@@ -337,12 +358,22 @@ def write_report(run_dir, slam=None, gt_c2w=None, views=None, max_views: int = 4
     if views:
         pngs["report_views.png"] = plot_views(views)
         rows_v = [(v["name"], _fmt(v.get("psnr"), ".2f", 1, " dB")) for v in views]
-        sections.append("<h2>Rendered vs input keyframes</h2>" + _img(pngs["report_views.png"], "views")
-                        + _table(("keyframe", "PSNR"), rows_v))
+        sections.append("<h2>Rendered vs input views</h2>" + _img(pngs["report_views.png"], "views")
+                        + _table(("view", "PSNR"), rows_v))
     else:
-        sections.append('<h2>Rendered vs input keyframes</h2><p class="muted">No views: the report was written '
+        sections.append('<h2>Rendered vs input views</h2><p class="muted">No views: the report was written '
                         "without the SLAM object or the dataset (<code>lsw eval RUN_DIR --dataset DIR</code> "
                         "adds them).</p>")
+    # -- per-view rendering metrics of the global map (PSNR and LPIPS over the frames)
+    from lsw.eval.views import plot_view_metrics
+    rg = (metrics.get("eval") or {}).get("render_global") or {}
+    if rg.get("per_view"):
+        pngs["report_view_metrics.png"] = plot_view_metrics(rg["per_view"], (metrics.get("eval") or {}).get(
+            "render_novel", {}).get("per_view"))
+        sections.append("<h2>Rendering on every view</h2>" + _img(pngs["report_view_metrics.png"], "PSNR and LPIPS")
+                        + f'<p class="muted">{rg.get("n")} training views of the global map; mean PSNR '
+                        f'{_fmt(rg.get("psnr"), ".2f", 1, " dB")}, SSIM {_fmt(rg.get("ssim"), ".3f")}, LPIPS '
+                        f'{_fmt(rg.get("lpips"), ".3f")}.</p>')
     # -- loop edges
     sections.append("<h2>Loop closure</h2>" + _loop_html(metrics))
     # -- timings

@@ -1,25 +1,26 @@
-"""Evaluation of a finished run folder (what ``lsw eval RUN_DIR`` runs): ``evaluate_run(run_dir, dataset=...)``.
+"""Evaluation of a finished run folder (what ``lsw eval RUN_DIR`` runs): ``evaluate_run(run_dir, dataset=...)``,
+the LoopSplat protocol (paper §4 and supplementary).
 
 Reads what ``lsw run`` wrote (trajectory.txt, metrics.json, config.yaml, submaps/submap_NNN.ply in
-the corrected world frame) and computes:
+the corrected world frame) and the dataset's images again, then computes:
 - trajectory: ATE (rigid and Sim(3) Umeyama alignment) and RPE (1-frame) against the dataset's
-  ground truth; estimated and dataset frames are matched by timestamp (so ``--stride`` /
-  ``--max-frames`` of the run need not be repeated);
-- rendering on the keyframes (the keyframe list and each keyframe's submap come from
-  metrics.json ``keyframe_render.per_keyframe`` and ``timing.per_frame``; the images are re-read from
-  the dataset and preprocessed as the run did: ``run.downscale``, ``run.max_depth``): PSNR, SSIM and
-  depth L1 (accumulated rendered depth Σ T α z vs input depth over valid pixels, as the run's own
-  ``keyframe_render``), each keyframe rendered from its own submap ("render_submaps") and from the
-  merged global map ("render_global", after ``--refine-iterations`` if given);
-- a TSDF mesh (lsw.eval.global_map.extract_mesh) written to RUN_DIR/mesh.ply, and, when a reference
-  mesh exists (``--gt-mesh``, or mesh.ply in the dataset folder as the synthetic generator writes),
-  accuracy / completion / precision / recall / F1 (lsw.eval.metrics.reconstruction_metrics) between
-  points sampled on both meshes; the reference points are culled to the keyframe views (inside a
-  keyframe's image at its ground-truth pose, not behind the input depth by more than 5 cm) when
-  the dataset has ground-truth poses.
-Also writes RUN_DIR/global_map.ply (merged, refined if asked) and trajectory_gt.txt (``lsw eval`` then
-writes report.html with the returned views).
-Results go into RUN_DIR/metrics.json under the key "eval" (atomic merge).
+  ground truth, frames matched by timestamp (the only place ground truth is read);
+- per-submap keyframe rendering ("render_submaps": each keyframe from its own submap, the run's
+  own easy setting, for comparison);
+- the TSDF mesh (1 cm block-sparse TSDF, lsw.eval.mesh_metrics.tsdf_mesh, of the depth rendered from the
+  submaps at the estimated keyframe poses) → RUN_DIR/mesh.ply (the estimate's frame) and, with a reference mesh,
+  the paper's mesh metrics (lsw.eval.mesh_metrics.evaluate_mesh; plus a view-culled F1) after the rigid
+  pose alignment (lsw.eval.metrics.pose_alignment) has brought the mesh into the ground-truth frame;
+- the global map: with ``refine_iterations`` > 0 (default 30000) a fresh 3DGS map initialised on the
+  mesh vertices and refined on every training frame at its estimated pose (lsw.eval.refine), else
+  the merged submaps → RUN_DIR/global_map.ply (standard 3DGS PLY);
+- rendering metrics of the global map on every training frame ("render_global": PSNR, SSIM, MS-SSIM,
+  LPIPS, depth L1; lsw.eval.views) and on held-out views ("render_novel"): the ScanNet++ test split (its
+  ground-truth poses brought into the estimate's frame by the inverse rigid pose alignment), or every
+  ``holdout_every``-th frame, which the refinement then does not see;
+- RUN_DIR/eval.md + eval.json (the paper-style table, lsw.eval.eval_table).
+Everything is written at the end only (lsw.eval.staging): an error or Ctrl-C leaves the run folder as it
+was. Results also go into RUN_DIR/metrics.json under the key "eval".
 """
 from __future__ import annotations
 
@@ -30,7 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.eval.reconstruction import cull_points_to_views, reconstruction
+from lsw.eval.views import FrameImages, PosedViews, preprocess, render_metrics, stride_split, summarise
+
 log = logging.getLogger(__name__)
+
+__all__ = ["evaluate_run", "read_submap_plys", "keyframe_table", "intrinsics_from_metrics", "cull_points_to_views"]
 
 
 # ------------------------------------------------------------------------------------ run folder
@@ -38,7 +44,7 @@ def read_submap_plys(run_dir: Path) -> list:
     """[(submap id, host Gaussian dict in the corrected world frame)] from RUN_DIR/submaps/submap_NNN.ply."""
     from lsw.io.ply import read_gaussians_ply
     out = []
-    for p in sorted((run_dir / "submaps").glob("submap_*.ply")):
+    for p in sorted((Path(run_dir) / "submaps").glob("submap_*.ply")):
         m = re.fullmatch(r"submap_(\d+)\.ply", p.name)
         if m:
             out.append((int(m.group(1)), read_gaussians_ply(p)))
@@ -76,20 +82,6 @@ def intrinsics_from_metrics(metrics: dict):
         raise ValueError(f"metrics.json: bad \"intrinsics\" entry {d!r} ({exc})") from None
 
 
-def preprocess(frame, cfg):
-    """(rgb, depth) as SLAM.preprocess makes them (run.downscale, run.max_depth)."""
-    from lsw.slam.submap import downscale_depth, downscale_rgb
-    rgb = np.asarray(frame.rgb, np.float32)
-    depth = np.asarray(frame.depth, np.float32)
-    f = int(cfg.run.downscale)
-    if f > 1:
-        rgb, depth = downscale_rgb(rgb, f), downscale_depth(depth, f)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    if cfg.run.max_depth > 0:
-        depth[depth > cfg.run.max_depth] = 0.0
-    return np.ascontiguousarray(rgb), depth
-
-
 def _image_metrics(color, depth_acc, rgb, depth) -> dict:
     from lsw.eval.metrics import psnr, ssim
     color = np.clip(color, 0.0, 1.0)
@@ -97,13 +89,6 @@ def _image_metrics(color, depth_acc, rgb, depth) -> dict:
     return {"psnr": psnr(color, rgb),
             "ssim": ssim(color, rgb) if min(rgb.shape[:2]) >= 11 else float("nan"),
             "depth_l1": float(np.mean(np.abs(depth_acc[valid] - depth[valid]))) if valid.any() else float("nan")}
-
-
-def _summary(rows: list) -> dict:
-    if not rows:
-        return {}
-    return {"n": len(rows), **{k: float(np.nanmean([r[k] for r in rows])) for k in ("psnr", "ssim", "depth_l1")},
-            "per_keyframe": rows}
 
 
 def _render_acc(g, intr, c2w):
@@ -114,285 +99,292 @@ def _render_acc(g, intr, c2w):
     return out.color.numpy(), out.depth.numpy()
 
 
-def cull_points_to_views(points, views, intr, occlusion_margin: float = 0.05) -> np.ndarray:
-    """Bool mask of world points (N,3) seen by at least one of ``views`` (an iterable of (c2w (4,4),
-    depth (H,W) or None)):
-    in front of the camera, inside the image, and not more than ``occlusion_margin`` m behind the
-    view's valid depth (a point over an invalid depth pixel counts as seen)."""
-    P = np.asarray(points, np.float64)
-    seen = np.zeros(len(P), bool)
-    for c2w, depth in views:
-        R, t = c2w[:3, :3], c2w[:3, 3]
-        pc = (P - t) @ R
-        z = pc[:, 2]
-        ok = z > 1e-6
-        u = np.full(len(P), -1)
-        v = np.full(len(P), -1)
-        u[ok] = np.floor(intr.fx * pc[ok, 0] / z[ok] + intr.cx + 0.5).astype(np.int64)
-        v[ok] = np.floor(intr.fy * pc[ok, 1] / z[ok] + intr.cy + 0.5).astype(np.int64)
-        ok &= (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height)
-        if depth is not None:
-            d = np.zeros(len(P))
-            d[ok] = depth[v[ok], u[ok]]
-            ok &= (d <= 0) | (z <= d + occlusion_margin)
-        seen |= ok
-    return seen
+def _pick(items: list, n: int) -> list:
+    if len(items) <= n:
+        return list(items)
+    return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))]
+
+
+def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, holdout_every, f1_threshold,
+                mesh_points, mesh_views, gt_mesh):
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"RUN_DIR {run_dir}: no such folder")
+    if not (run_dir / "trajectory.txt").is_file():
+        raise FileNotFoundError(f"{run_dir / 'trajectory.txt'}: not found (is {run_dir} an `lsw run` output folder?)")
+    for name, ok in (("--voxel-size must be > 0", voxel_size > 0), ("--refine-iterations must be >= 0",
+                     refine_iterations >= 0), ("--refine-downscale must be an integer >= 1",
+                     int(refine_downscale) == refine_downscale and refine_downscale >= 1),
+                     ("--holdout-every must be 0 or >= 2", holdout_every == 0 or holdout_every >= 2),
+                     ("--f1-threshold must be > 0", f1_threshold > 0), ("--mesh-points must be >= 1", mesh_points >= 1),
+                     ("--mesh-views must be >= 0", mesh_views >= 0)):
+        if not ok:
+            raise ValueError(name)
+    if gt_mesh is not None and not Path(gt_mesh).is_file():
+        raise FileNotFoundError(f"--gt-mesh {gt_mesh}: no such file")
+
+
+def _open_dataset(dataset, metrics):
+    from lsw.io.datasets import open_dataset
+    what = "--dataset"
+    if dataset is None and metrics.get("dataset_path"):
+        dataset, what = metrics["dataset_path"], "the run's dataset (metrics.json dataset_path)"
+    if dataset is None:
+        return None
+    if not Path(dataset).is_dir():
+        raise FileNotFoundError(f"{what} {dataset}: no such folder (pass --dataset DIR)")
+    return open_dataset(dataset)
+
+
+def _trajectory(ev, ds, ts, est, staged_dir):
+    """ATE / RPE into ev; returns (assoc {row: dataset index}, T_align (4,4): gt ≈ T_align · est, the rigid
+    alignment of whole poses (lsw.eval.metrics.pose_alignment), or None without ground truth)."""
+    from lsw.eval.metrics import associate, ate, pose_alignment, rpe
+    from lsw.eval.report import write_gt_trajectory
+    gaps = np.diff(np.sort(ds.timestamps))
+    max_dt = 0.5 * float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 1e-3
+    ia, ib = associate(ts, ds.timestamps, max_dt=max_dt)
+    assoc = {int(a): int(b) for a, b in zip(ia, ib)}
+    if not assoc:
+        raise ValueError(f"dataset {ds.root}: none of its timestamps matches the run's trajectory.txt")
+    gt_all = ds.gt_poses
+    gt_rows = [None] * len(est)
+    if gt_all is not None:
+        for a, b in assoc.items():
+            if np.all(np.isfinite(gt_all[b])):
+                gt_rows[a] = gt_all[b]
+    rows = [i for i, g in enumerate(gt_rows) if g is not None]
+    if len(rows) < 2:
+        log.warning("%s: fewer than 2 estimated frames have a ground-truth pose; no ATE/RPE", ds.root)
+        return assoc, None
+    E, G = est[rows], np.stack([gt_rows[i] for i in rows])
+    rigid = ate(E, G)
+    ev["frame_alignment"] = pose_alignment(E, G)
+    strip = lambda d: {k: v for k, v in d.items() if k != "T_align"}  # noqa: E731
+    ev["trajectory"] = {"ate": strip(rigid), "ate_sim3": strip(ate(E, G, sim3=True)), "rpe": rpe(E, G, delta=1),
+                        "matched_frames": len(rows)}
+    write_gt_trajectory(staged_dir, ts, gt_rows)
+    return assoc, ev.pop("frame_alignment")
+
+
+def _render_submaps(ev, submaps, kf_table, images, intr, est, device):
+    from lsw.eval import global_map as gm
+    rows = []
+    by_id = dict(submaps)
+    for sid in sorted({s for _, s in kf_table if s is not None}):
+        if sid not in by_id or len(by_id[sid]["means"]) == 0:
+            continue
+        g = gm.to_device(by_id[sid], device)
+        for row, s in kf_table:
+            if s == sid and row in images:
+                rgb, depth = images[row]
+                rows.append({"row": row, "submap": sid, **_image_metrics(*_render_acc(g, intr, est[row]), rgb, depth)})
+    if rows:
+        ev["render_submaps"] = {"n": len(rows), **{k: float(np.nanmean([r[k] for r in rows]))
+                                                   for k in ("psnr", "ssim", "depth_l1")}, "per_keyframe": rows}
+
+
+def _mesh(submaps, merged, kf_table, est, intr, cfg, device, voxel_size):
+    """(vertices, faces, colours, info) of the TSDF fusion (block-sparse, lsw.eval.mesh_metrics.tsdf_mesh) of
+    the depth rendered from each submap at its estimated keyframe poses (lsw.eval.global_map.rendered_frames)."""
+    from lsw.eval import global_map as gm
+    from lsw.eval.mesh_metrics import tsdf_mesh
+    from lsw.slam.submap import Submap
+    if all(s is not None for _, s in kf_table):
+        sms = [Submap(id=sid, gaussians=g, keyframe_c2w=[est[r] for r, s in kf_table if s == sid])
+               for sid, g in submaps]
+    else:
+        sms = [Submap(id=0, gaussians=merged, keyframe_c2w=[est[r] for r, _ in kf_table])]
+    dmax = cfg.run.max_depth if cfg.run.max_depth > 0 else None
+    return tsdf_mesh(gm.rendered_frames(sms, intr, device), intr.fx, intr.fy, intr.cx, intr.cy,
+                     voxel_size=voxel_size, depth_max=dmax, device=device)
+
+
+def _reconstruction(v_gt, fc, ref_mesh, ds, assoc, kf_table, images, intr, f1_threshold, mesh_points, mesh_views,
+                    device) -> dict:
+    """The paper's mesh metrics (lsw.eval.mesh_metrics.evaluate_mesh: vertex F1 at 1 cm after ICP, NICE-SLAM
+    accuracy / completion, depth L1 at ``mesh_views`` novel views) and, under "culled_to_views", the
+    point-sampled F1 at ``f1_threshold`` against the reference culled to the keyframe views."""
+    from lsw.eval.mesh_metrics import evaluate_mesh
+    try:
+        out = evaluate_mesh((v_gt, fc), ref_mesh, n_points=mesh_points, n_views=mesh_views, device=device)
+    except ValueError as exc:     # e.g. no component of 200 vertices, nothing visible in the novel views
+        log.warning("mesh metrics of %s: %s", ref_mesh, exc)
+        out = {"error": str(exc)}
+    out["reference"] = str(Path(ref_mesh).resolve())
+    out["culled_to_views"] = reconstruction(v_gt, fc, ref_mesh, ds, assoc, kf_table, images, intr, f1_threshold,
+                                            mesh_points)
+    return out
+
+
+def _novel_views(ds, cfg, est, assoc, held_rows, holdout_every, T_align):
+    """(source, iterator of (row, rgb, depth, c2w)) of the held-out views, or (None, None)."""
+    if held_rows:
+        images = FrameImages(ds, assoc, cfg)
+        return (f"stride split: every {holdout_every}-th frame, {len(held_rows)} frames",
+                ((r, *images[r], est[r]) for r in held_rows if r in images))
+    if getattr(ds, "kind", None) == "scannetpp":
+        if T_align is None:
+            log.warning("ScanNet++ test views need the ground-truth alignment of the trajectory; skipped")
+            return None, None
+        from lsw.io.datasets import open_dataset
+        try:
+            test = open_dataset(ds.root, kind="scannetpp", split="test", image_scale=ds.image_scale)
+        except ValueError as exc:
+            log.warning("ScanNet++ test split of %s: %s; no novel views", ds.root, exc)
+            return None, None
+        T_inv = np.linalg.inv(T_align)
+
+        def gen():
+            for i in range(len(test)):
+                fr = test[i]
+                if fr.c2w_gt is not None and np.all(np.isfinite(fr.c2w_gt)):
+                    yield (i, *preprocess(fr, cfg), T_inv @ fr.c2w_gt)
+        return f"ScanNet++ test split, {len(test)} frames", gen()
+    return None, None
 
 
 # ------------------------------------------------------------------------------------- evaluate
-def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: float = 0.02,
-                 mesh: bool = True, refine_iterations: int = 0, f1_threshold: float = 0.05,
-                 mesh_points: int = 200000, max_views: int = 4) -> tuple[dict, list]:
-    """Evaluate a run folder; returns (the "eval" dict merged into metrics.json, report views)."""
+def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: float = 0.01,
+                 mesh: bool = True, refine_iterations: int = 30000, refine_downscale: int = 1,
+                 holdout_every: int = 0, refine_config=None, lpips: bool = True, f1_threshold: float = 0.05,
+                 mesh_points: int = 200000, mesh_views: int = 1000, max_views: int = 4, progress: bool = False,
+                 refine_callback=None) -> tuple[dict, list]:
+    """Evaluate a run folder (module doc); returns (the "eval" dict merged into metrics.json, report views).
+
+    refine_config: an lsw.eval.refine.RefineConfig (its ``iterations`` is replaced by
+    ``refine_iterations``); refine_downscale: integer factor of the refinement images; holdout_every:
+    K >= 2 holds every K-th frame out of the refinement and scores it as a novel view;
+    refine_callback(iteration, n_gaussians): called by the refinement after every iteration;
+    voxel_size: TSDF voxel [m] (the paper: 1 cm); mesh_views: novel views of the mesh depth L1 (0: skip);
+    f1_threshold: distance [m] of the view-culled point-sampled F1 (the paper's vertex F1 uses 1 cm).
+    """
+    import dataclasses
+
     import warp as wp
 
     from lsw.config import Config, load_config
-    from lsw.io.trajectory import read_tum_trajectory
-    from lsw.eval.report import read_metrics, update_metrics, write_gt_trajectory
     from lsw.eval import global_map as gm
+    from lsw.eval.eval_table import write_tables
+    from lsw.eval.report import read_metrics
+    from lsw.eval.staging import Staging
+    from lsw.io.trajectory import read_tum_trajectory
     from lsw.slam.submap import Submap
 
     wp.config.quiet = True
     wp.init()
     device = str(wp.get_device(device))
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise FileNotFoundError(f"RUN_DIR {run_dir}: no such folder")
-    traj = run_dir / "trajectory.txt"
-    if not traj.is_file():
-        raise FileNotFoundError(f"{traj}: not found (is {run_dir} an `lsw run` output folder?)")
-    if not (voxel_size > 0):
-        raise ValueError(f"--voxel-size must be > 0, got {voxel_size}")
-    if refine_iterations < 0:
-        raise ValueError(f"--refine-iterations must be >= 0, got {refine_iterations}")
-    if not (f1_threshold > 0):
-        raise ValueError(f"--f1-threshold must be > 0, got {f1_threshold}")
-    if mesh_points < 1:
-        raise ValueError(f"--mesh-points must be >= 1, got {mesh_points}")
-    if gt_mesh is not None and not Path(gt_mesh).is_file():
-        raise FileNotFoundError(f"--gt-mesh {gt_mesh}: no such file")
-    timing: dict = {}
-    ts, est = read_tum_trajectory(traj)
+    _check_args(run_dir, voxel_size, refine_iterations, refine_downscale, holdout_every, f1_threshold, mesh_points,
+                mesh_views, gt_mesh)
+    ts, est = read_tum_trajectory(run_dir / "trajectory.txt")
     metrics = read_metrics(run_dir)
-    cfg_path = run_dir / "config.yaml"
-    cfg = load_config(cfg_path) if cfg_path.is_file() else Config()
+    cfg = load_config(run_dir / "config.yaml") if (run_dir / "config.yaml").is_file() else Config()
     submaps = read_submap_plys(run_dir)
+    if not submaps:
+        raise FileNotFoundError(f"{run_dir / 'submaps'}: no submap_NNN.ply files (the run folder holds no map)")
+    ds = _open_dataset(dataset, metrics)
+    ref_mesh = Path(gt_mesh) if gt_mesh is not None else (Path(ds.root) / "mesh.ply" if ds is not None else None)
+    if mesh and ref_mesh is not None and ref_mesh.is_file():
+        from lsw.io.mesh import read_mesh
+        read_mesh(ref_mesh)       # a reference mesh that does not load fails now, not after the refinement
+    timing: dict = {}
     ev: dict = {"run_dir": str(run_dir.resolve()), "device": device}
-
-    # ---- dataset, association, trajectory metrics
-    ds, assoc = None, {}
-    if dataset is None and metrics.get("dataset_path"):
-        dataset = metrics["dataset_path"]
-    if dataset is not None:
-        from lsw.io.datasets import open_dataset
-        from lsw.eval.metrics import associate
-        if not Path(dataset).is_dir():
-            raise FileNotFoundError(f"--dataset {dataset}: no such folder")
-        ds = open_dataset(dataset)
-        ev["dataset"] = str(Path(dataset).resolve())
-        t_ds = ds.timestamps
-        gaps = np.diff(np.sort(t_ds))
-        max_dt = 0.5 * float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 1e-3
-        ia, ib = associate(ts, t_ds, max_dt=max_dt)
-        assoc = {int(a): int(b) for a, b in zip(ia, ib)}
-        if not assoc:
-            raise ValueError(f"--dataset {dataset}: none of its timestamps matches {traj}")
-        t0 = time.perf_counter()
-        gt_all = ds.gt_poses
-        gt_rows = [None] * len(est)
-        if gt_all is not None:
-            for a, b in assoc.items():
-                if np.all(np.isfinite(gt_all[b])):
-                    gt_rows[a] = gt_all[b]
-        rows = [i for i, g in enumerate(gt_rows) if g is not None]
-        if len(rows) >= 2:
-            from lsw.eval.metrics import ate, rpe
-            E, G = est[rows], np.stack([gt_rows[i] for i in rows])
-            strip = lambda d: {k: v for k, v in d.items() if k != "T_align"}  # noqa: E731
-            ev["trajectory"] = {"ate": strip(ate(E, G)), "ate_sim3": strip(ate(E, G, sim3=True)),
-                                "rpe": rpe(E, G, delta=1), "matched_frames": len(rows)}
-            write_gt_trajectory(run_dir, ts, gt_rows)
-        else:
-            log.warning("%s: fewer than 2 estimated frames have a ground-truth pose; no ATE/RPE", dataset)
-        timing["trajectory"] = time.perf_counter() - t0
-
-    # ---- keyframes and their images
-    intr = None
-    if ds is not None:
-        f = int(cfg.run.downscale)
-        intr = ds.intrinsics if f == 1 else ds.intrinsics.scaled(1.0 / f)
-    elif metrics.get("resolution"):
-        log.warning("no --dataset: rendering metrics and the reference mesh are skipped")
-    kf_table = keyframe_table(metrics, len(est), cfg)
-    kf_images = KeyframeImages(ds, assoc, cfg) if ds is not None else {}
-    view_rows = set(_pick_views([r for r, _ in kf_table], max_views))
-
-    by_id = {sid: g for sid, g in submaps}
-    merged = gm.merge_submaps([Submap(id=sid, gaussians=g) for sid, g in submaps])
     views: list = []
-    # ---- rendering from each submap
-    if intr is not None and kf_images:
-        t0 = time.perf_counter()
-        rows_sub = []
-        for sid in sorted({s for _, s in kf_table if s is not None}):
-            if sid not in by_id or len(by_id[sid]["means"]) == 0:
-                continue
-            g = gm.to_device(by_id[sid], device)
-            for row, s in kf_table:
-                if s != sid or row not in kf_images:
-                    continue
-                rgb, depth = kf_images[row]
-                color, dacc = _render_acc(g, intr, est[row])
-                r = {"row": row, "submap": sid, **_image_metrics(color, dacc, rgb, depth)}
-                rows_sub.append(r)
-                if row in view_rows:
-                    views.append({"name": f"frame {row} (submap {sid})", "rgb": rgb, "render": np.clip(color, 0, 1),
-                              "depth": depth, "render_depth": dacc, "psnr": r["psnr"]})
-        if rows_sub:
-            ev["render_submaps"] = _summary(rows_sub)
-        timing["render_submaps"] = time.perf_counter() - t0
-        # ---- global map (refined on the keyframes if asked)
-        if len(merged["means"]):
-            if refine_iterations > 0:
-                t0 = time.perf_counter()
-                kfs = _PosedKeyframes(kf_images, [r for r, _ in kf_table if r in kf_images], est)
-                merged = gm.refine_global_map(merged, kfs, intr, iterations=refine_iterations, device=device,
-                                              mapping_cfg=cfg.mapping, seed=cfg.run.seed)
-                ev["refine_iterations"] = refine_iterations
-                timing["refine"] = time.perf_counter() - t0
+    with Staging(run_dir) as stage:
+        assoc, T_align, intr = {}, None, None
+        if ds is not None:
+            ev["dataset"] = str(Path(ds.root).resolve())
             t0 = time.perf_counter()
-            g = gm.to_device(merged, device)
-            rows_glob = []
-            for row, _ in kf_table:
-                if row in kf_images:
-                    color, dacc = _render_acc(g, intr, est[row])
-                    rgb, depth = kf_images[row]
-                    rows_glob.append({"row": row, **_image_metrics(color, dacc, rgb, depth)})
-                    if not rows_sub and row in view_rows:     # no per-submap record: show global renders
-                        views.append({"name": f"frame {row} (global map)", "rgb": rgb, "render": np.clip(color, 0, 1),
-                                      "depth": depth, "render_depth": dacc, "psnr": rows_glob[-1]["psnr"]})
-            if rows_glob:
-                ev["render_global"] = _summary(rows_glob)
-            timing["render_global"] = time.perf_counter() - t0
-    if len(merged["means"]):
-        gm.write_global_map(run_dir / "global_map.ply", merged)
-        ev["global_map"] = {"gaussians": int(len(merged["means"])), "path": "global_map.ply"}
+            assoc, T_align = _trajectory(ev, ds, ts, est, stage.dir)
+            timing["trajectory"] = time.perf_counter() - t0
+            f = int(cfg.run.downscale)
+            intr = ds.intrinsics if f == 1 else ds.intrinsics.scaled(1.0 / f)
+        else:
+            log.warning("no dataset: rendering metrics, refinement and the reference mesh are skipped")
+        kf_table = keyframe_table(metrics, len(est), cfg)
+        images = FrameImages(ds, assoc, cfg) if ds is not None else {}
+        merged = gm.merge_submaps([Submap(id=sid, gaussians=g) for sid, g in submaps])
+        if intr is not None:
+            t0 = time.perf_counter()
+            _render_submaps(ev, submaps, kf_table, images, intr, est, device)
+            timing["render_submaps"] = time.perf_counter() - t0
 
-    # ---- TSDF mesh and reconstruction metrics
-    if mesh and submaps:
+        # ---- TSDF mesh of the submaps' rendered depth at the estimated keyframe poses
         mesh_intr = intr if intr is not None else intrinsics_from_metrics(metrics)
-        if mesh_intr is None:
-            log.warning("no --dataset (and no \"intrinsics\" in metrics.json): the TSDF mesh needs the camera "
+        v = fc = col = None
+        want_mesh = mesh or (refine_iterations > 0 and intr is not None)
+        if want_mesh and mesh_intr is None:
+            log.warning("no dataset (and no \"intrinsics\" in metrics.json): the TSDF mesh needs the camera "
                         "intrinsics; skipped")
-        if mesh_intr is not None:
+        elif want_mesh and len(merged["means"]):
             t0 = time.perf_counter()
-            have_sub = all(s is not None for _, s in kf_table)
-            if have_sub:
-                sms = [Submap(id=sid, gaussians=g, keyframe_c2w=[est[r] for r, s in kf_table if s == sid])
-                       for sid, g in submaps]
-            else:
-                sms = [Submap(id=0, gaussians=merged, keyframe_c2w=[est[r] for r, _ in kf_table])]
-            dmax = cfg.run.max_depth if cfg.run.max_depth > 0 else None
-            v, fc, col = gm.extract_mesh(sms, mesh_intr, device=device, voxel_size=voxel_size, depth_max=dmax)
+            v, fc, col, info = _mesh(submaps, merged, kf_table, est, mesh_intr, cfg, device, voxel_size)
             timing["mesh"] = time.perf_counter() - t0
-            ev["mesh"] = {"vertices": int(len(v)), "faces": int(len(fc)), "voxel_size": float(voxel_size),
-                          "path": "mesh.ply" if len(fc) else None}
-            if len(fc):
-                gm.write_mesh(run_dir / "mesh.ply", v, fc, col)
-            ref = Path(gt_mesh) if gt_mesh is not None else (Path(ds.root) / "mesh.ply" if ds is not None else None)
-            if ref is not None and ref.is_file() and len(fc):
+            if mesh:
+                ev["mesh"] = {"vertices": int(len(v)), "faces": int(len(fc)), "voxel_size": float(voxel_size),
+                              "path": "mesh.ply" if len(fc) else None, "tsdf_bytes": info.get("peak_nbytes"),
+                              "frames": info.get("frames")}
+                if len(fc):
+                    gm.write_mesh(stage.path("mesh.ply"), v, fc, col)
+
+        # ---- training / held-out frames; the global map (refined from the mesh vertices)
+        all_rows = [r for r in range(len(est)) if r in assoc]
+        train_rows, held_rows = stride_split(all_rows, holdout_every)
+        global_map = merged
+        if refine_iterations > 0 and intr is not None and v is not None and len(v) >= 2:
+            from lsw.eval.refine import RefineConfig, gaussians_from_points, refine_map
+            rc = dataclasses.replace(refine_config or RefineConfig(), iterations=int(refine_iterations))
+            train = PosedViews(images, [r for r in train_rows if r in images], [est[r] for r in train_rows
+                                                                                  if r in images], refine_downscale)
+            init = gaussians_from_points(v, col)
+            if device.startswith("cpu") and refine_iterations >= 2000:
+                log.warning("refining the global map for %d iterations on the CPU takes long (--device cuda:0, "
+                            "--refine-iterations N, 0 to skip, or --refine-downscale F)", refine_iterations)
+            global_map, info = refine_map(init, train, intr, rc, device=device, progress=progress,
+                                          callback=refine_callback)
+            ev["refine"] = {**info, "downscale": int(refine_downscale), "train_views": len(train),
+                            "init": f"{len(init['means'])} TSDF mesh vertices (2 cm voxels)"}
+            ev["refine_iterations"] = int(refine_iterations)      # (top-level, as earlier readers expect it)
+            timing["refine"] = info["seconds"]
+        elif refine_iterations > 0:
+            log.warning("refinement needs the dataset images and a non-empty TSDF mesh; the global map is the "
+                        "merged submaps")
+        if len(global_map["means"]):
+            gm.write_global_map(stage.path("global_map.ply"), global_map)
+            ev["global_map"] = {"gaussians": int(len(global_map["means"])), "path": "global_map.ply",
+                                "refined": "refine" in ev}
+
+        # ---- rendering metrics of the global map: every training view, then the novel views
+        if intr is not None and len(global_map["means"]):
+            g = gm.to_device(global_map, device)
+            show = set(_pick(train_rows, max_views))
+            rows, kept, t = render_metrics(g, intr, ((r, *images[r], est[r]) for r in train_rows if r in images),
+                                           device, lpips=lpips, keep=show, progress=progress, desc="train views")
+            ev["render_global"] = summarise(rows)
+            timing["render_global"] = t["metrics"]
+            timing["render_global_load"] = t["load"]
+            label = "refined global map" if "refine" in ev else "merged submaps"
+            views = [{"name": f"frame {k['row']} ({label})", **{x: k[x] for x in
+                      ("rgb", "render", "depth", "render_depth", "psnr")}} for k in kept]
+            source, novel = _novel_views(ds, cfg, est, assoc, held_rows, holdout_every, T_align)
+            if novel is not None:
+                rows, _, t = render_metrics(g, intr, novel, device, lpips=lpips, progress=progress, desc="novel views")
+                if rows:
+                    ev["render_novel"] = {**summarise(rows), "source": source}
+                    timing["render_novel"] = t["metrics"]
+
+        # ---- reconstruction metrics against the reference mesh
+        if mesh and v is not None and len(fc):
+            if ref_mesh is not None and ref_mesh.is_file() and T_align is None:
+                log.warning("%s: the reference mesh is compared in the ground-truth frame, which needs the "
+                            "trajectory's ground truth (rigid pose alignment); skipped", ref_mesh)
+            elif ref_mesh is not None and ref_mesh.is_file():
                 t0 = time.perf_counter()
-                ev["reconstruction"] = reconstruction(v, fc, ref, ds, assoc, kf_table, kf_images, intr,
-                                                      f1_threshold, mesh_points)
+                v_gt = v @ T_align[:3, :3].T + T_align[:3, 3]     # estimate frame -> ground-truth frame
+                ev["reconstruction"] = _reconstruction(v_gt, fc, ref_mesh, ds, assoc, kf_table, images, intr,
+                                                       f1_threshold, mesh_points, mesh_views, device)
                 timing["reconstruction"] = time.perf_counter() - t0
-    ev["timing"] = timing
-    update_metrics(run_dir, {"eval": ev})
+        ev["timing"] = timing
+        write_tables(stage.dir, ev, run_dir.name)
+        stage.commit(metrics={"eval": ev})
     return ev, views
-
-
-def reconstruction(v, f, ref_path, ds, assoc, kf_table, kf_images, intr, threshold, n_points) -> dict:
-    """reconstruction_metrics between points sampled on the TSDF mesh and on the reference mesh
-    (culled to the keyframe views at their ground-truth poses when the dataset has them)."""
-    from lsw.eval.metrics import reconstruction_metrics, sample_mesh_points
-    pred = sample_mesh_points((v, f), n_points, seed=0)
-    ref = sample_mesh_points(ref_path, n_points, seed=1)
-    culled = False
-    gt = ds.gt_poses if ds is not None else None
-    if gt is not None and intr is not None:
-        rows = [r for r, _ in kf_table if r in assoc and np.all(np.isfinite(gt[assoc[r]]))]
-
-        def seen_by_keyframes(points):
-            views = ((gt[assoc[r]], kf_images[r][1]) for r in rows if r in kf_images)  # lazy: one depth at a time
-            return cull_points_to_views(points, views, intr)
-
-        if rows:
-            seen = seen_by_keyframes(ref)
-            frac = float(seen.mean())
-            if 0.0 < frac < 0.95:
-                # culling thins the reference: resample densely enough that ~n_points survive, so the
-                # nearest-neighbour distances measure the surface, not the sample spacing
-                ref = sample_mesh_points(ref_path, int(min(1.1 * n_points / frac, 20 * n_points)), seed=1)
-                seen = seen_by_keyframes(ref)
-            if seen.sum() >= 100:
-                ref, culled = ref[seen], True
-                if len(ref) > n_points:
-                    ref = ref[np.random.default_rng(2).choice(len(ref), n_points, replace=False)]
-    out = reconstruction_metrics(pred, ref, threshold=threshold)
-    out.update({"reference": str(Path(ref_path).resolve()), "reference_culled_to_views": culled})
-    return out
-
-
-class KeyframeImages:
-    """Keyframe images re-read from the dataset on demand, preprocessed as the run did: ``row in
-    images`` (the row has a readable dataset frame) and ``images[row]`` -> (rgb, depth). Keeps only
-    the last few frames in memory; an unreadable frame is logged and treated as absent."""
-
-    def __init__(self, ds, assoc: dict, cfg, keep: int = 4):
-        self.ds, self.assoc, self.cfg, self.keep = ds, assoc, cfg, keep
-        self._cache: dict = {}
-        self._bad: set = set()
-
-    def __contains__(self, row) -> bool:
-        return row in self.assoc and row not in self._bad and self._load(row) is not None
-
-    def __getitem__(self, row):
-        img = self._load(row)
-        if img is None:
-            raise KeyError(row)
-        return img
-
-    def _load(self, row):
-        if row in self._cache:
-            return self._cache[row]
-        if row in self._bad or row not in self.assoc:
-            return None
-        try:
-            img = preprocess(self.ds[self.assoc[row]], self.cfg)
-        except Exception as exc:   # an unreadable keyframe image: skip it, logged
-            log.warning("keyframe row %d: cannot read dataset frame %d (%s); skipped", row, self.assoc[row], exc)
-            self._bad.add(row)
-            return None
-        if len(self._cache) >= self.keep:
-            self._cache.pop(next(iter(self._cache)))
-        self._cache[row] = img
-        return img
-
-
-class _PosedKeyframes:
-    """Lazy sequence of (rgb, depth, c2w) for refine_global_map."""
-
-    def __init__(self, images, rows, est):
-        self.images, self.rows, self.est = images, list(rows), est
-
-    def __len__(self):
-        return len(self.rows)
-
-    def __getitem__(self, i):
-        rgb, depth = self.images[self.rows[i]]
-        return rgb, depth, self.est[self.rows[i]]
-
-
-def _pick_views(views: list, n: int) -> list:
-    if len(views) <= n:
-        return views
-    return [views[i] for i in np.unique(np.linspace(0, len(views) - 1, n).round().astype(int))]

@@ -25,6 +25,31 @@ from lsw.geometry import check_rigid, invert_pose
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def tsdf_observation(p: wp.vec3, depth: wp.array2d(dtype=float), R_cw: wp.mat33, t_cw: wp.vec3, fx: float,
+                     fy: float, cx: float, cy: float, trunc: float, depth_max: float):
+    """The projective TSDF observation of world point ``p`` [m] in a depth image (camera ``R_cw``, ``t_cw``,
+    nearest pixel): vec3(truncated SDF / trunc clipped to ≤ 1, pixel column, pixel row); column −1 when
+    ``p`` is not observed (behind the camera, off the image, invalid or farther than depth_max, or more
+    than ``trunc`` behind the surface). Shared by the dense and the sparse (block) volumes."""
+    pc = R_cw * p + t_cw
+    z = pc[2]
+    none = wp.vec3(0.0, -1.0, -1.0)
+    if z <= 1.0e-6:
+        return none
+    px = int(wp.floor(fx * pc[0] / z + cx + 0.5))
+    py = int(wp.floor(fy * pc[1] / z + cy + 0.5))
+    if px < 0 or py < 0 or px >= depth.shape[1] or py >= depth.shape[0]:
+        return none
+    d = depth[py, px]
+    if d <= 0.0 or d > depth_max:
+        return none
+    sdf = d - z
+    if sdf < -trunc:
+        return none
+    return wp.vec3(wp.min(1.0, sdf / trunc), float(px), float(py))
+
+
 @wp.kernel
 def _integrate(tsdf: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
                color: wp.array3d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
@@ -33,23 +58,12 @@ def _integrate(tsdf: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
                trunc: float, depth_max: float):
     i, j, k = wp.tid()
     p = origin + voxel * wp.vec3(float(i), float(j), float(k))
-    pc = R_cw * p + t_cw
-    z = pc[2]
-    if z <= 1.0e-6:
+    o = tsdf_observation(p, depth, R_cw, t_cw, fx, fy, cx, cy, trunc, depth_max)
+    if o[1] < 0.0:
         return
-    u = fx * pc[0] / z + cx
-    v = fy * pc[1] / z + cy
-    px = int(wp.floor(u + 0.5))
-    py = int(wp.floor(v + 0.5))
-    if px < 0 or py < 0 or px >= depth.shape[1] or py >= depth.shape[0]:
-        return
-    d = depth[py, px]
-    if d <= 0.0 or d > depth_max:
-        return
-    sdf = d - z
-    if sdf < -trunc:
-        return
-    obs = wp.min(1.0, sdf / trunc)
+    obs = o[0]
+    px = int(o[1])
+    py = int(o[2])
     w_old = weight[i, j, k]
     w_new = w_old + 1.0
     tsdf[i, j, k] = (w_old * tsdf[i, j, k] + obs) / w_new
@@ -184,28 +198,41 @@ class TSDFVolume:
     def extract_mesh(self):
         """Marching cubes at tsdf = 0. Returns (vertices (V, 3) float64 world m, faces (F, 3) int64,
         colors (V, 3) float32 in [0, 1]); empty arrays when nothing was observed."""
-        empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32))
         if self.num_integrated == 0:
-            return empty
-        lower = wp.vec3(*self.origin.astype(np.float32))
-        upper = wp.vec3(*self.bounds_max.astype(np.float32))
-        verts, indices = wp.MarchingCubes.extract(self.tsdf, 0.0, lower=lower, upper=upper)
-        n_v = verts.shape[0]
-        if n_v == 0 or indices.shape[0] == 0:
-            return empty
-        valid = wp.zeros(n_v, dtype=wp.int32, device=self.device)
-        vcol = wp.zeros(n_v, dtype=wp.vec3, device=self.device)
-        wp.launch(_vertex_attrs, dim=n_v,
-                  inputs=[verts, self.weight, self.color, lower, self.voxel_size],
-                  outputs=[valid, vcol], device=self.device)
-        v = verts.numpy().astype(np.float64)
-        c = np.clip(vcol.numpy(), 0.0, 1.0).astype(np.float32)
-        f = indices.numpy().reshape(-1, 3).astype(np.int64)
-        ok = valid.numpy().astype(bool)
-        f = f[ok[f].all(axis=1)]
-        if f.shape[0] == 0:
-            return empty
-        used = np.unique(f)
-        remap = np.full(n_v, -1, dtype=np.int64)
-        remap[used] = np.arange(used.size)
-        return v[used], remap[f], c[used]
+            return empty_mesh()
+        return extract_mesh_from_grid(self.tsdf, self.weight, self.color, self.origin, self.voxel_size)
+
+
+def empty_mesh():
+    """(vertices (0, 3) float64, faces (0, 3) int64, colors (0, 3) float32)."""
+    return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32)
+
+
+def extract_mesh_from_grid(tsdf: wp.array, weight: wp.array, color: wp.array, origin, voxel_size: float):
+    """Marching cubes at tsdf = 0 on one dense grid (Warp 3-D arrays on one device; node (i, j, k) at
+    ``origin + (i, j, k) · voxel_size``), dropping triangles that touch an unobserved node (weight 0), vertex
+    colours trilinear. Returns (vertices (V, 3) float64, faces (F, 3) int64, colors (V, 3) float32)."""
+    origin = np.asarray(origin, dtype=np.float64)
+    shape = np.asarray(tsdf.shape)
+    lower = wp.vec3(*origin.astype(np.float32))
+    upper = wp.vec3(*(origin + voxel_size * (shape - 1)).astype(np.float32))
+    device = tsdf.device
+    verts, indices = wp.MarchingCubes.extract(tsdf, 0.0, lower=lower, upper=upper)
+    n_v = verts.shape[0]
+    if n_v == 0 or indices.shape[0] == 0:
+        return empty_mesh()
+    valid = wp.zeros(n_v, dtype=wp.int32, device=device)
+    vcol = wp.zeros(n_v, dtype=wp.vec3, device=device)
+    wp.launch(_vertex_attrs, dim=n_v, inputs=[verts, weight, color, lower, float(voxel_size)],
+              outputs=[valid, vcol], device=device)
+    v = verts.numpy().astype(np.float64)
+    c = np.clip(vcol.numpy(), 0.0, 1.0).astype(np.float32)
+    f = indices.numpy().reshape(-1, 3).astype(np.int64)
+    ok = valid.numpy().astype(bool)
+    f = f[ok[f].all(axis=1)]
+    if f.shape[0] == 0:
+        return empty_mesh()
+    used = np.unique(f)
+    remap = np.full(n_v, -1, dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    return v[used], remap[f], c[used]
