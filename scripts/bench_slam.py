@@ -41,6 +41,8 @@ b.json``, same device) joined with ``--merge a.json b.json --out bench_results/s
 ``--long N``: one synthetic run of N frames (``--long-size``, default small, 160×120; the camera path
 continued periodically, so loops recur) with the fast config unless ``--config`` is given, to show the
 device and host memory staying flat after the first submaps (``memory_flatness`` in each run).
+``scripts/bench_long_run.py`` runs a long sequence with checkpoints on and also records open file
+descriptors, the checkpoint size and the bytes the map holds (the issue-13 long-run benchmark).
 """
 from __future__ import annotations
 
@@ -96,10 +98,11 @@ def _log(msg: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------- coupling
-def run_like_lsw_run(dataset_path, preset, overrides, device, out, max_frames=None, frame_hook=None):
-    """What ``lsw run DATASET --out OUT --config PRESET --set ...`` runs, in this process: open the
-    dataset, load the config, make the output folder, ``lsw.cli.run.run_slam`` (frame loop, finish,
-    metrics, outputs written). The only place that knows the CLI's pieces. ``frame_hook(k, load_s)`` is
+def run_like_lsw_run(dataset_path, preset, overrides, device, out, max_frames=None, frame_hook=None,
+                     checkpoint_every=0):
+    """What ``lsw run DATASET --out OUT --config PRESET --set ... [--checkpoint-every N]`` runs, in this
+    process: open the dataset, load the config, make the output folder, ``lsw.cli.run.run_slam`` (frame
+    loop with checkpoints every ``checkpoint_every`` frames, finish, metrics, outputs written). The only place that knows the CLI's pieces. ``frame_hook(k, load_s)`` is
     called before the k-th frame (k = 0, 1, ...) is handed to the SLAM, with the seconds it took to load,
     and ``frame_hook(N, None)`` when the frames have run out.
     Returns (slam, metrics, dataset, config, seconds spent opening the dataset and loading the config)."""
@@ -116,7 +119,8 @@ def run_like_lsw_run(dataset_path, preset, overrides, device, out, max_frames=No
     (out / "submaps").mkdir(parents=True, exist_ok=True)     # as lsw run's _prepare_out
     open_s = time.perf_counter() - t0
     frames = _FrameTap(ds, frame_hook) if frame_hook is not None else ds
-    slam, metrics = run_slam(frames, cfg, device=device, progress=False, out=out)
+    slam, metrics = run_slam(frames, cfg, device=device, progress=False, out=out,
+                             checkpoint_every=int(checkpoint_every))
     return slam, metrics, ds, cfg, open_s
 
 
@@ -184,6 +188,37 @@ def _registration_timer(calls: list, current_frame):
         yield True
     finally:
         reg.register_submaps = real
+
+
+@contextlib.contextmanager
+def _output_timer(times: dict):
+    """Seconds spent in the parts of what follows the frame loop (keyframe evaluation, PLY writing, the
+    report) added up in ``times``: wraps the module attributes lsw.eval.run_outputs looks up."""
+    import lsw.eval.run_outputs as ro
+    import lsw.eval.report as rep
+    import lsw.io.ply as ply
+    targets = [(ro, "evaluate_keyframes", "keyframe_eval_s"), (rep, "write_report", "report_s"),
+               (ply, "write_gaussians_ply", "ply_s")]
+    saved = []
+    for mod, name, key in targets:
+        real = getattr(mod, name, None)
+        if real is None:
+            continue
+        times.setdefault(key, 0.0)
+
+        def timed(*a, _real=real, _key=key, **kw):
+            t = time.perf_counter()
+            try:
+                return _real(*a, **kw)
+            finally:
+                times[_key] += time.perf_counter() - t
+        setattr(mod, name, timed)
+        saved.append((mod, name, real))
+    try:
+        yield
+    finally:
+        for mod, name, real in saved:
+            setattr(mod, name, real)
 
 
 # ---------------------------------------------------------------------------------------- measuring
@@ -291,7 +326,8 @@ def measure_run(job: dict) -> dict:
     mem_before = dev_mem()
     rss_before = _rss_bytes()
     t0 = time.perf_counter()
-    with _registration_timer(calls, current_frame) as patched:
+    output_times: dict = {}
+    with _registration_timer(calls, current_frame) as patched, _output_timer(output_times):
         slam, metrics, ds, cfg, open_s = run_like_lsw_run(ds_spec["path"], cfg_spec["preset"],
                                                           cfg_spec["overrides"], job["device"], out_dir,
                                                           ds_spec.get("max_frames"), hook)
@@ -392,6 +428,7 @@ def measure_run(job: dict) -> dict:
         "setup_s": slam_t0 - (t0 + open_s),            # SLAM construction (and what run_slam does first)
         "finish_s": finish_end - t_loop_end,           # finish(): last submap, its loop closure
         "metrics_and_outputs_s": t_end - finish_end,   # keyframe evaluation, trajectory, PLYs, plot, report
+        "outputs_breakdown_s": output_times,          # of which: keyframe evaluation, PLY writing, report
         "run_slam_wall_s": metrics.get("wall_s"),
         "fps": n / wall if wall > 0 else None,
         "fps_excl_warmup": (n - w) / (t_end - t_w) if n > w and t_end > t_w else None,

@@ -16,6 +16,8 @@ _COMMANDS = {
     "synth": "synth",   # lsw synth OUT --size ...
     "pgo": "pgo",       # lsw pgo IN.g2o OUT.g2o
     "eval": "eval",     # lsw eval RUN_DIR
+    "batch": "batch",   # lsw batch SPEC.yaml --out DIR
+    "view": "view",     # lsw view RUN_DIR: the map in a browser (lsw[viz])
 }
 
 

@@ -38,22 +38,30 @@ def evaluate_keyframes(slam) -> list[dict]:
     (m: the accumulated render depth Σ T_i α_i z_i against the stored input depth over valid pixels;
     lsw.eval.metrics). Uses the images stored with the submap (finished submaps may hold downsampled
     copies)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     from lsw.eval import metrics
     from lsw.kernels import Gaussians
-    rows = []
-    for sm in slam.submaps:
-        host = sm.host_gaussians()
-        if len(host["means"]) == 0 or not sm.keyframe_ids:
-            continue
-        g = Gaussians.from_numpy(host["means"], host["log_scales"], host["quats"], host["opacity_logits"],
-                                 host["colors"], device=slam.device)
-        for k, (kf, rgb, depth) in enumerate(zip(sm.keyframe_ids, sm.keyframe_rgb, sm.keyframe_depth)):
-            out = render_keyframe(g, slam.intrinsics, sm, k)
-            col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
-            dep = out.depth.numpy()
-            h, w = rgb.shape[:2]
-            valid = depth > 0
-            rows.append({"keyframe": int(kf), "submap": sm.id, "psnr": metrics.psnr(col, rgb),
-                         "ssim": metrics.ssim(col, rgb) if min(h, w) >= 11 else float("nan"),
-                         "depth_l1": metrics.depth_l1(dep, depth) if valid.any() else float("nan")})
-    return rows
+
+    def scores(kf, sm_id, col, dep, rgb, depth):
+        h, w = rgb.shape[:2]
+        return {"keyframe": int(kf), "submap": sm_id, "psnr": metrics.psnr(col, rgb),
+                "ssim": metrics.ssim(col, rgb) if min(h, w) >= 11 else float("nan"),
+                "depth_l1": metrics.depth_l1(dep, depth) if (depth > 0).any() else float("nan")}
+
+    # renders on this thread (one device queue), the host metrics (SciPy's filters release the GIL) in a
+    # small pool beside it: same values, in keyframe order
+    futures = []
+    with ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="lsw-kf") as pool:
+        for sm in slam.submaps:
+            host = sm.host_gaussians()
+            if len(host["means"]) == 0 or not sm.keyframe_ids:
+                continue
+            g = Gaussians.from_numpy(host["means"], host["log_scales"], host["quats"], host["opacity_logits"],
+                                     host["colors"], device=slam.device)
+            for k, (kf, rgb, depth) in enumerate(zip(sm.keyframe_ids, sm.keyframe_rgb, sm.keyframe_depth)):
+                out = render_keyframe(g, slam.intrinsics, sm, k)
+                col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
+                futures.append(pool.submit(scores, kf, sm.id, col, out.depth.numpy(), rgb, depth))
+        return [f.result() for f in futures]

@@ -97,32 +97,60 @@ def plot_timings(rows: np.ndarray, tracking_s: np.ndarray, mapping_s: np.ndarray
     return _png(fig)
 
 
-def plot_views(views: list) -> bytes:
-    """Grid: one row per view (dict with name, rgb, render, and optionally depth, render_depth):
-    input colour, rendered colour, input depth, rendered depth (depth panels share a colour scale)."""
-    plt = _plt()
-    n = len(views)
+def _fit_width(img: np.ndarray, width: int) -> np.ndarray:
+    """``img`` (H,W[,C]) resized (area averaging when shrinking) to ``width`` columns, aspect kept."""
+    import cv2
+    if img.shape[1] == width:
+        return img
+    h = max(1, round(img.shape[0] * width / img.shape[1]))
+    interp = cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(img), (width, h), interpolation=interp)
+
+
+def _panel(img, vmax, width: int, title: str) -> np.ndarray:
+    """One labelled panel as uint8 RGB (h+label, width, 3): colour in [0,1], or depth [m] through the
+    viridis colour map on [0, vmax] (0 = invalid drawn black); ``img`` None gives a grey panel."""
+    import cv2
+    if img is None:
+        body = np.full((round(width * 0.75), width, 3), 128, np.uint8)
+    elif vmax is None:
+        body = _fit_width((np.clip(np.nan_to_num(np.asarray(img, np.float32)), 0, 1) * 255 + 0.5).astype(np.uint8), width)
+    else:
+        d = np.nan_to_num(np.asarray(img, np.float32))
+        u8 = (np.clip(d / max(vmax, 1e-9), 0, 1) * 255 + 0.5).astype(np.uint8)
+        body = cv2.applyColorMap(_fit_width(u8, width), cv2.COLORMAP_VIRIDIS)[:, :, ::-1]
+        body[_fit_width((d > 0).astype(np.uint8) * 255, width) < 128] = 0
+    label = np.full((20, width, 3), 255, np.uint8)
+    cv2.putText(label, title[: max(8, width // 7)], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([label, np.ascontiguousarray(body)], axis=0)
+
+
+def plot_views(views: list, panel_width: int = 320) -> bytes:
+    """Grid as one PNG: one row per view (dict with name, rgb, render, and optionally depth,
+    render_depth, psnr): input colour, rendered colour, input depth, rendered depth (the depth panels
+    of a row share a colour scale, viridis on [0, 99th percentile]); each panel ``panel_width`` px wide
+    with its title above. Composed with NumPy/OpenCV rather than matplotlib axes (16 axes cost seconds)."""
+    import cv2
     has_depth = any(v.get("depth") is not None for v in views)
-    cols = 4 if has_depth else 2
-    fig, axes = plt.subplots(n, cols, figsize=(2.6 * cols, 2.1 * n + 0.3), dpi=100, squeeze=False)
-    for r, v in enumerate(views):
-        panels = [("input", v["rgb"], None), ("rendered", v["render"], None)]
+    rows = []
+    for v in views:
+        psnr = v.get("psnr")
+        panels = [(v["rgb"], None, f"{v['name']}: input"),
+                  (v["render"], None, f"rendered ({psnr:.1f} dB)" if psnr is not None else "rendered")]
         if has_depth:
             d_in, d_r = v.get("depth"), v.get("render_depth")
-            vals = [d[d > 0] for d in (d_in, d_r) if d is not None and (d > 0).any()]
+            vals = [d[d > 0] for d in (d_in, d_r) if d is not None and (np.asarray(d) > 0).any()]
             vmax = float(max(np.percentile(x, 99) for x in vals)) if vals else 1.0
-            panels += [("input depth", d_in, vmax), ("rendered depth", d_r, vmax)]
-        for c, (title, img, vmax) in enumerate(panels):
-            ax = axes[r, c]
-            ax.axis("off")
-            if img is None:
-                continue
-            if vmax is None:
-                ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
-            else:
-                ax.imshow(img, cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest")
-            ax.set_title(f"{v['name']}: {title}" if c == 0 else title, fontsize=8)
-        if v.get("psnr") is not None:
-            axes[r, 1].set_title(f"rendered ({v['psnr']:.1f} dB)", fontsize=8)
-    fig.tight_layout()
-    return _png(fig)
+            panels += [(d_in, vmax, "input depth"), (d_r, vmax, "rendered depth")]
+        tiles = [_panel(img, vmax, panel_width, title) for img, vmax, title in panels]
+        h = max(t.shape[0] for t in tiles)
+        tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 4), (0, 0)), constant_values=255) for t in tiles]
+        rows.append(np.concatenate(tiles, axis=1))
+    if not rows:
+        rows = [np.full((20, panel_width, 3), 255, np.uint8)]
+    w = max(r.shape[1] for r in rows)
+    grid = np.concatenate([np.pad(r, ((0, 4), (0, w - r.shape[1]), (0, 0)), constant_values=255) for r in rows])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(grid[:, :, ::-1]))
+    if not ok:
+        raise ValueError("plot_views: PNG encoding failed")
+    return buf.tobytes()

@@ -60,6 +60,20 @@ def expansion_candidates(depth: np.ndarray, rendered_alpha: np.ndarray | None,
     return np.flatnonzero(cand)
 
 
+def _inside_box(means: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
+    """The rows of ``means`` (M,3) inside the bounding box of ``pts`` (N,3) grown by ``r`` (a conservative
+    float32 box: bounds rounded outwards, so no mean the float64 box holds is lost)."""
+    if means.shape[0] == 0 or pts.shape[0] == 0:
+        return means[:0]
+    lo = np.nextafter((pts.min(axis=0) - r).astype(np.float32), np.float32(-np.inf))
+    hi = np.nextafter((pts.max(axis=0) + r).astype(np.float32), np.float32(np.inf))
+    m = np.asarray(means, np.float32)
+    inside = (m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0])
+    for a in (1, 2):
+        inside &= (m[:, a] >= lo[a]) & (m[:, a] <= hi[a])
+    return means[inside]
+
+
 def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, candidates: np.ndarray,
                          n_samples: int, cfg, rng: np.random.Generator) -> dict:
     """New Gaussians (host dict, keys of Gaussians.numpy()) from ``candidates`` pixels: at most
@@ -72,14 +86,10 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
     # below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within sqrt(3)·max_scale),
     # so the tree holds those inside the new points' bounding box grown by r — the same results, a smaller tree
     r = max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
-    near = existing_means
-    if existing_means.shape[0] > 0 and pts.shape[0] > 0:
-        lo, hi = pts.min(axis=0) - r, pts.max(axis=0) + r
-        inside = np.all((existing_means >= lo) & (existing_means <= hi), axis=1)
-        near = existing_means[inside]
-    tree = cKDTree(near) if near.shape[0] > 0 and pts.shape[0] > 0 else None
-    if tree is not None:
-        d, _ = tree.query(pts, k=1, distance_upper_bound=cfg.min_distance)
+    near = _inside_box(existing_means, pts, r)
+    if near.shape[0] > 0 and pts.shape[0] > 0:
+        d, _ = cKDTree(near, balanced_tree=False).query(pts, k=1, distance_upper_bound=cfg.min_distance,
+                                                        workers=-1)
         keep = ~(d < cfg.min_distance)
         pts, cols = pts[keep], cols[keep]
     n = pts.shape[0]
@@ -89,13 +99,12 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
     elif n_all < 2:
         scales = np.full(n, cfg.max_scale)
     else:
-        # the k nearest of existing ∪ new (the point itself first, at 0): the k smallest of each set's k
-        # nearest (missing ones +inf: beyond r, so the scale clips to max_scale either way)
+        # the k nearest of existing ∪ new (the point itself first, at 0) from one tree over both; neighbours
+        # beyond r (or missing) come back +inf: the scale clips to max_scale either way
         k = min(4, n_all)
-        parts = [np.asarray(cKDTree(pts).query(pts, k=min(k, n))[0]).reshape(n, -1)]
-        if tree is not None:
-            parts.append(np.asarray(tree.query(pts, k=min(k, near.shape[0]))[0]).reshape(n, -1))
-        d = np.concatenate(parts + [np.full((n, k), np.inf)], axis=1)
+        union = np.concatenate([near.astype(np.float64), pts]) if near.shape[0] else pts
+        d = np.asarray(cKDTree(union, balanced_tree=False).query(pts, k=k, distance_upper_bound=r,
+                                                                  workers=-1)[0]).reshape(n, -1)
         d = np.sort(d, axis=1)[:, 1:k]      # drop the point itself
         with np.errstate(invalid="ignore", over="ignore"):
             scales = np.sqrt(np.mean(d ** 2, axis=1))
