@@ -464,11 +464,12 @@ def _portable(p) -> str:
         rp = p.resolve()
     except OSError:
         return str(p)
-    for base, prefix in ((REPO, ""), (REPO.parent, "../")):
-        try:
-            return prefix + str(rp.relative_to(base))
-        except ValueError:
-            continue
+    for q in (p.absolute(), rp):        # as given first: a shared/ that is a symlink stays ../shared
+        for base, prefix in ((REPO, ""), (REPO.parent, "../")):
+            try:
+                return prefix + str(q.relative_to(base))
+            except ValueError:
+                continue
     home = Path.home()
     try:
         return "~/" + str(rp.relative_to(home))
