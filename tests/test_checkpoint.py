@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from lsw.cli import main
-from lsw.slam import checkpoint as ckpt_mod
 from lsw.slam.checkpoint import checkpoint_info, load_checkpoint, read_checkpoint, save_checkpoint
+from lsw.slam.runner import frames_from
 
 LOOP = ["tracking.iterations=8", "mapping.iterations=5", "mapping.new_submap_iterations=8",
         "mapping.keyframe_every=1", "submaps.trigger=interval", "submaps.interval=3",
@@ -83,7 +83,7 @@ def test_resume_is_bit_identical(setup, reference, tmp_path, k):
     path = save_checkpoint(slam, tmp_path / "ck.pkl")
     del slam
     slam = load_checkpoint(path)
-    for f in ckpt_mod.frames_from(ds, k):
+    for f in frames_from(ds, k):
         slam.step(f)
     slam.finish()
     ts_a, a = reference.trajectory()

@@ -5,7 +5,7 @@
 
 Per frame: ``slam.step(frame)``, the frame's ground-truth pose appended to ``run.gts``, ``progress(result)``,
 then ``checkpointer.after_frame(...)`` (every N frames, and at once when a stop was asked). Ctrl-C and
-SIGTERM are deferred to the end of the current frame (``lsw.slam.checkpoint.InterruptGuard``: a second
+SIGTERM are deferred to the end of the current frame (``InterruptGuard``: a second
 one aborts at once); the loop then stops without finishing the last submap, so the run can be resumed
 from the checkpoint. A signal during ``slam.finish()`` lets the run complete. Resuming:
 ``run_sequence(ck.slam, dataset, **resume_point(ck), checkpointer=...)`` continues a run saved by
@@ -13,10 +13,69 @@ from the checkpoint. A signal during ``slam.finish()`` lets the run complete. Re
 """
 from __future__ import annotations
 
+import contextlib
+import logging
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
-from lsw.slam.checkpoint import InterruptGuard, frames_from
+log = logging.getLogger(__name__)
+
+
+def frames_from(dataset, start: int = 0):
+    """Iterate the frames of ``dataset`` whose position is >= ``start`` (positions 0..len-1), with the
+    dataset's own skipping and logging of bad frames; positions before ``start`` are not decoded. From
+    the start, a dataset's ``iter_prefetch`` (decoding the next frames in background threads) is used."""
+    if start <= 0:
+        prefetch = getattr(dataset, "iter_prefetch", None)
+        yield from (prefetch() if prefetch is not None else dataset)
+        return
+    iterate = getattr(dataset, "_iterate", None)
+    if iterate is None:  # a plain iterable of Frames
+        for frame in dataset:
+            if frame.index >= start:
+                yield frame
+        return
+    skipped = object()
+    for frame in iterate(lambda i: skipped if i < start else dataset[i]):
+        if frame is not skipped:
+            yield frame
+
+
+class InterruptGuard:
+    """Defer Ctrl-C (SIGINT) and SIGTERM (e.g. a job scheduler's preemption) to a safe point: inside the
+    ``with`` block the first signal only sets ``requested`` and ``signum`` (the loop checks it between
+    frames, saves and stops); a second one raises KeyboardInterrupt at once. Outside the main thread
+    (where signals cannot be caught) it does nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested = False
+        self.signum = None
+        self._old = {}
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested, self.signum = True, signum
+        log.warning("%s: finishing the current frame, then saving the state (again to abort)",
+                    signal.Signals(signum).name)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                with contextlib.suppress(ValueError, OSError):
+                    self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+        return False
+
 
 
 @dataclass
