@@ -107,7 +107,8 @@ class MappingConfig:
     keyframe_rotation_deg: float = checked(5.0, NON_NEGATIVE)   # [deg]
     early_stop_window: int = checked(0, NON_NEGATIVE)      # 0 = off; N: stop when the loss over the last N iterations
     early_stop_rel: float = checked(0.01, NON_NEGATIVE)    # ... fell by less than this fraction
-    overlap: bool = False              # CUDA: mapping runs on its own stream / worker, overlapping tracking
+    overlap: bool = False              # mapping overlaps tracking (lsw.slam.frontend.mapping_job): CUDA stream + worker
+    overlap_frames: int = checked(3, at_least(1))   # ... a keyframe's update is swapped in before frame kf + this
 
 
 @dataclass

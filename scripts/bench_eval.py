@@ -104,7 +104,7 @@ def bench(args) -> dict:
     t0 = time.perf_counter()
     ev, _ = evaluate_run(work_copy, dataset=scene, device=args.device, refine_iterations=args.iterations,
                          voxel_size=args.voxel_size, mesh=not args.no_mesh, mesh_views=args.mesh_views,
-                         mesh_points=args.mesh_points, lpips=not args.no_lpips, progress=sys.stderr.isatty())
+                         mesh_points=args.mesh_points, lpips=not args.no_lpips, progress=args.progress or sys.stderr.isatty())
     total = time.perf_counter() - t0
     metrics_alone = time_metrics_alone(work_copy, scene, args.device, lpips=not args.no_lpips)
     rg, ref, tm = ev.get("render_global") or {}, ev.get("refine") or {}, ev.get("timing") or {}
@@ -166,6 +166,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mesh-points", type=int, default=200000, help="points sampled on each mesh")
     ap.add_argument("--no-mesh", action="store_true", help="skip the mesh metrics (the mesh is still made)")
     ap.add_argument("--no-lpips", action="store_true", help="skip LPIPS (smoke tests)")
+    ap.add_argument("--progress", action="store_true", help="progress bars even when stderr is not a terminal")
     ap.add_argument("--work", default="/tmp/lsw_bench_eval", help="scene / run / evaluation folder")
     ap.add_argument("--out", default=None, help="JSON path (default: print only)")
     args = ap.parse_args(argv)

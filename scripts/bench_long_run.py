@@ -18,6 +18,9 @@ buffers, first-use code paths — settles):
   * device memory in use (CUDA; finished submaps live on the host): |slope| <= ``--tol-device-mib``;
   * host RSS minus the map's retained bytes: |slope| <= ``--tol-host-mib`` (a global map grows with its
     submaps by design: what must not grow is everything else; the raw RSS slope is reported too);
+  * the live heap (glibc ``mallinfo2`` in-use bytes, ``lsw.io.host_memory``) minus the map's retained
+    bytes, same tolerance: a leak of allocations shows here, allocator free pages (which the frame loop
+    hands back with ``malloc_trim``) do not;
   * checkpoint size minus the map's saved bytes (the retained bytes without the caches, which a
     checkpoint drops, with the active submap): |slope| <= ``--tol-checkpoint-mib`` (a checkpoint holds
     the whole map and the per-frame records: pose, ground truth, frame result).
@@ -46,6 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from lsw.io.host_memory import heap_stats  # noqa: E402
 from scripts.bench_slam import (_command, _git_state, _log, _portable, _quiet_warp, _rss_bytes,  # noqa: E402
                                 resolve_dataset, run_like_lsw_run)
 
@@ -206,6 +210,11 @@ def judge(curve: list, frames: int, first_submaps: int, skip_fraction: float, to
     checks["host_rss_minus_map"] = {**f, "raw_rss": fits(rss), "map": fits(ret),
                                     "tolerance_mib_per_1k_frames": tol["host_mib"],
                                     "pass": slope_ok(f["second_half"], tol["host_mib"] * MIB)}
+    heap = series("heap_in_use_bytes")          # live allocations (glibc mallinfo2): a leak shows here
+    if np.isfinite(heap).any():
+        f = fits(heap - ret)
+        checks["heap_in_use_minus_map"] = {**f, "tolerance_mib_per_1k_frames": tol["host_mib"],
+                                           "pass": slope_ok(f["second_half"], tol["host_mib"] * MIB)}
     ck = series("checkpoint_bytes")
     have = np.isfinite(ck) & (ck > 0)
     if (have & half).sum() >= 3:
@@ -233,6 +242,7 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
         curve.append({
             "frame": int(k), "phase": phase, "t_s": round(time.perf_counter() - state["t0"], 3),
             "host_rss_bytes": _rss_bytes(), "open_fds": open_fds(),
+            "heap_in_use_bytes": (heap_stats() or {}).get("in_use_bytes"),
             "device_mem_bytes": int(wp.get_mempool_used_mem_current(device)) if mempool else None,
             "checkpoint_bytes": checkpoint_bytes(out_dir),
             "submaps": len(slam.submaps) if slam is not None else 0,

@@ -344,7 +344,8 @@ def measure_run(job: dict) -> dict:
     # ---- stages
     track = [r.tracking_s for r in res[1:]]
     track_pf = [r.tracking_s for r in res]
-    mapping_kf = [r.mapping_s for r in res if r.is_keyframe]
+    from lsw.eval.metrics import mapping_s_per_keyframe
+    mapping_kf = mapping_s_per_keyframe([r.mapping_s for r in res], [r.is_keyframe for r in res])
     mapping_pf = [r.mapping_s for r in res]
     loop_pf = [r.loop_s for r in res]
     frame_pf = [r.tracking_s + r.mapping_s + r.loop_s for r in res]
@@ -610,12 +611,31 @@ def _run_child(job: dict, tmp: Path) -> dict:
     return {"error": f"child process exited with {rc}", "stderr_tail": tail[-20:]}
 
 
+def _profiled(fn, job: dict, top: int) -> dict:
+    """fn(job) under cProfile; the result gains ``profile``: the ``top`` functions by own time and by
+    cumulative time (seconds, calls) — host work; a CUDA wait shows as time in the synchronising call."""
+    import cProfile
+    import pstats
+    prof = cProfile.Profile()
+    result = prof.runcall(fn, job)
+    st = pstats.Stats(prof)
+    rows = [{"function": f"{Path(k[0]).name}:{k[1]}:{k[2]}", "calls": int(v[1]), "tottime_s": float(v[2]),
+             "cumtime_s": float(v[3])} for k, v in st.stats.items()]
+    result["profile"] = {"top_tottime": sorted(rows, key=lambda r: -r["tottime_s"])[:top],
+                         "top_cumtime": sorted(rows, key=lambda r: -r["cumtime_s"])[:top],
+                         "note": "cProfile of the child's measure_run (profiling overhead included in its timings)"}
+    return result
+
+
 def _child_main(job_path: str) -> int:
     t0 = time.perf_counter()
     job = json.loads(Path(job_path).read_text())
     job["import_s"] = time.perf_counter() - t0
     try:
-        result = measure_run(job)
+        if job.get("profile"):
+            result = _profiled(measure_run, job, int(job["profile"]))
+        else:
+            result = measure_run(job)
     except Exception as exc:   # recorded by the parent; the traceback is on stderr
         import traceback
         traceback.print_exc()
@@ -707,7 +727,7 @@ def run_all(args, argv) -> dict:
                 job = {"dataset": {"name": spec["name"], "path": info["path"], "max_frames": args.max_frames},
                        "config": {"name": c["name"], "preset": preset, "overrides": overrides},
                        "device": args.device, "out_dir": str(out_dir), "mem_every": mem_every,
-                       "warmup": args.warmup, "print_every": args.print_every}
+                       "warmup": args.warmup, "print_every": args.print_every, "profile": args.profile}
                 _log(f"{spec['name']}/{c['name']}: preset {preset} {' '.join(overrides)} on {args.device} "
                      f"({'this process' if args.in_process else 'child process'}) ...")
                 t0 = time.perf_counter()
@@ -945,6 +965,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warmup", type=int, default=5, help="frames left out of the steady-state FPS (default 5)")
     ap.add_argument("--mem-every", type=int, default=None,
                     help="memory curve sample every N frames (default 5; --long: N/400)")
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="cProfile each run (child processes only) and record its top N functions")
     ap.add_argument("--print-every", type=int, default=50, help="progress line every N frames (0: none)")
     ap.add_argument("--out", default=DEFAULT_OUT, help="JSON output (default %(default)s)")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",

@@ -323,3 +323,14 @@ def sample_mesh_points(mesh, n: int, seed: int = 0) -> np.ndarray:
         raise ValueError("sample_mesh_points: mesh has zero area")
     pts, _ = trimesh.sample.sample_surface(mesh, int(n), seed=int(seed))
     return np.asarray(pts, dtype=np.float64)
+
+
+def mapping_s_per_keyframe(mapping_s, is_keyframe) -> list:
+    """Per keyframe, the mapping seconds of its frame and of the frames up to the next keyframe (with
+    ``mapping.overlap`` an update is polled and swapped in during later frames); (n,) floats and flags."""
+    out: list = []
+    for s, kf in zip(mapping_s, is_keyframe):
+        if kf or not out:
+            out.append(0.0)
+        out[-1] += float(s or 0.0)
+    return out if any(is_keyframe) else []

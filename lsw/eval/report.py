@@ -279,7 +279,8 @@ def timing_rows(m: dict) -> list:
     rows = []
     per = (m.get("timing") or {}).get("per_frame") or []
     tr = [float(r.get("tracking_s") or 0.0) for r in per[1:]]
-    mp = [float(r.get("mapping_s") or 0.0) for r in per if r.get("keyframe")]
+    from lsw.eval.metrics import mapping_s_per_keyframe  # noqa: PLC0415
+    mp = mapping_s_per_keyframe([r.get("mapping_s") for r in per], [bool(r.get("keyframe")) for r in per])
     for name, vals in (("tracking (per frame)", tr), ("mapping (per keyframe)", mp)):
         if vals:
             rows.append((name, len(vals), f"{sum(vals):.2f}", f"{sum(vals) / len(vals):.3f}"))

@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from lsw.eval.keyframes import evaluate_keyframes
+from lsw.eval.metrics import mapping_s_per_keyframe
 from lsw.eval.report import jsonable
+
 
 
 def ate_summary(est, gt) -> dict:
@@ -58,7 +60,7 @@ def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
         "depth_l1": float(np.nanmean([k["depth_l1"] for k in kf])) if kf else float("nan"),
         "per_keyframe": kf}
     tr = [r.tracking_s for r in res[1:]]
-    mp = [r.mapping_s for r in res if r.is_keyframe]
+    mp = mapping_s_per_keyframe([r.mapping_s for r in res], [r.is_keyframe for r in res])
     m["timing"] = {"tracking_s_mean": float(np.mean(tr)) if tr else 0.0,
                    "mapping_s_mean": float(np.mean(mp)) if mp else 0.0,
                    "loop_s_total": float(sum(r.loop_s for r in res)),

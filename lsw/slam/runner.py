@@ -3,7 +3,9 @@
     run = run_sequence(slam, dataset, checkpointer=RunCheckpointer(out, every=50), progress=bar_update)
     if run.interrupted: ...             # Ctrl-C / SIGTERM: stopped after a frame, state saved
 
-Per frame: ``slam.step(frame)``, the frame's ground-truth pose appended to ``run.gts``, ``progress(result)``,
+Per frame: ``slam.step(frame)``, the frame's ground-truth pose appended to ``run.gts`` (after a frame that
+started a submap, and every ``TRIM_EVERY`` frames, the host heap's free pages go back to the OS:
+``lsw.io.host_memory``), ``progress(result)``,
 then ``checkpointer.after_frame(...)`` (every N frames, and at once when a stop was asked). Ctrl-C and
 SIGTERM are deferred to the end of the current frame (``InterruptGuard``: a second
 one aborts at once); the loop then stops without finishing the last submap, so the run can be resumed
@@ -19,6 +21,8 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
+
+from lsw.io.host_memory import TRIM_EVERY, release_free_heap
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +114,8 @@ def run_sequence(slam, dataset, *, start: int = 0, gts: list | None = None, wall
         for frame in frames_from(dataset, start):
             result = slam.step(frame)
             run.gts.append(frame.c2w_gt)
+            if result.new_submap or len(run.gts) % TRIM_EVERY == 0:
+                release_free_heap()            # freed heap pages back to the OS (lsw.io.host_memory)
             if progress is not None:
                 progress(result)
             if checkpointer is not None:

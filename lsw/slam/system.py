@@ -12,7 +12,11 @@ Per frame (``step``):
     otherwise constant-motion init and frame-to-model tracking against the active submap;
  2. if the camera left the active submap (``should_start_new_submap``) and this is a keyframe:
     finish it (Gaussians to the host), hand it to the loop closer, start a new one;
- 3. every ``mapping.keyframe_every`` frames: expand + optimise the active submap with this keyframe.
+ 3. at a keyframe (``mapping.keyframe_selection``): expand + optimise the active submap with it — at once,
+    or with ``mapping.overlap`` (not a submap's first keyframe) as a ``MappingJob`` polled around the
+    next frames' tracking (CUDA: on its own stream, tracking on a high-priority one) and swapped in
+    before frame keyframe + ``mapping.overlap_frames`` (or the next keyframe / submap end), so those
+    frames are tracked against the map before this keyframe (lsw.slam.frontend.mapping_job).
 Poses are kept in the tracking (submap-local) frame; ``trajectory()`` applies each frame's submap
 ``T_correction`` (identity until loop closure).
 """
@@ -97,6 +101,7 @@ class SLAM:
         self._prev = None                          # (rgb, depth) of the previous frame
         self._n_frames = 0
         self._last_kf = None                       # (frame counter, c2w) of the last keyframe
+        self._pending = None                       # mapping.overlap: {"apply_at": frame, "job": MappingJob}
         self.loop_closer = self._make_loop_closer()
         self.loop_reports = []
         self.observers = list(observers)           # SLAMObserver-like objects or on_frame callables
@@ -122,11 +127,18 @@ class SLAM:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["observers"] = []                    # loggers / callbacks are not part of the SLAM state
+        for k in ("_map_stream", "_track_stream", "_map_pool"):     # rebuilt lazily
+            state.pop(k, None)
+        if self._pending is not None and "job" in self._pending:
+            # an overlapped update is computed to its end and saved as its result; it is still swapped in at
+            # its frame, so a resumed run is the same as one never saved
+            state["_pending"] = {"apply_at": self._pending["apply_at"], "result": self._pending["job"].wait()}
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
         self.__dict__.setdefault("observers", [])
+        self.__dict__.setdefault("_pending", None)
         set_deterministic(self.cfg.run.deterministic)     # a resumed run keeps its reductions (see __init__)
 
     # ------------------------------------------------------------------------- loop-closure hook
@@ -172,6 +184,7 @@ class SLAM:
         """Track and (at keyframes) map one frame; returns its FrameResult."""
         rgb, depth = self.preprocess(frame)
         j = self._n_frames
+        map_s = self._advance_mapping(j)        # an overlapped update: swapped in if due, else polled
         t0 = time.perf_counter()
         tracked, reinit, loss, iters = True, False, float("nan"), 0
         if j == 0:
@@ -188,13 +201,15 @@ class SLAM:
                 c2w, tracked = c2w_init, False
                 log.warning("frame %d: active submap is empty; using the constant-motion pose", frame.index)
             else:
-                res = self.tracker.track(active.gaussians, rgb, depth, c2w_init,
-                                         prev_frame=self._prev, c2w_prev=self._local_c2w[-1])
+                with self._tracking_scope():
+                    res = self.tracker.track(active.gaussians, rgb, depth, c2w_init,
+                                             prev_frame=self._prev, c2w_prev=self._local_c2w[-1])
                 c2w, tracked, reinit, loss, iters = res.c2w, res.ok, res.reinitialised, res.loss, res.iterations
                 if not tracked:
                     log.warning("frame %d: tracking failed; using the constant-motion pose%s", frame.index,
                                 "; starting a new submap from it" if self.cfg.tracking.recovery else "")
         tracking_s = time.perf_counter() - t0
+        map_s += self._advance_mapping(None)
 
         t1 = time.perf_counter()
         # recovery (tracking.recovery): a frame whose tracking failed starts a new submap (mapped from it)
@@ -203,6 +218,8 @@ class SLAM:
         is_kf = is_keyframe(j, c2w, last_c2w, j - last_j, self.cfg.mapping) or restart
         new_submap, report = False, None
         loop_s = 0.0
+        if is_kf or restart:
+            self._apply_mapping()               # the previous keyframe's update first (it maps the same submap)
         if j == 0:
             self._start_submap(j, c2w)
             new_submap = True
@@ -213,9 +230,13 @@ class SLAM:
             self._start_submap(j, c2w)
             new_submap = True
         if is_kf:
-            self.mapper.add_keyframe(self.submaps[-1], int(frame.index), rgb, depth, c2w)
+            sm = self.submaps[-1]
+            if self.cfg.mapping.overlap and sm.keyframe_ids and not new_submap:
+                self._start_mapping(sm, int(frame.index), rgb, depth, c2w, j)
+            else:                               # a submap's first keyframe is mapped before the next frame
+                self.mapper.add_keyframe(sm, int(frame.index), rgb, depth, c2w)
             self._last_kf = (j, c2w)
-        mapping_s = time.perf_counter() - t1 - loop_s if is_kf or new_submap else 0.0
+        mapping_s = map_s + (time.perf_counter() - t1 - loop_s if is_kf or new_submap else 0.0)
 
         self._local_c2w.append(c2w)
         self._frame_submap.append(len(self.submaps) - 1)
@@ -230,6 +251,53 @@ class SLAM:
         self.results.append(result)
         self._notify("on_frame", frame, result)
         return result
+
+    # --------------------------------------------------------------- overlapped mapping (mapping.overlap)
+    def _start_mapping(self, submap, frame_id: int, rgb, depth, c2w, j: int) -> None:
+        """Start the update of keyframe ``frame_id`` as a MappingJob on the mapping stream (CUDA) and worker
+        thread; it is swapped in before frame j + ``mapping.overlap_frames`` (``_advance_mapping``)."""
+        from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+        from lsw.slam.frontend.mapping_job import MappingJob  # noqa: PLC0415
+        if self.__dict__.get("_map_pool") is None:
+            self._map_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lsw-mapping")
+        dev = wp.get_device(self.device)
+        if dev.is_cuda and self.__dict__.get("_map_stream") is None:
+            self._map_stream = wp.Stream(dev)
+        job = MappingJob(self.mapper.keyframe_stages(submap, frame_id, rgb, depth, c2w, pool=self._map_pool),
+                         stream=self.__dict__.get("_map_stream"))
+        self._pending = {"apply_at": j + int(self.cfg.mapping.overlap_frames), "job": job}
+        job.poll()
+
+    def _tracking_scope(self):
+        """While an overlapped update runs on CUDA: tracking on a high-priority stream of its own, so its
+        kernels are scheduled before the update's waiting ones (otherwise the device's current stream)."""
+        import contextlib  # noqa: PLC0415
+        if self._pending is None or "job" not in self._pending or not wp.get_device(self.device).is_cuda:
+            return contextlib.nullcontext()
+        if self.__dict__.get("_track_stream") is None:
+            self._track_stream = wp.Stream(wp.get_device(self.device), priority=-1)
+        return wp.ScopedStream(self._track_stream)
+
+    def _advance_mapping(self, j) -> float:
+        """Swap in the pending update if frame ``j`` is its frame, else poll it (j None: poll only);
+        returns the seconds spent."""
+        if self._pending is None:
+            return 0.0
+        t0 = time.perf_counter()
+        if j is not None and j >= self._pending["apply_at"]:
+            self._apply_mapping()
+        elif "job" in self._pending:
+            self._pending["job"].poll()
+        return time.perf_counter() - t0
+
+    def _apply_mapping(self) -> None:
+        """Finish the pending update (blocking) and swap its Gaussians into the active submap."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        _, g = pending["job"].wait() if "job" in pending else pending["result"]
+        if g is not None:
+            self.submaps[-1].gaussians = g
 
     def _start_submap(self, j: int, c2w: np.ndarray) -> None:
         T = np.array(self.submaps[-1].T_correction) if self.submaps else np.eye(4)
@@ -253,6 +321,7 @@ class SLAM:
     def finish(self) -> None:
         """End of sequence: finish the active submap (Gaussians to the host, loop closer run; an
         offline loop closer runs its single pass here)."""
+        self._apply_mapping()
         if self.submaps and not self.submaps[-1].finished:
             self._finish_active()
             offline = hasattr(self.loop_closer, "finalize") and not self.loop_closer.cfg.online

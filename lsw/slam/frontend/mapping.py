@@ -18,7 +18,9 @@ before (see ``Mapper.optimise``).
 
 Execution: every update iteration is ``lsw.slam.frontend.mapping_step.MappingStep.iteration`` (keyframes in
 device stacks, selected by an on-device schedule), run through a ``lsw.slam.harness.StepHarness``: eagerly,
-with a fixed render capacity, or replayed from a CUDA graph — see ``Mapper``.
+with a fixed render capacity, or replayed from a CUDA graph — see ``Mapper``. ``Mapper.keyframe_stages`` is
+the same update as a generator of stages (``lsw.slam.frontend.mapping_job``): ``add_keyframe`` drives it
+to the end at once; ``mapping.overlap`` runs it piecewise while the next frames are tracked.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lsw.geometry import invert_pose, rotation_angle_deg
+from lsw.slam.frontend.mapping_job import drive
 from lsw.slam.harness import StepHarness, resolve_mode
 
 log = logging.getLogger(__name__)
@@ -150,6 +153,14 @@ def is_keyframe(frame_index: int, c2w: np.ndarray, last_kf_c2w: np.ndarray | Non
     return rotation_angle_deg(last[:3, :3].T @ c2w[:3, :3]) > cfg.keyframe_rotation_deg
 
 
+def _event(device):
+    """A ``wp.Event`` recorded on the current stream of a CUDA device (None on the CPU, where launches
+    have run by the time they return)."""
+    import warp as wp
+    d = wp.get_device(device)
+    return wp.get_stream(d).record_event() if d.is_cuda else None
+
+
 def _camera(intr, c2w):
     from lsw.kernels import Camera
     return Camera.from_intrinsics(intr, invert_pose(c2w))
@@ -229,31 +240,52 @@ class Mapper:
 
     def expand(self, submap, rgb, depth, c2w, first: bool) -> dict:
         """Host dict of the expanded Gaussians of ``submap`` (existing + new) for keyframe (rgb, depth, c2w)."""
-        render = self._render
+        return drive(self._expand_stages(submap, rgb, depth, c2w, first, None))
+
+    def _expand_stages(self, submap, rgb, depth, c2w, first: bool, pool):
+        """Stages of ``expand``; with a ``pool`` (concurrent.futures executor) the host sampling (NumPy,
+        SciPy KD-trees: no Warp call) runs there and the generator yields its future."""
         host = submap.host_gaussians()
         if len(host["means"]) == 0:
             cand = expansion_candidates(depth, None, None, 0, 0)
         else:
-            out = render(submap.gaussians, _camera(self.intr, c2w))
+            out = self._render(submap.gaussians, _camera(self.intr, c2w))
             cand = expansion_candidates(depth, out.alpha.numpy(), out.depth.numpy(),
                                         self.cfg.alpha_threshold, self.cfg.depth_error_factor)
         n = self.cfg.new_submap_samples if first else self.cfg.samples_per_keyframe
-        new = sample_new_gaussians(rgb, depth, self.intr, c2w, host["means"], cand, n, self.cfg, self.rng)
+        args = (rgb, depth, self.intr, c2w, host["means"], cand, n, self.cfg, self.rng)
+        if pool is None:
+            new = sample_new_gaussians(*args)
+        else:
+            fut = pool.submit(sample_new_gaussians, *args)
+            yield fut
+            new = fut.result()
         return _concat(host, new) if len(host["means"]) else new
 
     def add_keyframe(self, submap, frame_id: int, rgb, depth, c2w) -> dict:
-        """Register the keyframe in ``submap``, expand, optimise, prune. Returns stats."""
+        """Register the keyframe in ``submap``, expand, optimise, prune (``submap.gaussians`` replaced).
+        Returns stats."""
+        stats, g = drive(self.keyframe_stages(submap, frame_id, rgb, depth, c2w))
+        if g is not None:
+            submap.gaussians = g
+        return stats
+
+    def keyframe_stages(self, submap, frame_id: int, rgb, depth, c2w, pool=None):
+        """``add_keyframe`` as a generator of stages (``lsw.slam.frontend.mapping_job``): it yields what the
+        next stage waits for (None, a future of ``pool``, a ``wp.Event`` after enqueued device work) and
+        returns (stats, the updated Gaussians or None); ``submap.gaussians`` is left as it was (the caller
+        swaps it in). The keyframe is registered in ``submap`` at once."""
         from lsw.kernels import Gaussians
         first = len(submap.keyframe_ids) == 0
         submap.add_keyframe(frame_id, c2w, rgb, depth)
-        params = self.expand(submap, rgb, depth, c2w, first)
         n_before = len(submap)
+        params = yield from self._expand_stages(submap, rgb, depth, c2w, first, pool)
         if params["means"].shape[0] == 0:
-            return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan"), "iterations": 0}
+            return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan"), "iterations": 0}, None
         g = Gaussians.from_numpy(params["means"], params["log_scales"], params["quats"],
                                  params["opacity_logits"], params["colors"], device=self.device, requires_grad=True)
         iters = self.cfg.new_submap_iterations if first else self.cfg.iterations
-        last_loss = self.optimise(g, submap, iters)
+        last_loss = yield from self._optimise_stages(g, submap, iters)
         out = g.numpy()
         opacity = 1.0 / (1.0 + np.exp(-out["opacity_logits"]))
         keep = opacity >= self.cfg.prune_opacity
@@ -262,9 +294,8 @@ class Mapper:
             out = _select(out, keep)
             g = Gaussians.from_numpy(out["means"], out["log_scales"], out["quats"], out["opacity_logits"],
                                      out["colors"], device=self.device, requires_grad=True)
-        submap.gaussians = g
         return {"added": int(params["means"].shape[0] - n_before), "pruned": pruned,
-                "gaussians": int(out["means"].shape[0]), "loss": last_loss, "iterations": self.last_iterations}
+                "gaussians": int(out["means"].shape[0]), "loss": last_loss, "iterations": self.last_iterations}, g
 
     def optimise(self, g, submap, iterations: int) -> float:
         """Adam over all Gaussian parameters of ``g`` against the submap's keyframes, at most ``iterations``
@@ -275,6 +306,11 @@ class Mapper:
         N > 0): every N iterations of a phase (newest / drawn), from 2N on, the mean loss of its last N
         iterations is compared with the N before; a relative decrease below ``early_stop_rel`` ends the
         phase — the drawn phase follows at once (the same draws), or the update stops."""
+        return drive(self._optimise_stages(g, submap, iterations))
+
+    def _optimise_stages(self, g, submap, iterations: int):
+        """``optimise`` as stages: after each chunk of launches (``period`` iterations) it yields a
+        ``wp.Event`` recorded after them (None on the CPU) before the host reads that decide what follows."""
         from lsw.kernels import Adam
         cfg = self.cfg
         self.last_iterations = 0
@@ -308,6 +344,7 @@ class Mapper:
             for _ in range(chunk):
                 h.launch(step)
             done += chunk
+            yield _event(self.device)
             if fixed:
                 st = h.status()            # non-finite parameters: ValueError, as the eager path
                 self._max_count = max(self._max_count, st.count)
