@@ -4,7 +4,8 @@ The stage driver on fakes (no Warp): ``poll`` never blocks on a stage that is no
 ``drive`` run to the end. Then the tiny synthetic sequence with a keyframe every 3 frames and
 ``overlap_frames`` 2: an update is swapped in exactly at keyframe + 2 (or at the next keyframe), runs are
 repeatable, a checkpoint taken while an update is pending resumes bit for bit, and the trajectory stays
-as accurate as the synchronous mapper's."""
+as accurate as the synchronous mapper's. ``LSW_TEST_DEVICE=cuda:0`` runs them on a GPU (the job's own
+CUDA stream, tracking on a high-priority one)."""
 from __future__ import annotations
 
 import threading
@@ -19,7 +20,8 @@ from lsw.slam.runner import frames_from
 
 BASE = ["tracking.iterations=8", "mapping.iterations=6", "mapping.new_submap_iterations=10",
         "mapping.keyframe_selection=every", "mapping.keyframe_every=3", "submaps.trigger=interval",
-        "submaps.interval=100", "loop.enabled=false", "run.plot=false"]
+        "submaps.interval=100", "loop.enabled=false", "run.plot=false",
+        "run.deterministic=true"]       # CUDA: repeatable runs (no effect on the CPU, which always is)
 OVERLAP = BASE + ["mapping.overlap=true", "mapping.overlap_frames=2"]
 
 
@@ -70,10 +72,10 @@ def ds(tmp_path_factory):
     return open_dataset(generate_sequence(tmp_path_factory.mktemp("ov") / "tiny", size="tiny", seed=0))
 
 
-def _run(ds, overrides, stop=None):
+def _run(ds, overrides, device, stop=None):
     from lsw.config import load_config
     from lsw.slam.system import SLAM
-    slam = SLAM(load_config("synthetic", overrides=overrides), ds.intrinsics)
+    slam = SLAM(load_config("synthetic", overrides=overrides), ds.intrinsics, device=device)
     for f in ds:
         if stop is not None and f.index >= stop:
             return slam
@@ -83,8 +85,8 @@ def _run(ds, overrides, stop=None):
 
 
 @pytest.fixture(scope="module")
-def overlapped(ds):
-    return _run(ds, OVERLAP)
+def overlapped(ds, device):
+    return _run(ds, OVERLAP, device)
 
 
 def test_updates_are_swapped_in_at_their_frame(overlapped):
@@ -98,10 +100,10 @@ def test_updates_are_swapped_in_at_their_frame(overlapped):
     assert all(r.tracked for r in res)
 
 
-def test_overlap_runs_repeat_and_differ_from_the_synchronous_mapper(ds, overlapped):
-    again = _run(ds, OVERLAP)
+def test_overlap_runs_repeat_and_differ_from_the_synchronous_mapper(ds, overlapped, device):
+    again = _run(ds, OVERLAP, device)
     assert np.array_equal(overlapped.trajectory()[1], again.trajectory()[1])
-    sync = _run(ds, BASE)
+    sync = _run(ds, BASE, device)
     assert not np.array_equal(overlapped.trajectory()[1], sync.trajectory()[1])   # tracked on the older map
     from lsw.eval.metrics import ate
     gt = np.stack([f.c2w_gt for f in ds])
@@ -109,8 +111,8 @@ def test_overlap_runs_repeat_and_differ_from_the_synchronous_mapper(ds, overlapp
     assert e_ov < max(1.5 * e_sync, 0.01), (e_ov, e_sync)
 
 
-def test_checkpoint_while_an_update_is_pending_resumes_bit_identical(ds, overlapped, tmp_path):
-    slam = _run(ds, OVERLAP, stop=4)                         # keyframe 3's update pending until frame 5
+def test_checkpoint_while_an_update_is_pending_resumes_bit_identical(ds, overlapped, tmp_path, device):
+    slam = _run(ds, OVERLAP, device, stop=4)                         # keyframe 3's update pending until frame 5
     assert slam._pending is not None and "job" in slam._pending
     path = save_checkpoint(slam, tmp_path / "ck.pkl")
     assert slam._pending is not None                         # saving does not swap it in early
