@@ -44,11 +44,13 @@ def _block(token) -> None:
 
 
 def drive(stages):
-    """Run a stage generator to its end at once; returns its return value."""
+    """Run a stage generator to its end at once; returns its return value. Device work is not waited for
+    (the stages' own host reads order it on the stream, as in a plain loop); a worker's future is."""
     try:
         token = next(stages)
         while True:
-            _block(token)
+            if isinstance(token, Future):
+                token.result()
             token = stages.send(None)
     except StopIteration as stop:
         return stop.value
