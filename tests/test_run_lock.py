@@ -99,6 +99,27 @@ def test_release_leaves_a_lock_that_is_not_ours(tmp_path):
     assert json.loads((tmp_path / LOCK_NAME).read_text())["token"] == "someone-else"
 
 
+def test_lock_appears_whole_and_leaves_no_temporary_files(tmp_path):
+    with RunLock(tmp_path):
+        assert sorted(p.name for p in tmp_path.iterdir()) == [LOCK_NAME]    # the record was linked in whole
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_stale_lock_is_broken_only_by_the_holder_of_the_breaker(tmp_path):
+    _write_lock(tmp_path, pid=_dead_pid())
+    breaker = tmp_path / (LOCK_NAME + ".break")
+    breaker.touch()                                   # another run is breaking the stale lock right now
+    t0 = time.monotonic()
+    with pytest.raises(RunLockedError, match="could not take the run lock"):
+        RunLock(tmp_path).acquire()
+    assert time.monotonic() - t0 < 30 and (tmp_path / LOCK_NAME).exists()       # left to that run
+    old = time.time() - 60
+    os.utime(breaker, (old, old))                     # a breaker killed mid-way: its file is old
+    with RunLock(tmp_path) as lock:
+        assert lock.took_over is not None and not breaker.exists()
+
+
 _RACER = """
 import sys, time
 from lsw.io.run_lock import RunLock, RunLockedError

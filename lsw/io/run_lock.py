@@ -8,9 +8,12 @@ not mistaken for the owner) and a random ``token``.
 
 - Another live run holds it: :class:`RunLockedError` (a ``FileExistsError``, one line naming the folder,
   pid, host and start time).
+- The lock file appears with its whole record at once (written to a temporary file, then hard-linked to
+  its name, which fails if it exists), so no run reads a half-written lock of a live one.
 - A stale lock (owner on this host no longer alive, or its pid now belongs to another process): a
-  warning is logged and the lock is taken over. Take-over renames the stale file to a unique name first,
-  so of two runs taking over at once only one wins; the other sees the winner's fresh lock.
+  warning is logged and the lock is taken over. Take-over deletes the stale file under a breaker mutex
+  (``.lsw-run.lock.break``, ``O_EXCL``) and only while it still holds the stale record, so of runs taking
+  over at once exactly one wins; the others see the winner's fresh lock.
 - A lock from another host cannot be checked from here: refused, with the hint to delete the file if
   that run is gone. An unreadable lock file younger than ``partial_grace_s`` (a run between creating and
   writing it) counts as held; an older one is stale.
@@ -125,64 +128,92 @@ class RunLock:
             self.folder.mkdir(parents=True, exist_ok=True)
         elif not self.folder.is_dir():
             raise FileNotFoundError(f"{self.folder}: no such folder")
-        token = secrets.token_hex(8)
-        for _ in range(5):
+        self._token = token = secrets.token_hex(8)
+        try:
+            return self._acquire(token)
+        except BaseException:
+            self._token = None
+            raise
+
+    def _acquire(self, token: str) -> "RunLock":
+        body = (json.dumps(self._record(), sort_keys=True) + "\n").encode("utf-8")
+        for attempt in range(200):
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                rec = self.read_owner()
-                if rec is None:
-                    continue              # released meanwhile: try again
-                stale, why = self._is_stale(rec)
-                if not stale:
-                    raise RunLockedError(f"{self.folder}: another lsw run is writing this folder ({why}); "
-                                         f"wait for it or use another --out") from None
-                self._break_stale(rec, why)
-                continue
+                if self._create(body, token):
+                    return self
             except OSError as exc:
                 raise OSError(exc.errno, f"{self.folder}: cannot create the run lock {LOCK_NAME} "
                                          f"({exc.strerror})") from None
-            self._token = token
-            try:
-                with os.fdopen(fd, "w", encoding="utf-8") as f:
-                    f.write(json.dumps(self._record(), sort_keys=True) + "\n")
-                    f.flush()
-                    os.fsync(f.fileno())
-            except BaseException:
-                self._token = None
-                with contextlib.suppress(OSError):
-                    os.unlink(self.path)
-                raise
-            return self
+            rec = self.read_owner()
+            if rec is None:
+                continue                  # released meanwhile: try again
+            stale, why = self._is_stale(rec)
+            if not stale:
+                raise RunLockedError(f"{self.folder}: another lsw run is writing this folder ({why}); "
+                                     f"wait for it or use another --out") from None
+            if not self._break_stale(rec, why):
+                time.sleep(0.01)          # another run is breaking it: see what it leaves
         raise RunLockedError(f"{self.folder}: could not take the run lock {LOCK_NAME} (other runs keep taking it)")
 
-    def _break_stale(self, rec: dict, why: str) -> None:
-        """Move a stale lock aside (rename: of two runs doing this at once one succeeds) and delete it."""
-        aside = self.path.with_name(f"{LOCK_NAME}.stale.{os.getpid()}.{secrets.token_hex(4)}")
+    def _create(self, body: bytes, token: str) -> bool:
+        """Create the lock file with its whole record at once: written to a temporary file and hard-linked
+        to the lock's name (fails if it exists), so no other run ever reads a half-written lock. Where
+        hard links are not supported: ``O_CREAT | O_EXCL`` and a write. False if the lock exists."""
+        tmp = self.path.with_name(f"{LOCK_NAME}.{os.getpid()}.{token}.tmp")
         try:
-            os.rename(self.path, aside)
-        except FileNotFoundError:
-            return                         # another run took it over first; the next O_EXCL decides
-        moved = self.read_aside(aside)
-        if moved != rec and moved:          # a fresh lock replaced the stale one between read and rename
-            with contextlib.suppress(FileExistsError, OSError):
-                os.link(aside, self.path)   # put it back (unless yet another lock exists by now)
+            with open(tmp, "xb") as f:
+                f.write(body)
+                f.flush()
+                os.fsync(f.fileno())
+            try:
+                os.link(tmp, self.path)
+                return True
+            except FileExistsError:
+                return False
+            except OSError:               # no hard links here (some network / FUSE file systems)
+                pass
+        finally:
             with contextlib.suppress(OSError):
-                os.unlink(aside)
-            return
-        with contextlib.suppress(OSError):
-            os.unlink(aside)
+                os.unlink(tmp)
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(body)
+                f.flush()
+                os.fsync(f.fileno())
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+            raise
+        return True
+
+    def _break_stale(self, rec: dict, why: str) -> bool:
+        """Delete a stale lock under a breaker mutex (``LOCK.break``, made with ``O_EXCL``): of runs that
+        found the same stale lock one deletes it, and only while the file still holds that record; the
+        others wait and then see what the winner left. False when another run holds the mutex."""
+        breaker = self.path.with_name(LOCK_NAME + ".break")
+        try:
+            os.close(os.open(breaker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        except FileExistsError:
+            with contextlib.suppress(OSError):     # a breaker killed mid-way leaves it: old ones are removed
+                if time.time() - breaker.stat().st_mtime > self.partial_grace_s:
+                    os.unlink(breaker)
+            return False
+        try:
+            if self.read_owner() != rec:
+                return True                        # changed meanwhile: the next attempt decides
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(breaker)
         self.took_over = rec
         log.warning("%s: taking over a stale run lock (pid %s on %s, started %s: %s)", self.folder,
                     rec.get("pid", "?"), rec.get("host", "?"), rec.get("started_utc", "?"), why)
-
-    @staticmethod
-    def read_aside(path: Path) -> dict:
-        try:
-            rec = json.loads(Path(path).read_bytes().decode("utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            return {}
-        return rec if isinstance(rec, dict) else {}
+        return True
 
     def release(self) -> None:
         """Remove the lock if this holder still owns it (its token is in the file)."""
