@@ -2,7 +2,8 @@
 """Tracking / mapping optimisation time per frame / keyframe, eager vs CUDA graph, on a fixed scene; JSON.
 Tracking runs twice on the same frame: Adam (``--track-iters`` iterations, the paper's path) and
 Gauss–Newton (``tracking.method: gn`` with the ``--gn-preset`` settings); ``gn_speedup_vs_adam`` is
-the ratio of their median times.
+the ratio of their median times; ``gn_evaluation_split`` times one evaluation per pyramid level as the
+tracker runs it (a host round trip each) and queued back to back (device time alone).
 
 The scene is scripts/bench_kernels.py's random-Gaussian frustum scene (N Gaussians at 1–5 m). Observed
 images are rendered at a true pose; tracking starts from a pose ~2 cm / ~1° off and runs
@@ -25,6 +26,33 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def evaluation_split(gn, sync, n: int) -> dict:
+    """Per Gauss–Newton evaluation at each pyramid level of the last tracked frame: ``round_trip_ms`` (what
+    the tracker does: launch, wait, read the normal equations — one host round trip each) against
+    ``queued_ms`` (the same launches queued back to back, one wait at the end: the device time when no host
+    decision sits between evaluations). Their difference bounds what moving the LM decision onto the device
+    could save; on the CPU, where launches run as they are made, they are the same."""
+    out = {}
+    for f in gn.factors:
+        step, h = gn.steps[f], gn.harnesses[f]
+        delta, expo = np.zeros(6), np.zeros(6)
+        gn._evaluate(step, h, delta, expo, 0.0)          # warm (graph captured / replayed)
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            gn._evaluate(step, h, delta, expo, 0.0)
+        rt = (time.perf_counter() - t0) / n
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            h.launch(step)
+        sync()
+        q = (time.perf_counter() - t0) / n
+        out[f"1/{f}"] = {"round_trip_ms": 1e3 * rt, "queued_ms": 1e3 * q, "host_share": 1.0 - q / rt if rt > 0 else None,
+                         "hw": list(step.hw)}
+    return out
 
 
 def main(argv=None) -> int:
@@ -121,7 +149,9 @@ def main(argv=None) -> int:
         tr_gn = Tracker(cfg_gn.tracking, intr, device, mode=mode)
         gtimes, res_gn = time_tracking(tr_gn)
         err_gn = invert_pose(c2w_true) @ res_gn.c2w
+        split = evaluation_split(tr_gn._gn, sync, args.repeat * 10)
         report["modes"][mode] = {
+            "gn_evaluation_split": split,
             "gn_tracking_s_median": float(np.median(gtimes)), "gn_evaluations": int(res_gn.iterations),
             "gn_tracking_translation_error_m": float(np.linalg.norm(err_gn[:3, 3])),
             "gn_speedup_vs_adam": float(np.median(times) / np.median(gtimes)),
