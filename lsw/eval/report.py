@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.eval.metrics import mapping_s_per_keyframe
+
 log = logging.getLogger(__name__)
 
 GT_TRAJECTORY = "trajectory_gt.txt"
@@ -279,7 +281,6 @@ def timing_rows(m: dict) -> list:
     rows = []
     per = (m.get("timing") or {}).get("per_frame") or []
     tr = [float(r.get("tracking_s") or 0.0) for r in per[1:]]
-    from lsw.eval.metrics import mapping_s_per_keyframe  # noqa: PLC0415
     mp = mapping_s_per_keyframe([r.get("mapping_s") for r in per], [bool(r.get("keyframe")) for r in per])
     for name, vals in (("tracking (per frame)", tr), ("mapping (per keyframe)", mp)):
         if vals:

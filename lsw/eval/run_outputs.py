@@ -20,7 +20,6 @@ from lsw.eval.metrics import mapping_s_per_keyframe
 from lsw.eval.report import jsonable
 
 
-
 def ate_summary(est, gt) -> dict:
     """rmse, mean, median, max [m] and n of lsw.eval.metrics.ate (rigid alignment) as plain numbers."""
     from lsw.eval.metrics import ate

@@ -137,7 +137,7 @@ class RunLock:
 
     def _acquire(self, token: str) -> "RunLock":
         body = (json.dumps(self._record(), sort_keys=True) + "\n").encode("utf-8")
-        for attempt in range(200):
+        for _ in range(200):
             try:
                 if self._create(body, token):
                     return self

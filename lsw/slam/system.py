@@ -22,6 +22,7 @@ Poses are kept in the tracking (submap-local) frame; ``trajectory()`` applies ea
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
@@ -218,7 +219,7 @@ class SLAM:
         is_kf = is_keyframe(j, c2w, last_c2w, j - last_j, self.cfg.mapping) or restart
         new_submap, report = False, None
         loop_s = 0.0
-        if is_kf or restart:
+        if is_kf:                               # (a restart is a keyframe)
             self._apply_mapping()               # the previous keyframe's update first (it maps the same submap)
         if j == 0:
             self._start_submap(j, c2w)
@@ -271,7 +272,6 @@ class SLAM:
     def _tracking_scope(self):
         """While an overlapped update runs on CUDA: tracking on a high-priority stream of its own, so its
         kernels are scheduled before the update's waiting ones (otherwise the device's current stream)."""
-        import contextlib  # noqa: PLC0415
         if self._pending is None or "job" not in self._pending or not wp.get_device(self.device).is_cuda:
             return contextlib.nullcontext()
         if self.__dict__.get("_track_stream") is None:
