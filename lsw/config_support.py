@@ -143,6 +143,15 @@ def _check_size(data, path) -> None:
     measure(data, 0)
 
 
+def checked_file_size(path: Path, limit: int, what: str) -> int:
+    """Size [bytes] of the file at ``path``, checked before it is read: a one-line ValueError naming the
+    file when it exceeds ``limit`` ("PATH: N bytes is too large for WHAT (limit L)")."""
+    size = path.stat().st_size
+    if size > limit:
+        raise ValueError(f"{path}: {size} bytes is too large for {what} (limit {limit})")
+    return size
+
+
 def read_yaml_file(path) -> object:
     """``yaml.safe_load`` (libyaml's CSafeLoader where PyYAML has it) of a file from a stranger: at most MAX_YAML_BYTES of UTF-8, flow nesting at most
     MAX_YAML_DEPTH, at most MAX_YAML_NODES values after alias expansion; every problem is a one-line
@@ -150,9 +159,7 @@ def read_yaml_file(path) -> object:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    size = path.stat().st_size
-    if size > MAX_YAML_BYTES:
-        raise ValueError(f"{path}: {size} bytes is too large for a YAML config (limit {MAX_YAML_BYTES})")
+    checked_file_size(path, MAX_YAML_BYTES, "a YAML config")
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:

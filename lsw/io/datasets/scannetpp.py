@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.config_support import checked_file_size
 from lsw.io.datasets.base import FrameRecord, RGBDDataset
 from lsw.io.types import Intrinsics
 
@@ -34,9 +35,7 @@ def _load_json(path):
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: file not found")
-    size = path.stat().st_size
-    if size > _MAX_JSON_BYTES:
-        raise ValueError(f"{path}: {size} bytes is too large for a ScanNet++ index (limit {_MAX_JSON_BYTES})")
+    checked_file_size(path, _MAX_JSON_BYTES, "a ScanNet++ index")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.config_support import checked_file_size
 from lsw.geometry import quat_to_rotmat
 from lsw.slam.pgo.graph import Edge, PoseGraph, rotmat_to_quat_b
 
@@ -143,9 +144,7 @@ def read_g2o(path, max_bytes: int = 1 << 31) -> PoseGraph:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"g2o file not found: {path}")
-    size = path.stat().st_size
-    if size > max_bytes:
-        raise ValueError(f"{path}: {size} bytes is larger than the {max_bytes}-byte limit (max_bytes)")
+    checked_file_size(path, max_bytes, "a g2o pose graph (max_bytes)")
     flat, n_tok, first = _tokenise(path)
     has = n_tok > 0
     tag = np.full(len(n_tok), None, dtype=object)
