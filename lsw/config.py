@@ -60,7 +60,7 @@ class TrackingConfig:
     gn_tol: float = checked(1e-4, POSITIVE)                # ... a level ends when a step is below this (m and rad)
     gn_damping: float = checked(1e-4, NON_NEGATIVE)        # ... initial Levenberg-Marquardt damping (× diag H)
     gn_min_decrease: float = checked(1e-3, NON_NEGATIVE)   # ... or when a kept step lowers the cost by less (relative; 0: off)
-    gn_max_rejections: int = checked(2, NON_NEGATIVE)      # ... or after this many rejected steps in a row (0: off)
+    gn_max_rejections: int = checked(1, NON_NEGATIVE)      # ... or after this many rejected steps in a row (0: off)
     gn_huber_color: float = checked(0.05, NON_NEGATIVE)    # ... Huber threshold of the colour residual (0-1; 0: least squares)
     gn_huber_depth: float = checked(0.02, NON_NEGATIVE)    # ... and of the depth residual (m)
     gn_max_depth_step: float = checked(0.05, NON_NEGATIVE)  # ... no depth residual across a step > this × depth

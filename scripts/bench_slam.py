@@ -419,6 +419,9 @@ def measure_run(job: dict) -> dict:
         "loop_edges": len(edges), "loop_edges_kept": int(sum(bool(getattr(e, "kept", True)) for e in edges)),
         "registrations_attempted": len(reg_edges), "pgo_runs": len(pgo_runs),
         "tracking_failures": list(metrics.get("tracking_failures") or []),
+        # Adam iterations / Gauss-Newton evaluations (renders) per tracked frame, mean
+        "tracking_evaluations_per_frame": (float(np.mean([r.tracking_iterations for r in res[1:]]))
+                                           if n > 1 else None),
         "reinitialisations": list(metrics.get("reinitialisations") or []),
         "ate_rmse_m": ate.get("rmse"), "ate": ate or None,
         "keyframe_psnr_db": kr.get("psnr"), "keyframe_ssim": kr.get("ssim"),
@@ -804,6 +807,7 @@ def _brief(r: dict) -> dict:
             "fps": r.get("fps"), "fps_excl_warmup": r.get("fps_excl_warmup"),
             "tracking_s_mean": st.get("tracking", {}).get("per_event", {}).get("mean"),
             "tracking_s_p95": st.get("tracking", {}).get("per_event", {}).get("p95"),
+            "tracking_evaluations_per_frame": r.get("tracking_evaluations_per_frame"),
             "mapping_s_per_keyframe": st.get("mapping", {}).get("per_event", {}).get("mean"),
             "mapping_s_per_frame": g("mapping", "amortised_s_per_frame"),
             "registration_s_per_edge": st.get("registration", {}).get("per_event", {}).get("mean"),
@@ -885,7 +889,7 @@ def print_table(doc: dict) -> None:
     print(f"SLAM end to end on {doc['device_name']} ({doc['device']}), warp {doc['warp_version']}, "
           f"{doc['isolation']}")
     head = ("dataset", "config", "preset", "frames", "kf", "sub", "edges", "ATE cm", "PSNR", "track ms",
-            "p95", "map/kf ms", "map/fr ms", "reg/edge s", "PGO s", "FPS", "FPS>wu", "dev MB", "RSS MB", "fail")
+            "p95", "ev/fr", "map/kf ms", "map/fr ms", "reg/edge s", "PGO s", "FPS", "FPS>wu", "dev MB", "RSS MB", "fail")
     rows = []
     for r in doc["runs"]:
         if r.get("skipped") or r.get("failed"):
@@ -897,6 +901,7 @@ def print_table(doc: dict) -> None:
                      str(r["submaps"]), f"{r['loop_edges_kept']}/{r['loop_edges']}",
                      _f(b["ate_rmse_m"], ".2f", 100), _f(b["keyframe_psnr_db"], ".1f"),
                      _f(b["tracking_s_mean"], ".1f", 1e3), _f(b["tracking_s_p95"], ".1f", 1e3),
+                     _f(b["tracking_evaluations_per_frame"], ".1f"),
                      _f(b["mapping_s_per_keyframe"], ".1f", 1e3), _f(b["mapping_s_per_frame"], ".1f", 1e3),
                      _f(b["registration_s_per_edge"], ".3f"), _f(b["pgo_s_per_run"], ".3f"),
                      _f(b["fps"], ".2f"), _f(b["fps_excl_warmup"], ".2f"),

@@ -217,3 +217,40 @@ def test_device_pyramid_matches_host_downscale(device, rng):
         ref = submap.downscale_depth(depth, f)
         assert np.array_equal(d_dep.numpy() > 0, ref > 0)
         np.testing.assert_allclose(d_dep.numpy(), ref, atol=1e-6)
+
+
+def _quadratic(A, target):
+    """An evaluation (H, g, cost, ε) of ½ (δ − δ*)ᵀ A (δ − δ*) at a pose tangent δ."""
+    def evaluate(delta):
+        r = np.asarray(delta, np.float64) - target
+        return A, A @ r, 0.5 * float(r @ A @ r), 0.0
+    return evaluate
+
+
+def test_levenberg_marquardt_converges_and_stops_on_rejections():
+    from lsw.slam.align import LevenbergMarquardt
+    A = np.diag([4.0, 3.0, 2.0, 1.0, 0.5, 0.25])
+    target = np.array([0.02, -0.01, 0.015, 0.01, -0.02, 0.005])
+    evaluate, zero = _quadratic(A, target), np.zeros(6)
+
+    lm = LevenbergMarquardt(6, 1e-4, 10, 1e-9, max_rejections=1)
+    assert lm.start(evaluate(zero), zero, zero)
+    while lm.active:
+        p = lm.propose()
+        lm.update(evaluate(p[0]))
+    np.testing.assert_allclose(lm.delta, target, atol=1e-6)      # se(3) composition: a few steps, not one
+
+    worse = (A, A @ -target, 1e3, 0.0)                            # any evaluation with a higher cost
+    lm = LevenbergMarquardt(6, 1e-4, 10, 1e-9, max_rejections=1)
+    lm.start(evaluate(zero), zero, zero)
+    lm.propose()
+    lm.update(worse)
+    assert not lm.active and lm.evaluations == 1                  # one rejection ends the level
+    np.testing.assert_array_equal(lm.delta, zero)                 # ... at the last kept pose
+
+    lm = LevenbergMarquardt(6, 1e-4, 10, 1e-9, max_rejections=0)  # 0: retry with 10x the damping
+    lm.start(evaluate(zero), zero, zero)
+    first = np.linalg.norm(lm.propose()[0])
+    lm.update(worse)
+    assert lm.active and lm.lam == pytest.approx(1e-3)
+    assert np.linalg.norm(lm.propose()[0]) < first                # the damped retry is a shorter step
