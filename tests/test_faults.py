@@ -314,8 +314,6 @@ def test_sudden_1m_jump(scene, tiny_scene, tmp_path, caplog):
     """Frames 5.. rendered 1 m to the side of their path: tracking reports frame 5 as a failure (the
     depth-residual jump check; RGB-D odometry cannot re-initialise a 1 m jump at 64x48), the run
     completes with finite, rigid poses; the clean scene has no failure."""
-    import cv2
-
     from lsw.geometry import rigid_error, rotmat_to_quat
     from lsw.io.synthetic import render_frames
     from lsw.io.synthetic_scene import make_scene

@@ -10,8 +10,8 @@ import pytest
 import warp as wp
 
 from lsw.config import LoopClosureConfig
-from lsw.geometry import invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg, se3_exp, so3_exp
-from lsw.slam.loop.closer import LoopCloser, apply_correction, world_means
+from lsw.geometry import invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg, se3_exp
+from lsw.slam.loop.closer import LoopCloser, apply_correction
 from lsw.slam.pgo.solver import optimize_pose_graph
 from lsw.slam.submap import Submap
 

@@ -44,7 +44,6 @@ def test_poll_does_not_block_on_a_pending_stage():
         assert job.poll() is False and log == ["a"]
         gate.set()
         assert job.wait() == 42 and log == ["a", "b", "c"] and job.done
-        assert job.host_s >= 0.0
 
 
 def test_drive_runs_to_the_end():

@@ -5,7 +5,6 @@ import json
 import math
 
 import numpy as np
-import pytest
 from scipy.spatial import cKDTree
 
 from lsw.geometry import make_pose, so3_exp

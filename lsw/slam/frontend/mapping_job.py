@@ -23,7 +23,6 @@ not touch ``submap.gaussians``: the caller swaps the result in at a frame fixed 
 from __future__ import annotations
 
 import contextlib
-import time
 from concurrent.futures import Future
 
 
@@ -58,8 +57,8 @@ def drive(stages):
 
 class MappingJob:
     """A stage generator run piecewise (see the module docstring). ``stream``: the ``wp.Stream`` its device
-    work goes to (None: the device's current stream, e.g. on the CPU). ``host_s`` accumulates the host
-    seconds spent inside ``poll`` / ``wait`` (the frame loop's cost of the update)."""
+    work goes to (None: the device's current stream, e.g. on the CPU). The frame loop's cost of the update is
+    timed by the caller (``lsw.slam.system`` counts it as the frame's mapping time)."""
 
     def __init__(self, stages, stream=None):
         self._stages = stages
@@ -68,7 +67,6 @@ class MappingJob:
         self._started = False
         self.done = False
         self.result = None
-        self.host_s = 0.0
 
     def _scope(self):
         if self._stream is None:
@@ -89,22 +87,14 @@ class MappingJob:
 
     def poll(self) -> bool:
         """Resume while what the next stage waits for is complete; never blocks on it. True when done."""
-        t0 = time.perf_counter()
-        try:
-            while not self.done and (not self._started or _ready(self._token)):
-                self._resume()
-        finally:
-            self.host_s += time.perf_counter() - t0
+        while not self.done and (not self._started or _ready(self._token)):
+            self._resume()
         return self.done
 
     def wait(self):
         """Run to the end (blocking); returns the generator's return value."""
-        t0 = time.perf_counter()
-        try:
-            while not self.done:
-                if self._started:
-                    _block(self._token)
-                self._resume()
-        finally:
-            self.host_s += time.perf_counter() - t0
+        while not self.done:
+            if self._started:
+                _block(self._token)
+            self._resume()
         return self.result
