@@ -86,3 +86,20 @@ def test_short_run_through_the_script(tmp_path):
     redo = json.loads(again.read_text())
     assert redo["judgement_at_run"] == doc["judgement"] and redo["judgement"]["first_submaps"] == 2
     assert redo["curve"] == doc["curve"]
+
+
+def test_heap_stats_count_live_allocations():
+    """lsw.io.host_memory (glibc): heap_stats' in-use bytes follow a live allocation, mapped or not (what
+    bench_long_run judges); release_free_heap answers. Elsewhere both are None / False."""
+    from lsw.io import host_memory as hm
+    if hm.heap_stats() is None:
+        assert hm.release_free_heap() is False
+        return
+    for size in (64 << 10, 8 << 20):                # a heap block and (by default) a mapped one
+        before = hm.heap_stats()["in_use_bytes"]
+        block = np.ones(size, np.uint8)
+        assert hm.heap_stats()["in_use_bytes"] - before >= size
+        del block
+        assert hm.heap_stats()["in_use_bytes"] - before < size
+    assert isinstance(hm.release_free_heap(), bool)
+    assert all(isinstance(v, int) and v >= 0 for v in hm.heap_stats().values())
