@@ -80,7 +80,7 @@ def test_downsampled_keyframe_same_image_on_every_path(device):
         assert np.array_equal(img, ref), name
     rows = evaluate_keyframes(slam)
     assert [(r["keyframe"], r["submap"]) for r in rows] == [(7, 0)]
-    assert rows[0]["psnr"] == psnr(ref.astype(np.float32), sm.keyframe_rgb[0])    # the same render
+    assert rows[0]["psnr"] == psnr(ref.astype(np.float32), sm.keyframe_color(0))    # the same render
 
 
 def _centroid(alpha):

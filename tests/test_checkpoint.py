@@ -115,7 +115,8 @@ def test_state_round_trip(setup, tmp_path):
     assert np.array_equal(lc_b.recognizer._vocab, lc_a.recognizer._vocab)
     for sa, sb in zip(slam.submaps, s.submaps):
         assert np.array_equal(sa.T_correction, sb.T_correction)
-        assert all(np.array_equal(x, y) for x, y in zip(sa.keyframe_rgb, sb.keyframe_rgb))
+        assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(sa.keyframe_rgb, sb.keyframe_rgb))
+    assert any(x.dtype == np.uint8 for sa in slam.submaps if sa.finished for x in sa.keyframe_rgb)  # 8-bit kept
 
 
 def test_bad_checkpoint_files(setup, tmp_path):

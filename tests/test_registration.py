@@ -307,7 +307,8 @@ def _loop_pair(device, T_PQ):
     P = _submap(0, _scene_gaussians(0.06, 0.5), [_look([0.05, -0.05, 0.05], -15, -12),
                                                  _look([0.2, -0.1, 0.0], -25, -10)], invert_pose(T_PQ), device)
     gain = np.array([1.1, 1.05, 0.95], np.float32)
-    P.keyframe_rgb = [np.clip(im * gain + 0.03, 0.0, 1.0).astype(np.float32) for im in P.keyframe_rgb]
+    P.keyframe_rgb = [np.clip(P.keyframe_color(k) * gain + 0.03, 0.0, 1.0).astype(np.float32)
+                      for k in range(len(P.keyframe_rgb))]
     P.gaussians["colors"] = np.clip(P.gaussians["colors"] * gain + 0.03, 0.0, 1.0).astype(np.float32)
     return P, Q
 
@@ -357,12 +358,12 @@ def test_register_submaps_rejects_unrelated_keyframes(device, rng, caplog):
         assert not res.success and "no fit of P" in res.message and "Q's keyframes" not in res.message
         # a keyframe without valid depth cannot be localised: (init, inf)
         c2w0 = Q.keyframe_c2w[0]
-        c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0],
+        c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_color(0),
                                      np.zeros((_H, _W), np.float32), c2w0,
                                      RegistrationConfig(iterations=2, method=method), device=device)
         assert eps == np.inf and np.allclose(c2w, c2w0)
     # a diverging optimisation (infinite step) stops and keeps its best iterate, the initial pose
-    c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_rgb[0], Q.keyframe_depth[0], c2w0,
+    c2w, eps = localize_keyframe(Q.host_gaussians(), intr, Q.keyframe_color(0), Q.keyframe_depth[0], c2w0,
                                  RegistrationConfig(iterations=5, lr_translation=1e38, method="adam"),
                                  device=device)
     assert np.isfinite(eps) and np.allclose(c2w, c2w0, atol=1e-6)

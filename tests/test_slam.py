@@ -11,7 +11,7 @@ from lsw.geometry import make_pose, so3_exp
 from lsw.config import load_config
 from lsw.io import synthetic as synth
 from lsw.slam.frontend.mapping import backproject, expansion_candidates, sample_new_gaussians
-from lsw.slam.submap import Submap, downscale_depth, should_start_new_submap
+from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
 
 
 class _Intr:
@@ -50,6 +50,33 @@ def test_finish_moves_to_host_and_downsamples():
     assert sm.keyframe_rgb[0].shape == (24, 32, 3) and sm.keyframe_depth[0].shape == (24, 32)
     np.testing.assert_array_equal(sm.keyframe_depth[0], downscale_depth(d, 2))
     assert sm.keyframe_scale == 0.5
+
+
+def test_finished_keyframes_keep_8bit_colour_as_uint8_bit_for_bit(tmp_path):
+    """8-bit colour as read_color makes it is stored as uint8 once the submap is finished and reads back
+    bit for bit (keyframe_color, keyframe_images); other colour stays float32 (checkpoints keep the stored
+    arrays: tests/test_checkpoint.py)."""
+    import cv2
+
+    from lsw.io.images import pack_color, read_color
+    rng = np.random.default_rng(0)
+    q = rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "c.png"), q[:, :, ::-1])
+    rgb = read_color(tmp_path / "c.png")
+    smooth = rng.random((12, 16, 3)).astype(np.float32)                 # not 8-bit values
+    assert pack_color(smooth) is smooth and pack_color(np.full((2, 2, 3), 1.5, np.float32)).dtype == np.float32
+    sm = Submap(id=0, gaussians={k: np.zeros((1,) + sh, np.float32) for k, sh in
+                                 (("means", (3,)), ("log_scales", (3,)), ("quats", (4,)), ("opacity_logits", ()),
+                                  ("colors", (3,)))})
+    sm.add_keyframe(0, np.eye(4), rgb, np.ones((12, 16), np.float32))
+    sm.add_keyframe(1, np.eye(4), smooth, np.ones((12, 16), np.float32))
+    sm.finish(max_side=640)
+    assert sm.keyframe_rgb[0].dtype == np.uint8 and sm.keyframe_rgb[1].dtype == np.float32
+    assert sm.keyframe_color(0).dtype == np.float32
+    np.testing.assert_array_equal(sm.keyframe_color(0).view(np.uint32), rgb.view(np.uint32))
+    np.testing.assert_array_equal(sm.keyframe_color(1), smooth)
+    np.testing.assert_array_equal(sm.keyframe_images(0, 1)[0], rgb)
+    np.testing.assert_array_equal(sm.keyframe_images(0, 2)[0], downscale_rgb(rgb, 2))
 
 
 def test_backproject_inverts_projection():

@@ -60,7 +60,8 @@ def evaluate_keyframes(slam) -> list[dict]:
                 continue
             g = Gaussians.from_numpy(host["means"], host["log_scales"], host["quats"], host["opacity_logits"],
                                      host["colors"], device=slam.device)
-            for k, (kf, rgb, depth) in enumerate(zip(sm.keyframe_ids, sm.keyframe_rgb, sm.keyframe_depth)):
+            for k, (kf, depth) in enumerate(zip(sm.keyframe_ids, sm.keyframe_depth)):
+                rgb = sm.keyframe_color(k)
                 out = render_keyframe(g, slam.intrinsics, sm, k)
                 col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
                 futures.append(pool.submit(scores, kf, sm.id, col, out.depth.numpy(), rgb, depth))

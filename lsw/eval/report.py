@@ -163,7 +163,7 @@ def views_from_slam(slam, max_views: int = 4) -> list:
         sm, k = items[p]
         if sm.id not in dev_cache:
             dev_cache = {sm.id: to_device(sm.host_gaussians(), slam.device)}
-        rgb, depth = sm.keyframe_rgb[k], sm.keyframe_depth[k]
+        rgb, depth = sm.keyframe_color(k), sm.keyframe_depth[k]
         color, rdepth, _ = render_views(dev_cache[sm.id], slam.intrinsics, sm.keyframe_c2w[k],
                                         scale=sm.keyframe_scale)
         color = np.clip(color, 0, 1)

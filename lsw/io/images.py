@@ -175,6 +175,30 @@ def _check_complete(path, buf: np.ndarray) -> None:
         raise ValueError(f"{path}: truncated JPEG (no end-of-image marker)")
 
 
+COLOR_SCALE_8BIT = np.float32(1.0 / 255.0)   # an 8-bit colour value v reads as float32(v) * this
+
+
+def pack_color(rgb):
+    """A colour image (H,W,3) float32 as uint8 where that is exact: when every value is an 8-bit one as
+    ``read_color`` makes it (``unpack_color`` gives the same float32 values back bit for bit: 8-bit input
+    that was not resampled); otherwise ``rgb`` unchanged. 4× less memory for stored keyframes."""
+    a = np.asarray(rgb)
+    if a.dtype != np.float32 or a.size == 0 or not np.isfinite(a).all() or a.min() < 0.0 or a.max() > 1.0:
+        return rgb
+    q = np.rint(a / COLOR_SCALE_8BIT).astype(np.uint8)
+    return q if np.array_equal(unpack_color(q), a) else rgb
+
+
+def unpack_color(img) -> np.ndarray:
+    """(H,W,3) float32 in [0,1] of an image ``pack_color`` made (uint8), or the image itself (float32)."""
+    a = np.asarray(img)
+    if a.dtype == np.uint8:
+        out = a.astype(np.float32)
+        out *= COLOR_SCALE_8BIT
+        return out
+    return a
+
+
 def read_color(path) -> np.ndarray:
     """Read a colour image -> (H,W,3) float32 RGB in [0,1].
 
@@ -183,7 +207,7 @@ def read_color(path) -> np.ndarray:
     cv2 = _cv2()
     img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img.dtype == np.uint8:
-        scale = 1.0 / 255.0
+        scale = COLOR_SCALE_8BIT
     elif img.dtype == np.uint16:
         scale = 1.0 / 65535.0
     else:

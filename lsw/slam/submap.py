@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsw.geometry import invert_pose, quat_multiply, rotation_angle_deg, rotmat_to_quat
+from lsw.io.images import pack_color, unpack_color
 
 GAUSSIAN_KEYS = ("means", "log_scales", "quats", "opacity_logits", "colors")
 
@@ -47,7 +48,8 @@ class Submap:
     gaussians: object = None                 # lsw.kernels.Gaussians (active) or dict of numpy (finished)
     keyframe_ids: list = field(default_factory=list)      # frame indices of the keyframes
     keyframe_c2w: list = field(default_factory=list)      # (4,4) float64, submap-local c2w
-    keyframe_rgb: list = field(default_factory=list)      # (H,W,3) float32
+    keyframe_rgb: list = field(default_factory=list)      # (H,W,3) float32; uint8 once finished where exact:
+                                                          # read them with keyframe_color(k)
     keyframe_depth: list = field(default_factory=list)    # (H,W) float32 m
     descriptors: np.ndarray | None = None                 # (K,D) float32, filled by loop detection
     T_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -87,18 +89,23 @@ class Submap:
             self.__dict__["_centre_tree"] = (means, tree)
         return tree
 
+    def keyframe_color(self, index: int) -> np.ndarray:
+        """(H,W,3) float32 colour of keyframe ``index`` in [0,1] (a finished submap stores 8-bit input as
+        uint8: ``lsw.io.images.pack_color``; the values are the same bit for bit)."""
+        return unpack_color(self.keyframe_rgb[index])
+
     def keyframe_images(self, index: int, factor: int) -> tuple:
         """(rgb, depth) of keyframe ``index`` downscaled by ``factor`` (``downscale_rgb`` /
         ``downscale_depth``), cached while the stored images stay the same objects. Not saved in
         checkpoints."""
         rgb, depth = self.keyframe_rgb[index], self.keyframe_depth[index]
         if int(factor) == 1:
-            return rgb, depth
+            return unpack_color(rgb), depth
         cache = self.__dict__.setdefault("_keyframe_cache", {})
         hit = cache.get((index, int(factor)))
         if hit is not None and hit[0] is rgb and hit[1] is depth:   # the cache holds the source arrays
             return hit[2], hit[3]
-        out = (downscale_rgb(np.asarray(rgb, dtype=np.float32), int(factor)),
+        out = (downscale_rgb(unpack_color(rgb), int(factor)),
                downscale_depth(np.asarray(depth, dtype=np.float32), int(factor)))
         cache[(index, int(factor))] = (rgb, depth) + out
         return out
@@ -119,16 +126,18 @@ class Submap:
 
     def finish(self, max_side: int = 640) -> None:
         """Move the Gaussians to the host; downsample keyframe images whose long side > max_side
-        (integer factor: ``downscale_rgb`` / ``downscale_depth``)."""
+        (integer factor: ``downscale_rgb`` / ``downscale_depth``); keep the colour images as uint8 where
+        that is exact (``lsw.io.images.pack_color``: 8-bit input, not resampled)."""
         self.gaussians = self.host_gaussians()
         if not self.keyframe_rgb:
             return
         h, w = self.keyframe_rgb[0].shape[:2]
         factor = int(np.ceil(max(h, w) / max_side)) if max_side > 0 else 1
         if factor > 1:
-            self.keyframe_rgb = [downscale_rgb(im, factor) for im in self.keyframe_rgb]
+            self.keyframe_rgb = [downscale_rgb(unpack_color(im), factor) for im in self.keyframe_rgb]
             self.keyframe_depth = [downscale_depth(d, factor) for d in self.keyframe_depth]
             self.keyframe_scale /= factor
+        self.keyframe_rgb = [pack_color(im) for im in self.keyframe_rgb]
 
     def world_keyframe_c2w(self) -> np.ndarray:
         """(K,4,4) keyframe poses with the loop-closure correction applied."""

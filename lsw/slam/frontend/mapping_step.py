@@ -107,7 +107,7 @@ class MappingStep:
             if kf not in self.slots:
                 s = len(self.slots)
                 self.slots[kf] = s
-                self.rgb_stack[s].assign(np.ascontiguousarray(submap.keyframe_rgb[k], np.float32))
+                self.rgb_stack[s].assign(np.ascontiguousarray(submap.keyframe_color(k), np.float32))
                 dep = np.ascontiguousarray(submap.keyframe_depth[k], np.float32)
                 self.depth_stack[s].assign(dep)
                 self.inv_valid_host[s] = 1.0 / max(int((dep > 0).sum()), 1)

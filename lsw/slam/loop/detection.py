@@ -183,8 +183,8 @@ class PlaceRecognizer:
         """Describe every keyframe of a ``Submap`` (its ``keyframe_rgb``) unless already present."""
         if int(submap.id) in self._by_submap:
             return
-        for k, rgb in enumerate(submap.keyframe_rgb):
-            self.add_keyframe(submap.id, k, rgb)
+        for k in range(len(submap.keyframe_rgb)):
+            self.add_keyframe(submap.id, k, submap.keyframe_color(k))
 
     def _bow_weight(self) -> float:
         w = float(self.cfg.bow_weight)
