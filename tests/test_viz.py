@@ -220,8 +220,13 @@ def test_lsw_view_serves_and_stops(viz_run):
         assert r.status == 200 and "<title>Viser</title>" in body and len(body) > 10000
     finally:
         p.send_signal(signal.SIGINT)
-        rc = p.wait(timeout=30)
-    assert rc == 0 and "stopped" in p.stderr.read()
+        try:        # read both pipes while waiting: a full stderr pipe must not block the exit
+            _, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            _, err = p.communicate()
+            raise AssertionError(f"lsw view did not stop within 60 s of SIGINT; stderr: {err[-2000:]}") from None
+    assert p.returncode == 0 and "stopped" in err
 
 
 def test_load_run_scene_reads_the_run(viz_run):
