@@ -40,15 +40,17 @@ def run(args) -> int:
           f"{_user()}@{socket.gethostname()}", flush=True)
     stop = threading.Event()
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if main_thread else None
+    # SIGINT and SIGTERM stop the server, also where SIGINT came ignored (a background job of a script)
+    stoppers = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in stoppers} if main_thread else {}
     try:
         while not stop.wait(0.5):
             pass
     except KeyboardInterrupt:
         pass
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
         server.stop()
     print("lsw view: stopped", file=sys.stderr)
     return 0
