@@ -206,11 +206,7 @@ def read_color(path) -> np.ndarray:
     """
     cv2 = _cv2()
     img = _imread(path, cv2.IMREAD_UNCHANGED)
-    if img.dtype == np.uint8:
-        scale = COLOR_SCALE_8BIT
-    elif img.dtype == np.uint16:
-        scale = 1.0 / 65535.0
-    else:
+    if img.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"{path}: colour image has dtype {img.dtype}, expected 8- or 16-bit")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -222,8 +218,10 @@ def read_color(path) -> np.ndarray:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     else:
         raise ValueError(f"{path}: colour image has shape {img.shape}, expected (H,W[,1|3|4])")
+    if img.dtype == np.uint8:
+        return unpack_color(img)       # the one 8-bit decode (pack_color's inverse)
     out = img.astype(np.float32)
-    out *= np.float32(scale)
+    out *= np.float32(1.0 / 65535.0)
     return out
 
 
