@@ -17,7 +17,9 @@ buffers, first-use code paths — settles):
   * open file descriptors: |slope| <= ``--tol-fds`` per 1000 frames and at most ``--tol-fds-range`` apart;
   * device memory in use (CUDA; finished submaps live on the host): |slope| <= ``--tol-device-mib``;
   * host RSS minus the map's retained bytes: |slope| <= ``--tol-host-mib`` (a global map grows with its
-    submaps by design: what must not grow is everything else; the raw RSS slope is reported too);
+    submaps by design: what must not grow is everything else; the raw RSS slope is reported too, and its
+    anonymous and file-backed parts, /proc/self/status RssAnon / RssFile: shared libraries' pages come and
+    go with the page cache);
   * the live heap (glibc ``mallinfo2`` in-use bytes, ``lsw.io.host_memory``) minus the map's retained
     bytes, same tolerance: a leak of allocations shows here, allocator free pages (which the frame loop
     hands back with ``malloc_trim``) do not;
@@ -64,6 +66,22 @@ def open_fds() -> int | None:
         return len(os.listdir("/proc/self/fd"))
     except OSError:
         return None
+
+
+def rss_split_bytes() -> dict:
+    """Resident bytes by kind (/proc/self/status RssAnon, RssFile, RssShmem; {} where there is no /proc):
+    anonymous pages are the process's own memory, file-backed ones (shared libraries, mapped files) come
+    and go with the system's page cache."""
+    out = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                key, _, rest = line.partition(":")
+                if key in ("RssAnon", "RssFile", "RssShmem"):
+                    out[key] = int(rest.split()[0]) * 1024
+    except (OSError, ValueError, IndexError):
+        return {}
+    return out
 
 
 def checkpoint_bytes(out: Path) -> int:
@@ -207,7 +225,11 @@ def judge(curve: list, frames: int, first_submaps: int, skip_fraction: float, to
                                 "pass": slope_ok(f["second_half"], tol["device_mib"] * MIB)}
     rss = series("host_rss_bytes")
     f = fits(rss - ret)
-    checks["host_rss_minus_map"] = {**f, "raw_rss": fits(rss), "map": fits(ret),
+    split = {f"{k}_rss": fits(series(f"host_{k}_rss_bytes")) for k in ("anon", "file")
+             if np.isfinite(series(f"host_{k}_rss_bytes")).sum() >= 3}
+    if "anon_rss" in split:
+        split["anon_rss_minus_map"] = fits(series("host_anon_rss_bytes") - ret)
+    checks["host_rss_minus_map"] = {**f, "raw_rss": fits(rss), "map": fits(ret), **split,
                                     "tolerance_mib_per_1k_frames": tol["host_mib"],
                                     "pass": slope_ok(f["second_half"], tol["host_mib"] * MIB)}
     heap = series("heap_in_use_bytes")          # live allocations (glibc mallinfo2): a leak shows here
@@ -242,6 +264,7 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
         curve.append({
             "frame": int(k), "phase": phase, "t_s": round(time.perf_counter() - state["t0"], 3),
             "host_rss_bytes": _rss_bytes(), "open_fds": open_fds(),
+            **{f"host_{k[3:].lower()}_rss_bytes": v for k, v in rss_split_bytes().items()},
             "heap_in_use_bytes": (heap_stats() or {}).get("in_use_bytes"),
             "device_mem_bytes": int(wp.get_mempool_used_mem_current(device)) if mempool else None,
             "checkpoint_bytes": checkpoint_bytes(out_dir),

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from lsw.cli import main
-from lsw.slam.checkpoint import checkpoint_info, load_checkpoint, read_checkpoint, save_checkpoint
+from lsw.slam.checkpoint import FORMAT_VERSION, checkpoint_info, load_checkpoint, read_checkpoint, save_checkpoint
 from lsw.slam.runner import frames_from
 
 LOOP = ["tracking.iterations=8", "mapping.iterations=5", "mapping.new_submap_iterations=8",
@@ -126,7 +126,7 @@ def test_bad_checkpoint_files(setup, tmp_path):
     cases = {"truncated": data[:-100], "foreign": b"\x80\x04hello", "empty": b"",
              "flipped": data[:-10] + bytes([data[-10] ^ 1]) + data[-9:],
              "version": data.replace(b'"lsw_version": "', b'"lsw_version": "9', 1),
-             "format": data.replace(b'"format": 1', b'"format": 7', 1)}
+             "format": data.replace(f'"format": {FORMAT_VERSION}'.encode(), b'"format": 7', 1)}
     msgs = {"truncated": "truncated", "foreign": "not an lsw checkpoint", "empty": "not an lsw checkpoint",
             "flipped": "checksum", "version": "written by lsw 9", "format": "format version 7"}
     for name, blob in cases.items():

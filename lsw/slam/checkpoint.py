@@ -2,7 +2,7 @@
 
 What is saved: the ``SLAM`` object with everything it references — the config, every submap
 (Gaussians on the device or on the host, keyframe ids/poses/images, descriptors, ``T_correction``),
-the per-frame poses and ``FrameResult``s, the frame counter and previous frame, the tracker (running
+the per-frame poses and ``FrameResult``s (as columns: ``lsw.slam.records``), the frame counter and previous frame, the tracker (running
 loss level), the mapper (its ``numpy.random.Generator``, pickled with its ``bit_generator.state``), and
 the loop closer (finished submaps — the same objects as ``slam.submaps`` —, place-recognizer database
 and vocabulary, odometry and loop edges, tried pairs, reports, PGO count). No Adam moments carry from one
@@ -71,10 +71,11 @@ import numpy as np
 import warp as wp
 
 from lsw.slam.checkpoint_unpickler import StateUnpickler, check_stream
+from lsw.slam.records import stack_poses
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2        # 2: per-frame records as columns (lsw.slam.records)
 MAGIC = b"LSW-CHECKPOINT\n"
 CHECKPOINT_NAME = "checkpoint.pkl"
 _MAX_HEADER = 64 * 1024
@@ -328,7 +329,8 @@ class RunCheckpointer:
         n = len(slam.results)
         if not stop and (self.every == 0 or n % self.every != 0):
             return False
-        extra = {"run": self.run_info, "gts": list(gts), "next_index": int(frame_index) + 1, "wall_s": float(wall_s)}
+        extra = {"run": self.run_info, "gts": stack_poses(list(gts)), "next_index": int(frame_index) + 1,
+                 "wall_s": float(wall_s)}
         save_checkpoint(slam, self.path, extra=extra)
         self.saved_frames = n
         log.debug("checkpoint: %d frames -> %s", n, self.path)
@@ -371,6 +373,13 @@ def open_resume(run_dir, device=None):
     return ck, ds
 
 
+def _poses_ok(gts) -> bool:
+    """A list (of poses or None), or the (N,4,4) float64 array ``lsw.slam.records.stack_poses`` makes."""
+    if isinstance(gts, np.ndarray):
+        return gts.dtype == np.float64 and gts.ndim == 3 and gts.shape[1:] == (4, 4)
+    return isinstance(gts, list)
+
+
 def _check_run_extra(path, extra: dict) -> None:
     """The types of what ``RunCheckpointer`` stores (a ValueError naming ``path`` otherwise)."""
     info = extra["run"]
@@ -382,7 +391,7 @@ def _check_run_extra(path, extra: dict) -> None:
                                 ("run.dataset_len", count(info.get("dataset_len", 0), 0)),
                                 ("run.checkpoint_every", count(info.get("checkpoint_every", 0), 0)),
                                 ("next_index", count(extra.get("next_index"), 0)),
-                                ("gts", isinstance(extra.get("gts", []), list)),
+                                ("gts", _poses_ok(extra.get("gts", []))),
                                 ("wall_s", isinstance(extra.get("wall_s", 0.0), (int, float)))) if not ok]
     if problems:
         raise ValueError(f"{path}: corrupt run information ({', '.join(problems)})")

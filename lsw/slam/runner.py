@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 
 from lsw.io.host_memory import TRIM_EVERY, release_free_heap
+from lsw.slam.records import unstack_poses
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +99,8 @@ def resume_point(checkpoint) -> dict:
     """Keyword arguments of :func:`run_sequence` (start, gts, wall_s) that continue the run saved in
     ``checkpoint`` (an ``lsw.slam.checkpoint.Checkpoint`` written by ``RunCheckpointer``)."""
     extra = checkpoint.extra
-    return {"start": int(extra["next_index"]), "gts": list(extra["gts"]), "wall_s": float(extra.get("wall_s", 0.0))}
+    return {"start": int(extra["next_index"]), "gts": unstack_poses(extra["gts"]),
+            "wall_s": float(extra.get("wall_s", 0.0))}
 
 
 def run_sequence(slam, dataset, *, start: int = 0, gts: list | None = None, wall_s: float = 0.0,

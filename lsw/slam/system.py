@@ -32,6 +32,7 @@ import warp as wp
 
 from lsw.geometry import project_to_so3
 from lsw.kernels.deterministic import set_deterministic
+from lsw.slam import records
 from lsw.slam.checkpoint import RunInterrupted
 from lsw.slam.frontend.mapping import Mapper, is_keyframe
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
@@ -128,6 +129,10 @@ class SLAM:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["observers"] = []                    # loggers / callbacks are not part of the SLAM state
+        # the per-frame records as columns (lsw.slam.records: a save pickles a few arrays, not objects per frame)
+        state["results"] = records.to_columns(self.results)
+        state["_local_c2w"] = records.stack_poses(self._local_c2w)
+        state["_frame_submap"] = np.asarray(self._frame_submap, dtype=np.int64)
         for k in ("_map_stream", "_track_stream", "_map_pool"):     # rebuilt lazily
             state.pop(k, None)
         if self._pending is not None and "job" in self._pending:
@@ -137,6 +142,11 @@ class SLAM:
         return state
 
     def __setstate__(self, state):
+        state = dict(state)
+        if isinstance(state.get("results"), dict):
+            state["results"] = records.from_columns(FrameResult, state["results"])
+        state["_local_c2w"] = records.unstack_poses(state.get("_local_c2w", []))
+        state["_frame_submap"] = [int(s) for s in state.get("_frame_submap", [])]
         self.__dict__.update(state)
         self.__dict__.setdefault("observers", [])
         self.__dict__.setdefault("_pending", None)
@@ -245,10 +255,11 @@ class SLAM:
         self._n_frames += 1
         active = self.submaps[-1]
         result = FrameResult(index=int(frame.index), timestamp=float(frame.timestamp),
-                             c2w=active.T_correction @ c2w, tracked=tracked, reinitialised=reinit,
-                             is_keyframe=is_kf, new_submap=new_submap, submap_id=active.id,
-                             tracking_loss=loss, tracking_iterations=iters, tracking_s=tracking_s,
-                             mapping_s=mapping_s, loop_s=loop_s, n_gaussians=len(active), loop_report=report)
+                             c2w=active.T_correction @ c2w, tracked=bool(tracked), reinitialised=bool(reinit),
+                             is_keyframe=bool(is_kf), new_submap=bool(new_submap), submap_id=int(active.id),
+                             tracking_loss=float(loss), tracking_iterations=int(iters), tracking_s=float(tracking_s),
+                             mapping_s=float(mapping_s), loop_s=float(loop_s), n_gaussians=int(len(active)),
+                             loop_report=report)
         self.results.append(result)
         self._notify("on_frame", frame, result)
         return result

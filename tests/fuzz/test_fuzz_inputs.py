@@ -152,9 +152,9 @@ def test_hostile_yaml_configs(tmp_path, text, what):
 
 
 def test_checkpoint_header_declaring_a_terabyte_payload(tmp_path):
-    from lsw.slam.checkpoint import MAGIC, read_checkpoint
+    from lsw.slam.checkpoint import FORMAT_VERSION, MAGIC, read_checkpoint
     payload = b"\x80\x05K\x01."
-    header = {"format": 1, "lsw_version": __import__("lsw").__version__, "payload_bytes": 10 ** 12,
+    header = {"format": FORMAT_VERSION, "lsw_version": __import__("lsw").__version__, "payload_bytes": 10 ** 12,
               "payload_sha256": hashlib.sha256(payload).hexdigest()}
     p = tmp_path / "checkpoint.pkl"
     p.write_bytes(MAGIC + json.dumps(header).encode() + b"\n" + payload)
