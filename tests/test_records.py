@@ -70,6 +70,9 @@ def test_bad_columns_are_a_value_error():
     cols["columns"]["index"] = ("array", np.arange(2))
     with pytest.raises(ValueError, match="column 'index' has 2 values, expected 3"):
         records.from_columns(FrameResult, cols)
+    cols["columns"]["index"] = ("sparse", {-1: 5})
+    with pytest.raises(ValueError, match="row -1 of a sparse column outside 0..2"):
+        records.from_columns(FrameResult, cols)
     cols["columns"]["index"] = ("code", None)
     with pytest.raises(ValueError, match="unknown column kind"):
         records.from_columns(FrameResult, cols)

@@ -1,15 +1,15 @@
 """Checkpoint and resume of a whole SLAM run: ``save_checkpoint(slam, path)`` / ``load_checkpoint(path)``.
 
-What is saved: the ``SLAM`` object with everything it references — the config, every submap
-(Gaussians on the device or on the host, keyframe ids/poses/images, descriptors, ``T_correction``),
-the per-frame poses and ``FrameResult``s (as columns: ``lsw.slam.records``), the frame counter and previous frame, the tracker (running
-loss level), the mapper (its ``numpy.random.Generator``, pickled with its ``bit_generator.state``), and
-the loop closer (finished submaps — the same objects as ``slam.submaps`` —, place-recognizer database
+What is saved: the ``SLAM`` object with everything it references — the config, every submap (Gaussians on
+the device or on the host, keyframe ids/poses/images, descriptors, ``T_correction``), the per-frame poses
+and ``FrameResult``s (as columns: ``lsw.slam.records``), the frame counter and previous frame, the tracker
+(running loss level), the mapper (its ``numpy.random.Generator``, pickled with its ``bit_generator.state``),
+and the loop closer (finished submaps — the same objects as ``slam.submaps`` —, place-recognizer database
 and vocabulary, odometry and loop edges, tried pairs, reports, PGO count). No Adam moments carry from one
-frame to the next (the mapper makes a fresh optimiser per keyframe; the tracker resets its step's
-optimiser per frame and drops its device buffers when pickled), so none need saving. ``extra`` (a dict)
-carries what the caller needs to resume (the CLI stores the dataset path, options, ground-truth poses
-seen so far and the next frame index).
+frame to the next (the mapper makes a fresh optimiser per keyframe; the tracker resets its step's optimiser
+per frame and drops its device buffers when pickled), so none need saving. ``extra`` (a dict) carries what
+the caller needs to resume (the CLI stores the dataset path, options, ground-truth poses seen so far and the
+next frame index).
 
 How: one pickle, written by a ``pickle.Pickler`` whose ``reducer_override``
   - turns every ``wp.array`` into (host copy, dtype, requires_grad, grad copy, device) and rebuilds it on

@@ -53,6 +53,8 @@ def _values(kind: str, payload, n: int) -> list:
     if kind == "sparse":
         out = [None] * n
         for i, v in payload.items():
+            if not 0 <= int(i) < n:
+                raise ValueError(f"per-frame records: row {i} of a sparse column outside 0..{n - 1}")
             out[int(i)] = v
         return out
     if kind == "list":
