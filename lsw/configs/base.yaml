@@ -23,7 +23,8 @@ tracking:
   gn_damping: 1.0e-4       # gn: initial Levenberg-Marquardt damping (x diag H)
   gn_min_decrease: 1.0e-3  # gn: a level also ends when a kept step lowers the cost by less than this (relative)
   gn_max_rejections: 1     # gn: ... or after this many rejected steps in a row (1: at the damping above, a retry
-                           #     at 10x lambda is nearly the same step; measured: 0 of 118 retries kept)
+                           #     at 10x lambda is nearly the same step; measured: 0 of 118 retries kept on the
+                           #     small loop and the 7-Scenes frames, 3 of 307 at 64x48, each gaining < 0.5 %)
   gn_huber_color: 0.05     # gn: Huber threshold of the colour residual (0: least squares)
   gn_huber_depth: 0.02     # gn: Huber threshold of the depth residual (m)
   gn_max_depth_step: 0.05  # gn: no depth residual across a step > this x depth between neighbours
