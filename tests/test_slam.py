@@ -130,6 +130,51 @@ def test_sampling_respects_rho_and_count(rng):
     assert len(new_all["means"]) == h * w
 
 
+def _reference_new_gaussians(pts, existing, cfg):
+    """Brute force (pairwise distances, float64): the kept points (no existing mean within ρ) and their
+    scales, sqrt(mean squared distance to the min(3, n_all − 1) nearest of existing ∪ kept, excluding the
+    point itself), a neighbour beyond r = max(ρ, √3·max_scale) counting as +inf, clipped."""
+    r = max(cfg.min_distance, math.sqrt(3.0) * cfg.max_scale)
+    ex = np.asarray(existing, np.float64)
+    if len(ex):
+        d_ex = np.linalg.norm(pts[:, None, :] - ex[None], axis=2)
+        pts = pts[~(d_ex.min(axis=1) < cfg.min_distance)]
+    n, n_all = len(pts), len(ex) + len(pts)
+    if n == 0 or n_all < 2:
+        return pts, np.full(n, cfg.max_scale)
+    union = np.concatenate([ex, pts])
+    d = np.linalg.norm(pts[:, None, :] - union[None], axis=2)
+    d[np.arange(n), len(ex) + np.arange(n)] = -1.0           # the point itself
+    d = np.sort(d, axis=1)[:, 1:1 + min(3, n_all - 1)]
+    d[d > r] = np.inf
+    with np.errstate(over="ignore"):
+        s = np.sqrt(np.mean(d ** 2, axis=1))
+    return pts, np.clip(s, cfg.min_scale, cfg.max_scale)
+
+
+def test_sampling_scales_match_brute_force(rng):
+    """Scales use the 3 nearest means of the submap (existing ∪ new), the ρ test the existing ones: against a
+    brute-force reference, with existing means near, far outside the new points' box, duplicated, or none."""
+    cfg = load_config("tum").mapping
+    h, w = 12, 16
+    intr = type("I", (), dict(fx=12.0, fy=12.0, cx=7.5, cy=5.5, width=w, height=h))
+    depth = rng.uniform(1.0, 1.3, (h, w)).astype(np.float32)
+    rgb = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+    c2w = make_pose(so3_exp([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
+    all_pts = backproject(depth, intr, c2w, np.arange(h * w))
+    near = (all_pts[::5] + rng.normal(0, 0.01, (len(all_pts[::5]), 3))).astype(np.float32)
+    far = np.array([[50.0, 0, 0], [-40.0, 3, 1]], np.float32)
+    cases = {"near": near, "near+far": np.concatenate([near, far]), "far only": far, "one far": far[:1],
+             "duplicated": np.repeat(near[:4], 2, axis=0), "none": np.zeros((0, 3), np.float32)}
+    for name, existing in cases.items():
+        for cand in (np.arange(h * w), np.arange(2), np.arange(1)):
+            new = sample_new_gaussians(rgb, depth, intr, c2w, existing, cand, -1, cfg, rng)
+            ref_pts, ref_s = _reference_new_gaussians(backproject(depth, intr, c2w, cand), existing, cfg)
+            np.testing.assert_allclose(new["means"], ref_pts, atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(np.exp(new["log_scales"]), np.repeat(ref_s[:, None], 3, axis=1),
+                                       rtol=1e-5, err_msg=f"{name}, {len(cand)} candidates")
+
+
 def test_short_slam_run_writes_outputs(tmp_path, device):
     from lsw.cli import main
     scene = synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0)

@@ -90,25 +90,30 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
     # so the tree holds those inside the new points' bounding box grown by r — the same results, a smaller tree
     r = max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
     near = _inside_box(existing_means, pts, r)
-    if near.shape[0] > 0 and pts.shape[0] > 0:
-        d, _ = cKDTree(near, balanced_tree=False).query(pts, k=1, distance_upper_bound=cfg.min_distance,
-                                                        workers=-1)
-        keep = ~(d < cfg.min_distance)
-        pts, cols = pts[keep], cols[keep]
+    n_near = near.shape[0]
+    k = 3                                              # neighbours a scale averages
+    d_near = None                                      # (n,3) distances to the 3 nearest existing means (≤ r)
+    if n_near > 0 and pts.shape[0] > 0:
+        # one tree over the existing means serves both the ρ test (the nearest) and the scales (3 nearest)
+        d_near = np.asarray(cKDTree(near, balanced_tree=False).query(pts, k=k, distance_upper_bound=r,
+                                                                      workers=-1)[0]).reshape(-1, k)
+        keep = ~(d_near[:, 0] < cfg.min_distance)
+        pts, cols, d_near = pts[keep], cols[keep], d_near[keep]
     n = pts.shape[0]
-    n_all = existing_means.shape[0] + n
+    n_all = existing_means.shape[0] + n   # the submap's count, not only the near ones
     if n == 0:
         scales = np.zeros((0,), np.float64)
     elif n_all < 2:
         scales = np.full(n, cfg.max_scale)
     else:
-        # the k nearest of existing ∪ new (the point itself first, at 0) from one tree over both; neighbours
-        # beyond r (or missing) come back +inf: the scale clips to max_scale either way
-        k = min(4, n_all)
-        union = np.concatenate([near.astype(np.float64), pts]) if near.shape[0] else pts
-        d = np.asarray(cKDTree(union, balanced_tree=False).query(pts, k=k, distance_upper_bound=r,
-                                                                  workers=-1)[0]).reshape(n, -1)
-        d = np.sort(d, axis=1)[:, 1:k]      # drop the point itself
+        # the k nearest of existing ∪ new = the k smallest of (k nearest existing) ∪ (k nearest other new
+        # points): a small tree over the new points (the point itself first, at 0, dropped); neighbours beyond
+        # r (or missing) are +inf, so the scale clips to max_scale either way
+        k_used = min(k, n_all - 1)
+        d_new = np.asarray(cKDTree(pts, balanced_tree=False).query(pts, k=k + 1, distance_upper_bound=r,
+                                                                    workers=-1)[0]).reshape(n, -1)[:, 1:]
+        d = d_new if d_near is None else np.concatenate([d_near, d_new], axis=1)
+        d = np.sort(d, axis=1)[:, :k_used]
         with np.errstate(invalid="ignore", over="ignore"):
             scales = np.sqrt(np.mean(d ** 2, axis=1))
     scales = np.clip(scales, cfg.min_scale, cfg.max_scale)
