@@ -94,11 +94,12 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
     k = 3                                              # neighbours a scale averages
     d_near = None                                      # (n,3) distances to the 3 nearest existing means (≤ r)
     if n_near > 0 and pts.shape[0] > 0:
-        # one tree over the existing means serves both the ρ test (the nearest) and the scales (3 nearest)
-        d_near = np.asarray(cKDTree(near, balanced_tree=False).query(pts, k=k, distance_upper_bound=r,
-                                                                      workers=-1)[0]).reshape(-1, k)
-        keep = ~(d_near[:, 0] < cfg.min_distance)
-        pts, cols, d_near = pts[keep], cols[keep], d_near[keep]
+        # one tree over the existing means serves the ρ test (the nearest within ρ, every point) and the
+        # scales (the 3 nearest within r, only the points kept: most samples of a covered view fail ρ)
+        tree = cKDTree(near, balanced_tree=False)
+        keep = ~(tree.query(pts, k=1, distance_upper_bound=cfg.min_distance, workers=-1)[0] < cfg.min_distance)
+        pts, cols = pts[keep], cols[keep]
+        d_near = np.asarray(tree.query(pts, k=k, distance_upper_bound=r, workers=-1)[0]).reshape(-1, k)
     n = pts.shape[0]
     n_all = existing_means.shape[0] + n   # the submap's count, not only the near ones
     if n == 0:
