@@ -8,6 +8,8 @@ contributes to a pixel only if |u − mean_x| ≤ r and |v − mean_y| ≤ r (r 
 α = min(0.99, o·exp(−½ dᵀ Q d)); α < 1/255 is skipped; a Gaussian that would take the transmittance T below
 1e-4 is not composited and ends the pixel.
 Outputs: color = Σ T_i α_i c_i + T_final·background, depth = Σ T_i α_i z_i, alpha = 1 − T_final (= Σ T_i α_i).
+The arithmetic every kernel shares is here as ``wp.func``: ``gaussian_power``, the adjoint step of one
+(pixel, Gaussian) ``unblend_entry`` (per-pixel kernels) and its conic / mean gradients ``entry_grads`` (all).
 """
 from __future__ import annotations
 
@@ -29,6 +31,47 @@ def pixel_of(tid: int, tiles_x: int):
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
     return tile, tx * TILE + local % TILE, ty * TILE + local / TILE
+
+
+@wp.func
+def tile_box(tile: int, tiles_x: int, width: int, height: int):
+    """Pixel box [u0, u1] × [v0, v1] (inclusive, clipped to the image) of tile ``tile``."""
+    ty = tile / tiles_x
+    tx = tile - ty * tiles_x
+    u0 = tx * TILE
+    v0 = ty * TILE
+    return u0, v0, wp.min(u0 + TILE, width) - 1, wp.min(v0 + TILE, height) - 1
+
+
+@wp.func
+def gaussian_power(Q: wp.vec4, dx: float, dy: float):
+    """−½ dᵀ Q d of the offset d = (dx, dy) from the mean, conic Q = (A, B, C, opacity)."""
+    return -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+
+
+@wp.func
+def unblend_entry(c: wp.vec3, z: float, alpha: float, T: float, S_C: wp.vec3, S_D: float, gC: wp.vec3,
+                  gD: float, gA: float, Tf: float):
+    """One back-to-front step of a per-pixel adjoint: the Gaussian (colour c, depth z, α) in front of what
+    has been walked so far (S_C, S_D: colour and depth composited behind it, background included in S_C; T:
+    the transmittance behind it), output gradients gC, gD, gA and the final transmittance Tf. Returns T in
+    front of it, S_C and S_D with it included, its weight w = α·T and dL/dα."""
+    one_m = 1.0 - alpha
+    T = T / one_m
+    w = alpha * T
+    dL_dalpha = wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m
+    return T, S_C + w * c, S_D + w * z, w, dL_dalpha
+
+@wp.func
+def entry_grads(Q: wp.vec4, dx: float, dy: float, G: float, a0: float, dL_dalpha: float):
+    """The adjoint of α = min(ALPHA_MAX, o·G), G = exp(gaussian_power(Q, dx, dy)), for one (pixel, Gaussian)
+    with α = min(ALPHA_MAX, a0), a0 = o·G: dL/d(A, B, C, o) and dL/d(mean_x, mean_y) from dL/dα (zero where
+    α is clamped at ALPHA_MAX). The same arithmetic in every compositing adjoint."""
+    if a0 > ALPHA_MAX:
+        return wp.vec4(0.0), wp.vec2(0.0)
+    g_pow = a0 * dL_dalpha
+    return (wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy, G * dL_dalpha),
+            wp.vec2(g_pow * (Q[0] * dx + Q[1] * dy), g_pow * (Q[1] * dx + Q[2] * dy)))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -143,12 +186,7 @@ def composite_tiles_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=in
     """Thread t handles tile t·tile_stride + tile_offset (the CPU splits the tiles over a few host threads).
     A finished pixel (the next Gaussian would take T below T_MIN) keeps −T in T_final until the last pass."""
     tile = wp.tid() * tile_stride + tile_offset
-    ty = tile / tiles_x
-    tx = tile - ty * tiles_x
-    u0 = tx * TILE
-    v0 = ty * TILE
-    u1 = wp.min(u0 + TILE, width) - 1
-    v1 = wp.min(v0 + TILE, height) - 1
+    u0, v0, u1, v1 = tile_box(tile, tiles_x, width, height)
     start = ranges[tile, 0]
     end = ranges[tile, 1]
     for v in range(v0, v1 + 1):
@@ -234,12 +272,7 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
     t·tile_stride + tile_offset; host threads running different offsets need their own g_* arrays (CPU
     atomics are plain adds), summed afterwards by accumulate_clear_kernel."""
     tile = wp.tid() * tile_stride + tile_offset
-    ty = tile / tiles_x
-    tx = tile - ty * tiles_x
-    u0 = tx * TILE
-    v0 = ty * TILE
-    u1 = wp.min(u0 + TILE, width) - 1
-    v1 = wp.min(v0 + TILE, height) - 1
+    u0, v0, u1, v1 = tile_box(tile, tiles_x, width, height)
     start = ranges[tile, 0]
     stop = start
     for v in range(v0, v1 + 1):
@@ -299,15 +332,9 @@ def composite_tiles_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(
                 dL_dalpha = T * gdot - st[1] * inv
                 state[v, u] = wp.vec2(T, st[1] + w * gdot)
                 acc_c += w * wp.vec3(gi[0], gi[1], gi[2])
-                gmx = float(0.0)
-                gmy = float(0.0)
-                if a0 <= ALPHA_MAX:
-                    g_pow = alpha * dL_dalpha
-                    gmx = g_pow * (Q[0] * dx + Q[1] * dy)
-                    gmy = g_pow * (Q[1] * dx + Q[2] * dy)
-                    acc_co += wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
-                                      G * dL_dalpha)
-                acc_pix += wp.vec4(gmx, gmy, 0.0, w * gi[3])
+                d_co, d_mean = entry_grads(Q, dx, dy, G, a0, dL_dalpha)
+                acc_co += d_co
+                acc_pix += wp.vec4(d_mean[0], d_mean[1], 0.0, w * gi[3])
         wp.atomic_add(g_pix, g, acc_pix)
         wp.atomic_add(g_conic_o, g, acc_co)
         wp.atomic_add(g_color, g, acc_c)

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from lsw.kernels.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, pixel_of
+from lsw.kernels.composite import (ALPHA_MAX, ALPHA_MIN, T_MIN, entry_grads, gaussian_power, pixel_of,
+                                  unblend_entry)
 from lsw.kernels.deterministic import fixed_add, fixed_value
 from lsw.kernels.types import RASTER_MODULE
 from lsw.kernels.warp_lanes import (lane_id, warp_all, warp_any, warp_bcast4, warp_bcast_int, warp_max, warp_sum3,
@@ -65,7 +66,7 @@ def composite_staged_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=i
             dy = fv - P[1]
             if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
                 continue
-            power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+            power = gaussian_power(Q, dx, dy)
             if power > 0.0:
                 continue
             alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
@@ -147,7 +148,7 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
             g = warp_bcast_int(gl, k)
             dx = fu - P[0]
             dy = fv - P[1]
-            power = -0.5 * (Q[0] * dx * dx + Q[2] * dy * dy) - Q[1] * dx * dy
+            power = gaussian_power(Q, dx, dy)
             G = wp.exp(wp.min(power, 0.0))
             a0 = Q[3] * G
             alpha = wp.min(ALPHA_MAX, a0)
@@ -159,24 +160,10 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
             acc_pix = wp.vec3(0.0)
             acc_c = wp.vec3(0.0)
             if valid:
-                c = colors[g]
-                z = P[3]
-                one_m = 1.0 - alpha
-                T = T / one_m
-                w = alpha * T
-                dL_dalpha = (wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m)
-                S_C += w * c
-                S_D += w * z
+                T, S_C, S_D, w, dL_dalpha = unblend_entry(colors[g], P[3], alpha, T, S_C, S_D, gC, gD, gA, Tf)
                 acc_c = w * gC
-                gmx = float(0.0)
-                gmy = float(0.0)
-                if a0 <= ALPHA_MAX:
-                    g_pow = alpha * dL_dalpha
-                    gmx = g_pow * (Q[0] * dx + Q[1] * dy)
-                    gmy = g_pow * (Q[1] * dx + Q[2] * dy)
-                    acc_co = wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy,
-                                     G * dL_dalpha)
-                acc_pix = wp.vec3(gmx, gmy, w * gD)
+                acc_co, d_mean = entry_grads(Q, dx, dy, G, a0, dL_dalpha)
+                acc_pix = wp.vec3(d_mean[0], d_mean[1], w * gD)
             acc_co = warp_sum4(acc_co)
             acc_pix = warp_sum3(acc_pix)
             acc_c = warp_sum3(acc_c)
