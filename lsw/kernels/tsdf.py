@@ -17,6 +17,8 @@ Memory: 20 bytes per node (a 5 m × 5 m × 3 m room at 2 cm: 9.5 M nodes, 190 MB
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
@@ -50,6 +52,11 @@ def tsdf_observation(p: wp.vec3, depth: wp.array2d(dtype=float), R_cw: wp.mat33,
     return wp.vec3(wp.min(1.0, sdf / trunc), float(px), float(py))
 
 
+@wp.func
+def running_mean(mean: Any, w_old: float, obs: Any):
+    """(W·mean + obs) / (W + 1): a node's TSDF or colour after one more observation (dense and sparse)."""
+    return (w_old * mean + obs) / (w_old + 1.0)
+
 @wp.kernel
 def _integrate(tsdf: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
                color: wp.array3d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
@@ -61,15 +68,11 @@ def _integrate(tsdf: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
     o = tsdf_observation(p, depth, R_cw, t_cw, fx, fy, cx, cy, trunc, depth_max)
     if o[1] < 0.0:
         return
-    obs = o[0]
-    px = int(o[1])
-    py = int(o[2])
     w_old = weight[i, j, k]
-    w_new = w_old + 1.0
-    tsdf[i, j, k] = (w_old * tsdf[i, j, k] + obs) / w_new
+    tsdf[i, j, k] = running_mean(tsdf[i, j, k], w_old, o[0])
     if use_rgb != 0:
-        color[i, j, k] = (w_old * color[i, j, k] + rgb[py, px]) / w_new
-    weight[i, j, k] = w_new
+        color[i, j, k] = running_mean(color[i, j, k], w_old, rgb[int(o[2]), int(o[1])])
+    weight[i, j, k] = w_old + 1.0
 
 
 @wp.kernel

@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from lsw.geometry import check_rigid, invert_pose
-from lsw.kernels.tsdf import empty_mesh, extract_mesh_from_grid, tsdf_observation
+from lsw.kernels.tsdf import empty_mesh, extract_mesh_from_grid, running_mean, tsdf_observation
 
 wp.set_module_options({"enable_backward": False})
 
@@ -53,15 +53,11 @@ def _integrate_blocks(blocks: wp.array(dtype=wp.int32), coords: wp.array(dtype=w
     o = tsdf_observation(p, depth, R_cw, t_cw, fx, fy, cx, cy, trunc, depth_max)
     if o[1] < 0.0:
         return
-    obs = o[0]
-    px = int(o[1])
-    py = int(o[2])
     w_old = weight[b, local]
-    w_new = w_old + 1.0
-    tsdf[b, local] = (w_old * tsdf[b, local] + obs) / w_new
+    tsdf[b, local] = running_mean(tsdf[b, local], w_old, o[0])
     if use_rgb != 0:
-        color[b, local] = (w_old * color[b, local] + rgb[py, px]) / w_new
-    weight[b, local] = w_new
+        color[b, local] = running_mean(color[b, local], w_old, rgb[int(o[2]), int(o[1])])
+    weight[b, local] = w_old + 1.0
 
 
 @wp.kernel
