@@ -183,5 +183,28 @@ def test_overlap_ratio_known_overlap(rng):
     assert overlap_ratio(P, far, tau=0.1, method="reciprocal") == 0.0
     # deterministic for a fixed seed
     assert overlap_ratio(P, Q, 0.1, 1000, seed=3) == overlap_ratio(P, Q, 0.1, 1000, seed=3)
+
+
+def test_overlap_ratio_in_own_frames_with_cached_trees(rng):
+    """Sets given in their own frames (T_p, T_q) with prebuilt local trees give the ratio of the world-frame
+    sets; a tree that does not hold its set is refused."""
+    from scipy.spatial import cKDTree
+
+    from lsw.geometry import invert_pose, make_pose, so3_exp
+    P = _plane(0.0, 2.0, 0.0, 1.0, 0.0, 0.02) + rng.normal(0, 0.003, (5000, 3))
+    Q = _plane(1.0, 3.0, 0.0, 1.0, 0.0, 0.02) + rng.normal(0, 0.003, (5000, 3))
+    T_p = make_pose(so3_exp([0.3, -0.2, 1.1]), [2.0, -1.0, 0.5])
+    T_q = make_pose(so3_exp([-0.4, 0.9, 0.2]), [-3.0, 0.5, 1.5])
+    P_loc = P @ invert_pose(T_p)[:3, :3].T + invert_pose(T_p)[:3, 3]
+    Q_loc = Q @ invert_pose(T_q)[:3, :3].T + invert_pose(T_q)[:3, 3]
+    for method in ("coverage", "reciprocal"):
+        for max_points in (3000, 20000):
+            world = overlap_ratio(P, Q, 0.1, max_points, method=method, seed=2)
+            local = overlap_ratio(P_loc, Q_loc, 0.1, max_points, method=method, seed=2, T_p=T_p, T_q=T_q,
+                                  tree_p=cKDTree(P_loc), tree_q=cKDTree(Q_loc))
+            assert abs(local - world) <= 1.0 / min(max_points, len(P)), (method, max_points)
+    assert 0.45 < overlap_ratio(P_loc, Q_loc, 0.1, 3000, T_p=T_p, T_q=T_q) < 0.56
+    with pytest.raises(ValueError, match="tree_q holds"):
+        overlap_ratio(P_loc, Q_loc, 0.1, T_p=T_p, T_q=T_q, tree_q=cKDTree(P_loc[:10]))
     with pytest.raises(ValueError, match="method"):
         overlap_ratio(P, Q, 0.1, method="icp")

@@ -96,13 +96,6 @@ class LoopClosureReport:
 
 # ------------------------------------------------------------------------------- corrections
 
-def world_means(submap) -> np.ndarray:
-    """(N,3) float64 Gaussian means of a submap in the corrected world frame."""
-    m = np.asarray(submap.host_gaussians()["means"], np.float64).reshape(-1, 3)
-    T = np.asarray(submap.T_correction, np.float64)
-    return m @ T[:3, :3].T + T[:3, 3]
-
-
 def apply_correction(submap, T: np.ndarray) -> None:
     """Bake the rigid world-frame transform ``T`` (4,4) into a submap's geometry, in place:
     keyframe poses ``c2w ← T·c2w`` (and ``first_c2w``), Gaussian means ``R μ + t``, quaternions
@@ -266,11 +259,17 @@ class LoopCloser:
         vis = self.recognizer.candidates(q, others, c.self_similarity_percentile, c.min_interval,
                                          c.cross_statistic)
         out = []
-        Pw = world_means(self.submaps[self._node[q]])
+        sub_q = self.submaps[self._node[q]]
         for j, s_cross, thr in vis:
             cand = LoopCandidate(q, j, s_cross, thr)
-            cand.overlap = overlap_ratio(Pw, world_means(self.submaps[self._node[j]]), c.overlap_tau,
-                                         c.overlap_max_points, c.overlap_method, c.seed)
+            sub_j = self.submaps[self._node[j]]
+            # local means, their corrections and the submaps' cached local trees (no tree over a whole submap
+            # per candidate; the query's tree is the one its next odometry edge uses)
+            trees = {"tree_p": sub_q.centre_tree(), "tree_q": sub_j.centre_tree()} if c.overlap_method == "coverage" \
+                else {}
+            cand.overlap = overlap_ratio(sub_q.host_gaussians()["means"], sub_j.host_gaussians()["means"],
+                                         c.overlap_tau, c.overlap_max_points, c.overlap_method, c.seed,
+                                         T_p=sub_q.T_correction, T_q=sub_j.T_correction, **trees)
             cand.accepted = cand.overlap > c.overlap_min
             if not cand.accepted:
                 cand.message = f"overlap {cand.overlap:.3f} <= {c.overlap_min}"

@@ -24,7 +24,8 @@ Loop candidates (paper §3.3, supplementary "Loop Detection"):
     ``"percentile"``: the p-th percentile of the K_i×K_j cross matrix (the paper's literal wording);
   - candidate when s_cross > min(s_self(i), s_self(j)) over the defined self similarities (if neither
     submap has one, the median of all defined self similarities seen so far) and |i − j| ≥ interval_min.
-Overlap ratio of the Gaussian means (current world poses), see :func:`overlap_ratio`.
+Overlap ratio of the Gaussian means (current world poses), see :func:`overlap_ratio` (it can use the submaps'
+cached local-frame KD-trees).
 """
 from __future__ import annotations
 
@@ -330,10 +331,25 @@ def _subsample(points: np.ndarray, n: int, rng) -> np.ndarray:
     return points[rng.choice(len(points), size=n, replace=False)]
 
 
+def _to_frame(T, points: np.ndarray) -> np.ndarray:
+    """``points`` (N,3) under the 4×4 transform ``T`` (None: unchanged)."""
+    if T is None:
+        return points
+    T = np.asarray(T, np.float64)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
 def overlap_ratio(points_p: np.ndarray, points_q: np.ndarray, tau: float, max_points: int = 4000,
-                  method: str = "coverage", seed: int = 0) -> float:
-    """Geometric overlap of two point sets (N,3), (M,3) in one frame (Gaussian means under the current
-    world poses), in [0, 1].
+                  method: str = "coverage", seed: int = 0, *, T_p=None, T_q=None, tree_p=None,
+                  tree_q=None) -> float:
+    """Geometric overlap of two point sets (N,3), (M,3) (Gaussian means under the current world poses),
+    in [0, 1].
+
+    The sets may be given in their own frames: ``T_p`` / ``T_q`` (4×4, None = identity) map them into the
+    common (world) frame, and ``tree_p`` / ``tree_q`` are optional scipy cKDTrees over ``points_p`` /
+    ``points_q`` in those own frames (e.g. ``Submap.centre_tree()``, cached for a finished submap), so no
+    tree over a full set is built here; the samples of one set are moved into the other's frame instead
+    (distances are frame independent: the same ratio up to float rounding at exactly ``tau``).
 
     ``"coverage"`` (default): up to ``max_points`` seeded samples of each set are matched to the
     nearest point of the other (full) set; ratio = min(fraction of P samples within ``tau`` of Q,
@@ -352,17 +368,28 @@ def overlap_ratio(points_p: np.ndarray, points_q: np.ndarray, tau: float, max_po
         return 0.0
     if not (tau > 0):
         raise ValueError(f"overlap_ratio: tau must be > 0, got {tau}")
+    if method not in ("coverage", "reciprocal"):
+        raise ValueError(f"overlap_ratio: method must be 'coverage' or 'reciprocal', got {method!r}")
+    for name, tree, pts in (("tree_p", tree_p, P), ("tree_q", tree_q, Q)):
+        if tree is not None and tree.n != len(pts):
+            raise ValueError(f"overlap_ratio: {name} holds {tree.n} points, the set has {len(pts)}")
     rng = np.random.default_rng(seed)
     Ps, Qs = _subsample(P, max_points, rng), _subsample(Q, max_points, rng)
+    eye = np.eye(4)
+    T_p = eye if T_p is None else np.asarray(T_p, np.float64)
+    T_q = eye if T_q is None else np.asarray(T_q, np.float64)
+    same = np.array_equal(T_p, T_q)
     if method == "coverage":
-        dp, _ = cKDTree(Q).query(Ps, k=1, distance_upper_bound=tau)
-        dq, _ = cKDTree(P).query(Qs, k=1, distance_upper_bound=tau)
+        # P samples in Q's frame against all of Q, and Q samples in P's frame against all of P
+        p_in_q = Ps if same else _to_frame(np.linalg.inv(T_q) @ T_p, Ps)
+        q_in_p = Qs if same else _to_frame(np.linalg.inv(T_p) @ T_q, Qs)
+        dp, _ = (tree_q if tree_q is not None else cKDTree(Q)).query(p_in_q, k=1, distance_upper_bound=tau)
+        dq, _ = (tree_p if tree_p is not None else cKDTree(P)).query(q_in_p, k=1, distance_upper_bound=tau)
         return float(min(np.mean(dp < tau), np.mean(dq < tau)))
-    if method == "reciprocal":
-        dp, ip = cKDTree(Qs).query(Ps, k=1)
-        _, iq = cKDTree(Ps).query(Qs, k=1)
-        mutual = iq[ip] == np.arange(len(Ps))
-        if not mutual.any():
-            return 0.0
-        return float(np.mean(dp[mutual] < tau))
-    raise ValueError(f"overlap_ratio: method must be 'coverage' or 'reciprocal', got {method!r}")
+    Ps, Qs = _to_frame(T_p, Ps), _to_frame(T_q, Qs)      # reciprocal: the subsamples, in the common frame
+    dp, ip = cKDTree(Qs).query(Ps, k=1)
+    _, iq = cKDTree(Ps).query(Qs, k=1)
+    mutual = iq[ip] == np.arange(len(Ps))
+    if not mutual.any():
+        return 0.0
+    return float(np.mean(dp[mutual] < tau))
