@@ -97,29 +97,33 @@ def orb_descriptors(rgb: np.ndarray, n_features: int = 500, image_width: int = 3
     return np.ascontiguousarray(desc, dtype=np.uint8)
 
 
-def _hamming(bits: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """(n,256) and (k,256) 0/1 float32 → (n,k) Hamming distances."""
-    return bits.sum(1)[:, None] + centers.sum(1)[None, :] - 2.0 * (bits @ centers.T)
+def _nearest_word(bits: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """(n,256) and (k,256) 0/1 float32 → (n,) index of the centre at the smallest Hamming distance
+    |b|₁ + |c|₁ − 2 b·c (the first on ties). |b|₁ is the same for every centre of a row, so it is left out:
+    the values are integers (exact in float32), the argmin the same."""
+    return np.argmin(centers.sum(1)[None, :] - 2.0 * (bits @ centers.T), axis=1)
 
 
 def build_vocabulary(desc: np.ndarray, k: int, iterations: int = 8, seed: int = 0) -> np.ndarray:
     """Hamming k-majority clustering of binary descriptors (n,32) uint8 → (k',256) float32 0/1 centres
     (k' = min(k, n)). Empty clusters are re-seeded from random descriptors."""
     rng = np.random.default_rng(seed)
-    bits = np.unpackbits(np.asarray(desc, np.uint8), axis=1).astype(np.float32)
+    packed = np.asarray(desc, np.uint8)
+    bits = np.unpackbits(packed, axis=1).astype(np.float32)
     n = bits.shape[0]
     if n == 0:
         return np.zeros((0, _BITS), np.float32)
     k = min(int(k), n)
     centers = bits[rng.choice(n, size=k, replace=False)].copy()
     for _ in range(int(iterations)):
-        assign = np.argmin(_hamming(bits, centers), axis=1)
+        assign = _nearest_word(bits, centers)
         counts = np.bincount(assign, minlength=k).astype(np.float32)
         order = np.argsort(assign, kind="stable")
         present = np.flatnonzero(counts)
         sums = np.zeros((k, _BITS), np.float32)
         starts = np.concatenate([[0], np.cumsum(counts[present])[:-1]]).astype(np.int64)
-        sums[present] = np.add.reduceat(bits[order], starts, axis=0)
+        # per-cluster bit counts: the packed descriptors sorted by cluster, unpacked, summed per run (exact)
+        sums[present] = np.add.reduceat(np.unpackbits(packed[order], axis=1), starts, axis=0, dtype=np.int32)
         empty = counts == 0
         centers = (sums >= 0.5 * np.maximum(counts, 1)[:, None]).astype(np.float32)
         if empty.any():
@@ -133,7 +137,7 @@ def word_histogram(desc: np.ndarray, vocabulary: np.ndarray, size: int) -> np.nd
     if len(desc) == 0 or len(vocabulary) == 0:
         return h
     bits = np.unpackbits(np.asarray(desc, np.uint8), axis=1).astype(np.float32)
-    words = np.argmin(_hamming(bits, vocabulary), axis=1)
+    words = _nearest_word(bits, vocabulary)
     return np.bincount(words, minlength=size)[:size].astype(np.float32)
 
 
