@@ -172,11 +172,12 @@ class PlaceRecognizer:
         """Describe one keyframe (rgb (H,W,3) float32 in [0,1] or uint8) of submap ``submap_id``."""
         key = (int(submap_id), int(kf_index))
         c = self.cfg
+        gray = _to_gray_u8(rgb)   # once for both descriptors (grey uint8 input passes through unchanged)
         if self._bow_weight() > 0:
-            orb = orb_descriptors(rgb, c.orb_features, c.orb_image_width)
+            orb = orb_descriptors(gray, c.orb_features, c.orb_image_width)
         else:
             orb = np.zeros((0, 32), np.uint8)
-        thumb = thumbnail_descriptor(rgb, c.thumb_width, c.thumb_height)
+        thumb = thumbnail_descriptor(gray, c.thumb_width, c.thumb_height)
         self._by_submap.setdefault(key[0], []).append(len(self._keys))
         self._keys.append(key)
         self._orb.append(orb)
