@@ -158,3 +158,17 @@ def test_cull_points_to_views():
     flip = make_pose(so3_exp([0.0, np.pi, 0.0]), [0.0, 0.0, 0.0])
     seen = cull_points_to_views(pts, [(np.eye(4), depth), (flip, depth)], intr)
     np.testing.assert_array_equal(seen, [True, False, True, False])
+
+
+def test_plot_preload_runs_once_in_the_background():
+    """``lsw run`` imports the report's matplotlib in one daemon thread while the frames run."""
+    import sys
+
+    from lsw.eval import plots
+    plots.preload()
+    first = plots._preload
+    plots.preload()
+    assert plots._preload is first and first.daemon and first.name == "lsw-preload-plots"
+    first.join(timeout=120)
+    assert not first.is_alive() and "matplotlib.pyplot" in sys.modules
+    assert plots.plot_ate_over_time(np.arange(5.0), np.full(5, 0.01))[:8] == b"\x89PNG\r\n\x1a\n"

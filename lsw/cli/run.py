@@ -148,6 +148,9 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     for obs in observers:
         slam.add_observer(obs)
     gts = where.setdefault("gts", [])
+    if out is not None and cfg.run.plot:   # the report's matplotlib, imported while the frames run
+        from lsw.eval.plots import preload
+        preload()
     ckpt = RunCheckpointer(out, checkpoint_every or 0, run_info) if out is not None else None
     bar = None
     if progress:

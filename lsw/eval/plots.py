@@ -16,6 +16,28 @@ def _plt():
     return plt
 
 
+_preload = None
+
+
+def preload() -> None:
+    """Import matplotlib (Agg) in a background daemon thread, once, so the report written at the end of a run
+    does not wait for the import (~0.5–1 s); a later ``_plt()`` waits for it through the import lock. A
+    failure there is left to the report, which imports again and reports it."""
+    global _preload
+    if _preload is not None:
+        return
+    import threading
+
+    def work():
+        try:
+            _plt()
+        except Exception:  # noqa: BLE001 — the report's own import says what is wrong
+            pass
+
+    _preload = threading.Thread(target=work, name="lsw-preload-plots", daemon=True)
+    _preload.start()
+
+
 def _png(fig) -> bytes:
     plt = _plt()
     buf = io.BytesIO()
