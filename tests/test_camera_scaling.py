@@ -81,6 +81,11 @@ def test_downsampled_keyframe_same_image_on_every_path(device):
     rows = evaluate_keyframes(slam)
     assert [(r["keyframe"], r["submap"]) for r in rows] == [(7, 0)]
     assert rows[0]["psnr"] == psnr(ref.astype(np.float32), sm.keyframe_color(0))    # the same render
+    if min(h, w) >= 11:   # SSIM on the device: the SciPy (scikit-image) definition to float32 precision
+        from lsw.eval.metrics import ssim
+        assert abs(rows[0]["ssim"] - ssim(ref.astype(np.float32), sm.keyframe_color(0))) <= 2e-5
+    else:
+        assert np.isnan(rows[0]["ssim"])
 
 
 def _centroid(alpha):

@@ -315,6 +315,23 @@ def _ssim_pair(rng):
     return pred, target
 
 
+def test_ssim_value_with_border_is_scikit_image_ssim(rng, device):
+    """border=5: every window inside the image, the mean without a 5-pixel border: the host metric
+    (lsw.eval.metrics.ssim, float64 SciPy, scikit-image's definition) to float32 precision."""
+    from lsw.eval.metrics import ssim as host_ssim
+    from lsw.kernels.ssim import SKIMAGE_BORDER
+    pred, target = _ssim_pair(rng)
+    pred = np.clip(pred, 0, 1).astype(np.float32)
+    target = np.clip(target, 0, 1).astype(np.float32)
+    for a, b in [(pred, target), (target, target), (rng.random((11, 11, 3)), rng.random((11, 11, 3))),
+                 (rng.random((23, 17, 3)), rng.random((23, 17, 3)))]:
+        a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+        dev = ssim_value(_vec3(a, device), _vec3(b, device), border=SKIMAGE_BORDER)
+        assert abs(dev - host_ssim(a, b)) <= 2e-5, (a.shape, dev, host_ssim(a, b))
+    with pytest.raises(ValueError, match="leaves no pixel"):
+        ssim_value(_vec3(pred[:10, :20], device), _vec3(target[:10, :20], device), border=5)
+
+
 def test_ssim_value_matches_reference(rng, device):
     pred, target = _ssim_pair(rng)
     p32, t32 = pred.astype(np.float32).astype(np.float64), target.astype(np.float32).astype(np.float64)

@@ -35,23 +35,21 @@ def render_keyframe(gaussians, intrinsics, submap, k: int):
 def evaluate_keyframes(slam) -> list[dict]:
     """Render every stored keyframe of ``slam`` (an lsw.slam.system.SLAM: ``submaps``, ``intrinsics``,
     ``device``) from its submap; per keyframe: keyframe (frame index), submap (id), psnr, ssim, depth_l1
-    (m: the accumulated render depth Σ T_i α_i z_i against the stored input depth over valid pixels;
-    lsw.eval.metrics). Uses the images stored with the submap (finished submaps may hold downsampled
-    copies)."""
+    (m: the accumulated render depth Σ T_i α_i z_i against the stored input depth over valid pixels), the
+    scores of every lsw evaluation (lsw.eval.views.image_scores: SSIM scikit-image's, on the device). Uses the
+    images stored with the submap (finished submaps may hold downsampled copies)."""
     import os
     from concurrent.futures import ThreadPoolExecutor
 
-    from lsw.eval import metrics
+    from lsw.eval.views import host_scores, render_ssim
     from lsw.kernels import Gaussians
 
-    def scores(kf, sm_id, col, dep, rgb, depth):
-        h, w = rgb.shape[:2]
-        return {"keyframe": int(kf), "submap": sm_id, "psnr": metrics.psnr(col, rgb),
-                "ssim": metrics.ssim(col, rgb) if min(h, w) >= 11 else float("nan"),
-                "depth_l1": metrics.depth_l1(dep, depth) if (depth > 0).any() else float("nan")}
+    def scores(kf, sm_id, col, dep, rgb, depth, ssim):
+        h = host_scores(col, dep, rgb, depth)
+        return {"keyframe": int(kf), "submap": sm_id, "psnr": h["psnr"], "ssim": ssim, "depth_l1": h["depth_l1"]}
 
-    # renders on this thread (one device queue), the host metrics (SciPy's filters release the GIL) in a
-    # small pool beside it: same values, in keyframe order
+    # renders and SSIM (lsw.eval.views.render_ssim) on this thread (one device queue), PSNR and depth L1 in
+    # a small pool beside it: same values, in keyframe order
     futures = []
     with ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="lsw-kf") as pool:
         for sm in slam.submaps:
@@ -64,5 +62,6 @@ def evaluate_keyframes(slam) -> list[dict]:
                 rgb = sm.keyframe_color(k)
                 out = render_keyframe(g, slam.intrinsics, sm, k)
                 col = np.clip(out.color.numpy(), 0, 1).astype(np.float32)
-                futures.append(pool.submit(scores, kf, sm.id, col, out.depth.numpy(), rgb, depth))
+                ssim = render_ssim(col, rgb, slam.device)
+                futures.append(pool.submit(scores, kf, sm.id, col, out.depth.numpy(), rgb, depth, ssim))
         return [f.result() for f in futures]

@@ -82,15 +82,6 @@ def intrinsics_from_metrics(metrics: dict):
         raise ValueError(f"metrics.json: bad \"intrinsics\" entry {d!r} ({exc})") from None
 
 
-def _image_metrics(color, depth_acc, rgb, depth) -> dict:
-    from lsw.eval.metrics import psnr, ssim
-    color = np.clip(color, 0.0, 1.0)
-    valid = depth > 0
-    return {"psnr": psnr(color, rgb),
-            "ssim": ssim(color, rgb) if min(rgb.shape[:2]) >= 11 else float("nan"),
-            "depth_l1": float(np.mean(np.abs(depth_acc[valid] - depth[valid]))) if valid.any() else float("nan")}
-
-
 def _render_acc(g, intr, c2w):
     from lsw.geometry import invert_pose
     from lsw.kernels import Camera
@@ -168,6 +159,7 @@ def _trajectory(ev, ds, ts, est, staged_dir):
 
 def _render_submaps(ev, submaps, kf_table, images, intr, est, device):
     from lsw.eval import global_map as gm
+    from lsw.eval.views import image_scores
     rows = []
     by_id = dict(submaps)
     for sid in sorted({s for _, s in kf_table if s is not None}):
@@ -177,7 +169,8 @@ def _render_submaps(ev, submaps, kf_table, images, intr, est, device):
         for row, s in kf_table:
             if s == sid and row in images:
                 rgb, depth = images[row]
-                rows.append({"row": row, "submap": sid, **_image_metrics(*_render_acc(g, intr, est[row]), rgb, depth)})
+                rows.append({"row": row, "submap": sid, **image_scores(*_render_acc(g, intr, est[row]), rgb, depth,
+                                                                        device)})
     if rows:
         ev["render_submaps"] = {"n": len(rows), **{k: float(np.nanmean([r[k] for r in rows]))
                                                    for k in ("psnr", "ssim", "depth_l1")}, "per_keyframe": rows}

@@ -6,9 +6,12 @@ the rendering metrics of a Gaussian map on every view.
   says whether the frame is readable (an unreadable frame is logged once and treated as absent).
 - :class:`PosedViews`: a lazy sequence of (rgb, depth, c2w) for lsw.eval.refine.refine_map, optionally
   box-downscaled by an integer factor (the refinement resolution option).
+- :func:`image_scores` / :func:`render_ssim`: the image metrics of one render, shared by every evaluation of
+  lsw (this module, the run's keyframe metrics lsw.eval.keyframes, ``lsw eval``'s submap renders).
 - :func:`render_metrics`: every view rendered from one map: PSNR (dB, over all pixels and channels of
-  the clipped render), SSIM (the 3DGS ``ssim()`` formula on the device: 11×11 Gaussian window σ 1.5,
-  zero-padded, mean over the whole image; lsw.kernels.ssim.ssim_value), MS-SSIM (pytorch_msssim's,
+  the clipped render), SSIM (scikit-image's definition, lsw.eval.metrics.ssim: 11×11 Gaussian window
+  σ 1.5, mean without a 5-pixel border; computed on the device by lsw.kernels.ssim.ssim_value with
+  ``border=5``, equal to the SciPy reference to float32 precision), MS-SSIM (pytorch_msssim's,
   which LoopSplat's evaluator reports as "SSIM"; lsw.eval.metrics.ms_ssim, on the host in a thread pool,
   images larger than 160×160 only), LPIPS (AlexNet v0.1,
   lsw.eval.lpips, batched on the device) and depth L1 (m, accumulated render depth Σ T α z against
@@ -38,6 +41,38 @@ def preprocess(frame, cfg):
         depth[depth > cfg.run.max_depth] = 0.0
     return np.ascontiguousarray(rgb), depth
 
+
+def render_ssim(color: np.ndarray, rgb: np.ndarray, device) -> float:
+    """SSIM of a clipped render ``color`` against ``rgb`` ((H,W,3) float32 in [0,1]) — scikit-image's definition
+    (lsw.eval.metrics.ssim), computed on the Warp ``device`` (lsw.kernels.ssim.ssim_value, border 5); NaN
+    for an image smaller than the 11×11 window."""
+    import warp as wp
+
+    from lsw.kernels.ssim import SKIMAGE_BORDER, ssim_value
+    h, w = rgb.shape[:2]
+    if min(h, w) < 2 * SKIMAGE_BORDER + 1:
+        return float("nan")
+    dev = wp.get_device(device)
+    return ssim_value(wp.array(np.ascontiguousarray(color, np.float32), dtype=wp.vec3, device=dev),
+                      wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=dev),
+                      border=SKIMAGE_BORDER)
+
+
+def host_scores(color: np.ndarray, depth_acc: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> dict:
+    """psnr (dB, every pixel and channel of the clipped render ``color``) and depth_l1 (m: the accumulated
+    render depth ``depth_acc`` against ``depth`` over its valid pixels, NaN without any): NumPy only, so it can
+    run in a thread beside device work."""
+    from lsw.eval.metrics import psnr
+    valid = depth > 0
+    return {"psnr": psnr(color, rgb),
+            "depth_l1": float(np.mean(np.abs(depth_acc[valid] - depth[valid]))) if valid.any() else float("nan")}
+
+
+def image_scores(color: np.ndarray, depth_acc: np.ndarray, rgb: np.ndarray, depth: np.ndarray, device) -> dict:
+    """psnr, ssim, depth_l1 of one render (``color`` (H,W,3), clipped to [0,1] here; ``depth_acc`` (H,W) m)
+    against the input (``rgb``, ``depth``): ``host_scores`` plus ``render_ssim`` on ``device``."""
+    color = np.clip(color, 0.0, 1.0).astype(np.float32)
+    return {**host_scores(color, depth_acc, rgb, depth), "ssim": render_ssim(color, rgb, device)}
 
 class FrameImages:
     """Frame images re-read from the dataset on demand (see module doc). ``assoc``: {row: dataset
@@ -133,9 +168,8 @@ def render_metrics(gaussians, intrinsics, views, device="cpu", lpips: bool = Tru
     from concurrent.futures import ThreadPoolExecutor
 
     from lsw.eval.global_map import camera_for_image
-    from lsw.eval.metrics import ms_ssim, psnr
+    from lsw.eval.metrics import ms_ssim
     from lsw.kernels.rasterize import Renderer
-    from lsw.kernels.ssim import ssim_value
     dev = wp.get_device(device)
     model = _lpips_model(dev, lpips)
     renderer = Renderer(dev)
@@ -178,11 +212,7 @@ def render_metrics(gaussians, intrinsics, views, device="cpu", lpips: bool = Tru
             out = renderer(gaussians, camera_for_image(intrinsics, w, h, c2w))
             color = np.clip(out.color.numpy(), 0.0, 1.0)
             dacc = out.depth.numpy()
-            valid = depth > 0
-            r = {"row": int(row), "psnr": psnr(color, rgb),
-                 "ssim": ssim_value(wp.array(color, dtype=wp.vec3, device=dev),
-                                    wp.array(np.ascontiguousarray(rgb, np.float32), dtype=wp.vec3, device=dev)),
-                 "depth_l1": float(np.mean(np.abs(dacc[valid] - depth[valid]))) if valid.any() else float("nan")}
+            r = {"row": int(row), **image_scores(color, dacc, rgb, depth, dev)}
             rows.append(r)
             if min(h, w) > 160:
                 host_jobs.append(pool.submit(ms_ssim_job, r, color, rgb))

@@ -299,12 +299,36 @@ def ssim_loss(pred, target, out, scale: float = 1.0, mask=None):
         active_tape().record_func(backward=backward, arrays=[pred, out])
 
 
-def ssim_value(pred, target) -> float:
-    """Mean SSIM of two (H, W) ``wp.vec3`` images (same formula as ``ssim_loss``); not recorded."""
+SKIMAGE_BORDER = _R   # ssim_value(border=5): scikit-image's mean (lsw.eval.metrics.ssim), the window inside the image
+
+
+def _interior_mask(device, h: int, w: int, border: int):
+    key = (str(device), h, w, "interior", border)
+    if key not in _SCRATCH:
+        m = np.zeros((h, w), np.float32)
+        m[border:h - border, border:w - border] = 1.0
+        _SCRATCH[key] = wp.array(m, dtype=float, device=device)
+    return _SCRATCH[key]
+
+
+def ssim_value(pred, target, border: int = 0) -> float:
+    """Mean SSIM of two (H, W) ``wp.vec3`` images (the formula of ``ssim_loss``); not recorded.
+
+    ``border`` 0: over every pixel (the zero-padded 3DGS ``ssim()``). ``border`` b > 0: over the pixels at
+    least b from every edge; with ``SKIMAGE_BORDER`` (5, the window radius) every window lies inside the
+    image, so padding plays no part and the value is scikit-image's / ``lsw.eval.metrics.ssim``'s
+    (Gaussian σ 1.5, population covariances, mean without a 5-pixel border) to float32 precision."""
     _check(pred, target, None)
     dev = pred.device
     h, w = pred.shape
+    border = int(border)
+    if border < 0 or h <= 2 * border or w <= 2 * border:
+        raise ValueError(f"ssim_value: border {border} leaves no pixel of a {w}x{h} image")
     sc = _scratch(dev, h, w)
     sc.value.zero_()
-    _forward(pred, target, None, 1.0 / (3.0 * h * w), sc.value, sc, _window(dev))
+    if border == 0:
+        _forward(pred, target, None, 1.0 / (3.0 * h * w), sc.value, sc, _window(dev))
+    else:
+        n = (h - 2 * border) * (w - 2 * border)
+        _forward(pred, target, _interior_mask(dev, h, w, border), 1.0 / (3.0 * n), sc.value, sc, _window(dev))
     return 1.0 - float(sc.value.numpy()[0])
