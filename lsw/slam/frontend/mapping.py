@@ -95,8 +95,9 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
     d_near = None                                      # (n,3) distances to the 3 nearest existing means (≤ r)
     if n_near > 0 and pts.shape[0] > 0:
         # one tree over the existing means serves the ρ test (the nearest within ρ, every point) and the
-        # scales (the 3 nearest within r, only the points kept: most samples of a covered view fail ρ)
-        tree = cKDTree(near, balanced_tree=False)
+        # scales (the 3 nearest within r, only the points kept: most samples of a covered view fail ρ);
+        # unbalanced, uncompacted trees build and query faster here and find the same neighbours
+        tree = cKDTree(near, balanced_tree=False, compact_nodes=False)
         keep = ~(tree.query(pts, k=1, distance_upper_bound=cfg.min_distance, workers=-1)[0] < cfg.min_distance)
         pts, cols = pts[keep], cols[keep]
         d_near = np.asarray(tree.query(pts, k=k, distance_upper_bound=r, workers=-1)[0]).reshape(-1, k)
@@ -111,8 +112,8 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
         # points): a small tree over the new points (the point itself first, at 0, dropped); neighbours beyond
         # r (or missing) are +inf, so the scale clips to max_scale either way
         k_used = min(k, n_all - 1)
-        d_new = np.asarray(cKDTree(pts, balanced_tree=False).query(pts, k=k + 1, distance_upper_bound=r,
-                                                                    workers=-1)[0]).reshape(n, -1)[:, 1:]
+        tree_new = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+        d_new = np.asarray(tree_new.query(pts, k=k + 1, distance_upper_bound=r, workers=-1)[0]).reshape(n, -1)[:, 1:]
         d = d_new if d_near is None else np.concatenate([d_near, d_new], axis=1)
         d = np.sort(d, axis=1)[:, :k_used]
         with np.errstate(invalid="ignore", over="ignore"):
