@@ -84,7 +84,8 @@ class Submap:
         cached = self.__dict__.get("_centre_tree")
         if self.finished and cached is not None and cached[0] is means:   # the cache holds the array itself
             return cached[1]
-        tree = cKDTree(np.asarray(means, dtype=np.float64).reshape(-1, 3))
+        # unbalanced, uncompacted: faster to build and to query on surface samples, the same neighbours
+        tree = cKDTree(np.asarray(means, dtype=np.float64).reshape(-1, 3), balanced_tree=False, compact_nodes=False)
         if self.finished:
             self.__dict__["_centre_tree"] = (means, tree)
         return tree
