@@ -154,3 +154,32 @@ def test_is_keyframe_every_and_motion():
     assert is_keyframe(10, near, last, 10, motion)                                  # keyframe_every frames
     assert is_keyframe(5, np.full((4, 4), np.nan), last, 5, motion)                 # lost: map it
     assert not is_keyframe(3, last, last, 3, motion)
+
+
+def test_gaussians_append_and_take_on_the_device(device, rng):
+    """The mapper's expansion and pruning move rows on the device: append_numpy keeps the old rows bit for bit
+    and appends the new ones as from_numpy would; take gathers rows in the given order; bad input is refused."""
+    from lsw.kernels import Gaussians
+
+    def host(n):
+        return {"means": rng.normal(size=(n, 3)), "log_scales": rng.normal(size=(n, 3)), "quats": rng.normal(size=(n, 4)),
+                "opacity_logits": rng.normal(size=n), "colors": rng.random((n, 3))}
+
+    a, b = host(7), host(5)
+    g = Gaussians.from_numpy(**a, device=device)
+    both = g.append_numpy(b, requires_grad=True)
+    ref = Gaussians.from_numpy(**{k: np.concatenate([a[k], b[k]]) for k in a}, device=device).numpy()
+    got = both.numpy()
+    assert len(both) == 12 and all(np.array_equal(got[k], ref[k]) for k in ref)
+    assert both.means.grad is not None and not np.any(both.means.grad.numpy())
+    assert len(g.append_numpy(host(0))) == 7 and len(Gaussians.from_numpy(**host(0), device=device).append_numpy(b)) == 5
+    rows = np.array([11, 0, 3, 3])
+    took = both.take(rows, requires_grad=True).numpy()
+    assert all(np.array_equal(took[k], ref[k][rows]) for k in ref)
+    assert len(both.take(np.zeros(0, int))) == 0
+    with pytest.raises(ValueError, match="row indices"):
+        both.take(np.array([12]))
+    bad = host(2)
+    bad["colors"][1, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        g.append_numpy(bad)

@@ -23,6 +23,20 @@ _PARAM_DTYPES = {"means": wp.vec3, "log_scales": wp.vec3, "quats": wp.vec4, "opa
                  "colors": wp.vec3}
 
 
+@wp.kernel(enable_backward=False)
+def _take_kernel(idx: wp.array(dtype=wp.int32), means: wp.array(dtype=wp.vec3), log_scales: wp.array(dtype=wp.vec3),
+                 quats: wp.array(dtype=wp.vec4), opacity_logits: wp.array(dtype=wp.float32),
+                 colors: wp.array(dtype=wp.vec3), o_means: wp.array(dtype=wp.vec3),
+                 o_log_scales: wp.array(dtype=wp.vec3), o_quats: wp.array(dtype=wp.vec4),
+                 o_opacity_logits: wp.array(dtype=wp.float32), o_colors: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    j = idx[i]
+    o_means[i] = means[j]
+    o_log_scales[i] = log_scales[j]
+    o_quats[i] = quats[j]
+    o_opacity_logits[i] = opacity_logits[j]
+    o_colors[i] = colors[j]
+
 class Gaussians:
     """N 3D Gaussians as Warp arrays on one device.
 
@@ -100,6 +114,37 @@ class Gaussians:
     def numpy(self) -> dict:
         """Host copies: dict with keys means (N,3), log_scales (N,3), quats (N,4), opacity_logits (N,), colors (N,3)."""
         return {name: getattr(self, name).numpy().copy() for name in PARAM_NAMES}
+
+    def append_numpy(self, new: dict, requires_grad: bool = False) -> "Gaussians":
+        """New Gaussians on this device: these rows (copied on the device) followed by the host rows ``new``
+        (a dict with the ``from_numpy`` keys, checked as there); nothing of this map goes through the host."""
+        add = Gaussians.from_numpy(**{k: new[k] for k in PARAM_NAMES}, device=self.device)
+        n_old, n_new = len(self), len(add)
+        out = {}
+        for name in PARAM_NAMES:
+            dst = wp.empty(n_old + n_new, dtype=_PARAM_DTYPES[name], device=self.device, requires_grad=requires_grad)
+            if n_old:
+                wp.copy(dst, getattr(self, name), count=n_old)
+            if n_new:
+                wp.copy(dst, getattr(add, name), dest_offset=n_old, count=n_new)
+            out[name] = dst
+        return Gaussians(**out)
+
+    def take(self, rows: np.ndarray, requires_grad: bool = False) -> "Gaussians":
+        """New Gaussians on this device: the rows ``rows`` (int indices into this map, in that order), gathered
+        on the device."""
+        rows = np.ascontiguousarray(rows, dtype=np.int32).reshape(-1)
+        n = len(self)
+        if rows.size and (rows.min() < 0 or rows.max() >= n):
+            raise ValueError(f"Gaussians.take: row indices must lie in [0, {n}), got {rows.min()}..{rows.max()}")
+        idx = wp.array(rows, dtype=wp.int32, device=self.device)
+        out = {}
+        for name in PARAM_NAMES:
+            out[name] = wp.empty(rows.size, dtype=_PARAM_DTYPES[name], device=self.device, requires_grad=requires_grad)
+        if rows.size:
+            wp.launch(_take_kernel, dim=rows.size, inputs=[idx, *self.params()], outputs=[out[k] for k in PARAM_NAMES],
+                      device=self.device)
+        return Gaussians(**out)
 
     def zero_grad(self) -> None:
         """Zero the .grad of every parameter array that has one."""

@@ -133,8 +133,11 @@ def _concat(a: dict, b: dict) -> dict:
     return {k: np.concatenate([a[k], b[k]]) for k in a}
 
 
-def _select(a: dict, keep: np.ndarray) -> dict:
-    return {k: np.ascontiguousarray(v[keep]) for k, v in a.items()}
+def _device(host: dict, device, requires_grad: bool = False):
+    """lsw.kernels.Gaussians on ``device`` from a host dict with the Gaussians.numpy() keys."""
+    from lsw.kernels import Gaussians
+    from lsw.kernels.types import PARAM_NAMES
+    return Gaussians.from_numpy(**{k: host[k] for k in PARAM_NAMES}, device=device, requires_grad=requires_grad)
 
 
 def is_keyframe(frame_index: int, c2w: np.ndarray, last_kf_c2w: np.ndarray | None, frames_since_kf: int,
@@ -247,27 +250,35 @@ class Mapper:
 
     def expand(self, submap, rgb, depth, c2w, first: bool) -> dict:
         """Host dict of the expanded Gaussians of ``submap`` (existing + new) for keyframe (rgb, depth, c2w)."""
-        return drive(self._expand_stages(submap, rgb, depth, c2w, first, None))
+        base, new = drive(self._expand_stages(submap, rgb, depth, c2w, first, None))
+        if base is None:
+            return new
+        return _concat(base.numpy() if not isinstance(base, dict) else base, new)
 
     def _expand_stages(self, submap, rgb, depth, c2w, first: bool, pool):
-        """Stages of ``expand``; with a ``pool`` (concurrent.futures executor) the host sampling (NumPy,
-        SciPy KD-trees: no Warp call) runs there and the generator yields its future."""
-        host = submap.host_gaussians()
-        if len(host["means"]) == 0:
+        """Stages of ``expand``: returns (the existing Gaussians — the submap's device ``Gaussians``, a host dict,
+        or None when it has none — and the host dict of the new ones). With a ``pool`` (concurrent.futures
+        executor) the host sampling (NumPy, SciPy KD-trees: no Warp call) runs there and the generator yields
+        its future. Of a device map only the means come to the host."""
+        base = submap.gaussians if len(submap) else None
+        if base is None:
+            means = np.zeros((0, 3), np.float32)
             cand = expansion_candidates(depth, None, None, 0, 0)
         else:
-            out = self._render(submap.gaussians, _camera(self.intr, c2w))
+            means = base["means"] if isinstance(base, dict) else base.means.numpy()
+            dev = base if not isinstance(base, dict) else _device(base, self.device)
+            out = self._render(dev, _camera(self.intr, c2w))
             cand = expansion_candidates(depth, out.alpha.numpy(), out.depth.numpy(),
                                         self.cfg.alpha_threshold, self.cfg.depth_error_factor)
         n = self.cfg.new_submap_samples if first else self.cfg.samples_per_keyframe
-        args = (rgb, depth, self.intr, c2w, host["means"], cand, n, self.cfg, self.rng)
+        args = (rgb, depth, self.intr, c2w, means, cand, n, self.cfg, self.rng)
         if pool is None:
             new = sample_new_gaussians(*args)
         else:
             fut = pool.submit(sample_new_gaussians, *args)
             yield fut
             new = fut.result()
-        return _concat(host, new) if len(host["means"]) else new
+        return base, new
 
     def add_keyframe(self, submap, frame_id: int, rgb, depth, c2w) -> dict:
         """Register the keyframe in ``submap``, expand, optimise, prune (``submap.gaussians`` replaced).
@@ -282,27 +293,25 @@ class Mapper:
         next stage waits for (None, a future of ``pool``, a ``wp.Event`` after enqueued device work) and
         returns (stats, the updated Gaussians or None); ``submap.gaussians`` is left as it was (the caller
         swaps it in). The keyframe is registered in ``submap`` at once."""
-        from lsw.kernels import Gaussians
         first = len(submap.keyframe_ids) == 0
         submap.add_keyframe(frame_id, c2w, rgb, depth)
-        n_before = len(submap)
-        params = yield from self._expand_stages(submap, rgb, depth, c2w, first, pool)
-        if params["means"].shape[0] == 0:
+        base, new = yield from self._expand_stages(submap, rgb, depth, c2w, first, pool)
+        # the existing rows are copied on the device and the new ones uploaded after them (a host map: all)
+        if base is None or isinstance(base, dict):
+            g = _device(new if base is None else _concat(base, new), self.device, requires_grad=True)
+        else:
+            g = base.append_numpy(new, requires_grad=True)
+        if len(g) == 0:
             return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan"), "iterations": 0}, None
-        g = Gaussians.from_numpy(params["means"], params["log_scales"], params["quats"],
-                                 params["opacity_logits"], params["colors"], device=self.device, requires_grad=True)
         iters = self.cfg.new_submap_iterations if first else self.cfg.iterations
         last_loss = yield from self._optimise_stages(g, submap, iters)
-        out = g.numpy()
-        opacity = 1.0 / (1.0 + np.exp(-out["opacity_logits"]))
+        opacity = 1.0 / (1.0 + np.exp(-g.opacity_logits.numpy()))     # of the map only the opacities come back
         keep = opacity >= self.cfg.prune_opacity
         pruned = int((~keep).sum())
         if pruned:
-            out = _select(out, keep)
-            g = Gaussians.from_numpy(out["means"], out["log_scales"], out["quats"], out["opacity_logits"],
-                                     out["colors"], device=self.device, requires_grad=True)
-        return {"added": int(params["means"].shape[0] - n_before), "pruned": pruned,
-                "gaussians": int(out["means"].shape[0]), "loss": last_loss, "iterations": self.last_iterations}, g
+            g = g.take(np.flatnonzero(keep), requires_grad=True)
+        return {"added": int(new["means"].shape[0]), "pruned": pruned,
+                "gaussians": len(g), "loss": last_loss, "iterations": self.last_iterations}, g
 
     def optimise(self, g, submap, iterations: int) -> float:
         """Adam over all Gaussian parameters of ``g`` against the submap's keyframes, at most ``iterations``
