@@ -109,20 +109,29 @@ class AlignStep:
             self.inlier_host.numpy()[0] = float(max_depth_residual)
 
     def iteration(self, renderer) -> None:
-        from lsw.kernels.dense_align import launch_align  # noqa: PLC0415
-        w, f = self.weights, self.factor
         wp.copy(self.delta_dev, self.delta_host)
+        out = renderer(self.gaussians, self.camera, background=(0.0, 0.0, 0.0), pose_delta=self.delta_dev)
+        self.last_output = out
+        self._reduce(out)
+
+    def reduce_last(self) -> None:
+        """The sums of the last render again (no new render) with the exposure and inlier threshold of the last
+        ``set_params`` — the δ must be the one it was rendered at. Launches only; read after a sync."""
+        if self.last_output is None:
+            raise RuntimeError("align: reduce_last before any render")
+        self._reduce(self.last_output)
+
+    def _reduce(self, out) -> None:
+        from lsw.kernels.dense_align import launch_align  # noqa: PLC0415
+        w, f, cam = self.weights, self.factor, self.camera
         wp.copy(self.expo_dev, self.expo_host)
         wp.copy(self.inlier_dev, self.inlier_host)
-        cam = self.camera
-        out = renderer(self.gaussians, cam, background=(0.0, 0.0, 0.0), pose_delta=self.delta_dev)
         launch_align(out.color, out.depth, out.alpha, self.obs_rgb, self.obs_depth, self.expo_dev,
                      (cam.fx, cam.fy, cam.cx, cam.cy), self.sums, color_weight=w.color_weight,
                      depth_weight=w.depth_weight, alpha_power=w.alpha_power, min_alpha=w.min_alpha,
                      huber_color=w.huber_color * f, huber_depth=w.huber_depth * f,
                      max_depth_step=w.max_depth_step, max_depth_residual=self.inlier_dev)
         wp.copy(self.sums_host, self.sums)
-        self.last_output = out
 
     def read(self, n_params: int, min_coverage: float = 0.0):
         """(H, g, normalised robust cost, ε) of the last evaluation (call after a synchronisation), or None

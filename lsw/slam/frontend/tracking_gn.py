@@ -180,8 +180,12 @@ class GaussNewtonTracker:
                 d = depth if f == 1 else step.obs_depth.numpy()
                 thr = self._inlier_threshold(step, d)
                 h.begin(count, key)
-                first = self._evaluate(step, h, delta, expo, thr) if thr > 0 else step.read(self.n_params,
-                                                                                            MIN_COVERAGE)
+                if thr > 0:    # the same render reduced again, now with the inlier mask (no second render)
+                    step.set_params(delta, expo, thr)
+                    with h.scope():
+                        step.reduce_last()
+                    self._sync(h)
+                first = step.read(self.n_params, MIN_COVERAGE)
                 if first is not None:
                     init_loss, started = first[3], True
                     self._coarse = (step, d)
