@@ -266,8 +266,8 @@ class Mapper:
             cand = expansion_candidates(depth, None, None, 0, 0)
         else:
             means = base["means"] if isinstance(base, dict) else base.means.numpy()
-            dev = base if not isinstance(base, dict) else _device(base, self.device)
-            out = self._render(dev, _camera(self.intr, c2w))
+            on_device = base if not isinstance(base, dict) else _device(base, self.device)
+            out = self._render(on_device, _camera(self.intr, c2w))
             cand = expansion_candidates(depth, out.alpha.numpy(), out.depth.numpy(),
                                         self.cfg.alpha_threshold, self.cfg.depth_error_factor)
         n = self.cfg.new_submap_samples if first else self.cfg.samples_per_keyframe
