@@ -74,6 +74,7 @@ def image_scores(color: np.ndarray, depth_acc: np.ndarray, rgb: np.ndarray, dept
     color = np.clip(color, 0.0, 1.0).astype(np.float32)
     return {**host_scores(color, depth_acc, rgb, depth), "ssim": render_ssim(color, rgb, device)}
 
+
 class FrameImages:
     """Frame images re-read from the dataset on demand (see module doc). ``assoc``: {row: dataset
     index}; keeps only the last ``keep`` frames in memory."""
