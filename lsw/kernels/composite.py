@@ -62,6 +62,7 @@ def unblend_entry(c: wp.vec3, z: float, alpha: float, T: float, S_C: wp.vec3, S_
     dL_dalpha = wp.dot(gC, c * T - S_C / one_m) + gD * (z * T - S_D / one_m) + gA * Tf / one_m
     return T, S_C + w * c, S_D + w * z, w, dL_dalpha
 
+
 @wp.func
 def entry_grads(Q: wp.vec4, dx: float, dy: float, G: float, a0: float, dL_dalpha: float):
     """The adjoint of α = min(ALPHA_MAX, o·G), G = exp(gaussian_power(Q, dx, dy)), for one (pixel, Gaussian)

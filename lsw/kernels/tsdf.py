@@ -57,6 +57,7 @@ def running_mean(mean: Any, w_old: float, obs: Any):
     """(W·mean + obs) / (W + 1): a node's TSDF or colour after one more observation (dense and sparse)."""
     return (w_old * mean + obs) / (w_old + 1.0)
 
+
 @wp.kernel
 def _integrate(tsdf: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
                color: wp.array3d(dtype=wp.vec3), depth: wp.array2d(dtype=float),

@@ -37,6 +37,7 @@ def _take_kernel(idx: wp.array(dtype=wp.int32), means: wp.array(dtype=wp.vec3), 
     o_opacity_logits[i] = opacity_logits[j]
     o_colors[i] = colors[j]
 
+
 class Gaussians:
     """N 3D Gaussians as Warp arrays on one device.
 
