@@ -302,13 +302,17 @@ def ssim_loss(pred, target, out, scale: float = 1.0, mask=None):
 SKIMAGE_BORDER = _R   # ssim_value(border=5): scikit-image's mean (lsw.eval.metrics.ssim), the window inside the image
 
 
+_MASKS: dict = {}
+
+
 def _interior_mask(device, h: int, w: int, border: int):
-    key = (str(device), h, w, "interior", border)
-    if key not in _SCRATCH:
+    """(H, W) float mask, 1 on the pixels at least ``border`` from every edge (cached per device and size)."""
+    key = (str(device), h, w, border)
+    if key not in _MASKS:
         m = np.zeros((h, w), np.float32)
         m[border:h - border, border:w - border] = 1.0
-        _SCRATCH[key] = wp.array(m, dtype=float, device=device)
-    return _SCRATCH[key]
+        _MASKS[key] = wp.array(m, dtype=float, device=device)
+    return _MASKS[key]
 
 
 def ssim_value(pred, target, border: int = 0) -> float:

@@ -36,7 +36,7 @@ def _column(values: list) -> tuple:
                 return "array", np.array(values, dtype=dt)
             except OverflowError:       # an int beyond int64
                 return "list", list(values)
-    if len(kinds) == 1 and kinds <= {np.ndarray}:
+    if kinds == {np.ndarray}:
         first = values[0]
         if all(v.shape == first.shape and v.dtype == first.dtype for v in values) and first.dtype != object:
             return "stack", np.stack(values)

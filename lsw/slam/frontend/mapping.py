@@ -251,23 +251,22 @@ class Mapper:
     def expand(self, submap, rgb, depth, c2w, first: bool) -> dict:
         """Host dict of the expanded Gaussians of ``submap`` (existing + new) for keyframe (rgb, depth, c2w)."""
         base, new = drive(self._expand_stages(submap, rgb, depth, c2w, first, None))
-        if base is None:
-            return new
-        return _concat(base.numpy() if not isinstance(base, dict) else base, new)
+        return new if base is None else _concat(base.numpy(), new)
 
     def _expand_stages(self, submap, rgb, depth, c2w, first: bool, pool):
-        """Stages of ``expand``: returns (the existing Gaussians — the submap's device ``Gaussians``, a host dict,
-        or None when it has none — and the host dict of the new ones). With a ``pool`` (concurrent.futures
-        executor) the host sampling (NumPy, SciPy KD-trees: no Warp call) runs there and the generator yields
-        its future. Of a device map only the means come to the host."""
+        """Stages of ``expand``: returns (the existing Gaussians as device ``Gaussians`` — the submap's own, or a
+        host map uploaded once — or None when it has none, and the host dict of the new ones). With a ``pool``
+        (concurrent.futures executor) the host sampling (NumPy, SciPy KD-trees: no Warp call) runs there and
+        the generator yields its future. Of a device map only the means come to the host."""
         base = submap.gaussians if len(submap) else None
+        if isinstance(base, dict):
+            base = _device(base, self.device)
         if base is None:
             means = np.zeros((0, 3), np.float32)
             cand = expansion_candidates(depth, None, None, 0, 0)
         else:
-            means = base["means"] if isinstance(base, dict) else base.means.numpy()
-            on_device = base if not isinstance(base, dict) else _device(base, self.device)
-            out = self._render(on_device, _camera(self.intr, c2w))
+            means = base.means.numpy()
+            out = self._render(base, _camera(self.intr, c2w))
             cand = expansion_candidates(depth, out.alpha.numpy(), out.depth.numpy(),
                                         self.cfg.alpha_threshold, self.cfg.depth_error_factor)
         n = self.cfg.new_submap_samples if first else self.cfg.samples_per_keyframe
@@ -296,11 +295,9 @@ class Mapper:
         first = len(submap.keyframe_ids) == 0
         submap.add_keyframe(frame_id, c2w, rgb, depth)
         base, new = yield from self._expand_stages(submap, rgb, depth, c2w, first, pool)
-        # the existing rows are copied on the device and the new ones uploaded after them (a host map: all)
-        if base is None or isinstance(base, dict):
-            g = _device(new if base is None else _concat(base, new), self.device, requires_grad=True)
-        else:
-            g = base.append_numpy(new, requires_grad=True)
+        # the existing rows are copied on the device and the new ones uploaded after them
+        g = base.append_numpy(new, requires_grad=True) if base is not None else \
+            _device(new, self.device, requires_grad=True)
         if len(g) == 0:
             return {"added": 0, "pruned": 0, "gaussians": 0, "loss": float("nan"), "iterations": 0}, None
         iters = self.cfg.new_submap_iterations if first else self.cfg.iterations

@@ -34,6 +34,7 @@ import logging
 import numpy as np
 
 from lsw.config import LoopClosureConfig
+from lsw.geometry import invert_pose
 
 log = logging.getLogger(__name__)
 
@@ -336,11 +337,8 @@ def _subsample(points: np.ndarray, n: int, rng) -> np.ndarray:
     return points[rng.choice(len(points), size=n, replace=False)]
 
 
-def _to_frame(T, points: np.ndarray) -> np.ndarray:
-    """``points`` (N,3) under the 4×4 transform ``T`` (None: unchanged)."""
-    if T is None:
-        return points
-    T = np.asarray(T, np.float64)
+def _to_frame(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points`` (N,3) under the 4×4 rigid transform ``T``."""
     return points @ T[:3, :3].T + T[:3, 3]
 
 
@@ -386,8 +384,8 @@ def overlap_ratio(points_p: np.ndarray, points_q: np.ndarray, tau: float, max_po
     same = np.array_equal(T_p, T_q)
     if method == "coverage":
         # P samples in Q's frame against all of Q, and Q samples in P's frame against all of P
-        p_in_q = Ps if same else _to_frame(np.linalg.inv(T_q) @ T_p, Ps)
-        q_in_p = Qs if same else _to_frame(np.linalg.inv(T_p) @ T_q, Qs)
+        p_in_q = Ps if same else _to_frame(invert_pose(T_q) @ T_p, Ps)
+        q_in_p = Qs if same else _to_frame(invert_pose(T_p) @ T_q, Qs)
         dp, _ = (tree_q if tree_q is not None else cKDTree(Q)).query(p_in_q, k=1, distance_upper_bound=tau)
         dq, _ = (tree_p if tree_p is not None else cKDTree(P)).query(q_in_p, k=1, distance_upper_bound=tau)
         return float(min(np.mean(dp < tau), np.mean(dq < tau)))
