@@ -58,6 +58,8 @@ class TrackingConfig:
     gn_min_width: int = checked(40, at_least(8))           # ... the coarsest level is at least this wide (pixels)
     gn_iterations: int = checked(10, at_least(1))          # ... evaluations (renders) per pyramid level, at most
     gn_tol: float = checked(1e-4, POSITIVE)                # ... a level ends when a step is below this (m and rad)
+    gn_evaluate_converged: bool = False   # ... true: a step below gn_tol is rendered before the level ends
+                                          # (false: it is taken unevaluated, one render less)
     gn_damping: float = checked(1e-4, NON_NEGATIVE)        # ... initial Levenberg-Marquardt damping (× diag H)
     gn_min_decrease: float = checked(1e-3, NON_NEGATIVE)   # ... or when a kept step lowers the cost by less (relative; 0: off)
     gn_max_rejections: int = checked(1, NON_NEGATIVE)      # ... or after this many rejected steps in a row (0: off)

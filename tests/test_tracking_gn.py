@@ -254,3 +254,28 @@ def test_levenberg_marquardt_converges_and_stops_on_rejections():
     lm.update(worse)
     assert lm.active and lm.lam == pytest.approx(1e-3)
     assert np.linalg.norm(lm.propose()[0]) < first                # the damped retry is a shorter step
+
+
+def test_levenberg_marquardt_takes_a_converged_step_without_evaluating_it():
+    """take_converged_step: the step below tol that would only have confirmed convergence is taken as is —
+    one evaluation less, the same pose to within tol."""
+    from lsw.slam.align import LevenbergMarquardt
+    A = np.diag([4.0, 3.0, 2.0, 1.0, 0.5, 0.25])
+    target = np.array([0.02, -0.01, 0.015, 0.01, -0.02, 0.005])
+    evaluate, zero = _quadratic(A, target), np.zeros(6)
+    runs = {}
+    for take in (False, True):
+        lm = LevenbergMarquardt(6, 1e-4, 10, 1e-4, take_converged_step=take)
+        lm.start(evaluate(zero), zero, zero)
+        while lm.active:
+            p = lm.propose()
+            if p is None:
+                break
+            lm.update(evaluate(p[0]))
+        runs[take] = lm
+    checked, taken = runs[False], runs[True]
+    assert checked.unevaluated_steps == 0 and taken.unevaluated_steps == 1
+    assert taken.evaluations == checked.evaluations - 1 >= 1
+    np.testing.assert_allclose(taken.delta, checked.delta, atol=1e-9)   # the same steps, the last one unverified
+    np.testing.assert_allclose(taken.delta, target, atol=1e-4)
+    assert not taken.active

@@ -20,6 +20,8 @@ tracking:
   gn_min_width: 40         # gn: the coarsest level is at least this wide (pixels, >= 8)
   gn_iterations: 10        # gn: evaluations (renders) per pyramid level, at most
   gn_tol: 1.0e-4           # gn: a level ends when a step is below this (m and rad)
+  gn_evaluate_converged: false  # gn: true: a step below gn_tol is rendered before the level ends (false: it
+                               #     is taken unevaluated, one render less: ~20 % of the finest-level renders)
   gn_damping: 1.0e-4       # gn: initial Levenberg-Marquardt damping (x diag H)
   gn_min_decrease: 1.0e-3  # gn: a level also ends when a kept step lowers the cost by less than this (relative)
   gn_max_rejections: 1     # gn: ... or after this many rejected steps in a row (1: at the damping above, a retry

@@ -10,7 +10,9 @@ the same evaluation runs eagerly, with a fixed capacity or as a replayed CUDA gr
 the damped step (H + λ·diag H) s = −g, and accepts a step when the weight-normalised robust cost did not
 rise (λ × 0.25) or rejects it (λ × 10); it stops after ``iterations`` evaluations, when a kept step
 moved less than ``tol`` (m and rad), when λ exceeds 1e8, and optionally when a kept step lowered the
-cost by less than ``min_decrease`` (relative) or after ``max_rejections`` rejected steps in a row.
+cost by less than ``min_decrease`` (relative) or after ``max_rejections`` rejected steps in a row. With
+``take_converged_step`` a proposed step below ``tol`` is taken without evaluating it and the level ends
+(the evaluation would only confirm convergence; ``cur`` stays that of the last evaluated pose, < tol away).
 
 The parameters are a left perturbation of the camera (translation first, camera frame) and, with 12
 parameters, the affine exposure of ``lsw.kernels.exposure`` (out_c = exp(a_c)·C_c + b_c).
@@ -150,10 +152,12 @@ class LevenbergMarquardt:
     exposure ``expo`` (6,); ``n_params`` 6 (pose) or 12 (pose + exposure)."""
 
     def __init__(self, n_params: int, damping: float, iterations: int, tol: float, min_decrease: float = 0.0,
-                 max_rejections: int = 0):
+                 max_rejections: int = 0, take_converged_step: bool = False):
         self.n_params, self.damping, self.iterations, self.tol = int(n_params), float(damping), int(iterations), tol
         self.min_decrease = float(min_decrease)      # > 0: stop when a kept step lowers the cost by less (relative)
         self.max_rejections = int(max_rejections)    # > 0: stop after this many rejected steps in a row
+        self.take_converged_step = bool(take_converged_step)   # a step below tol: taken unevaluated, level ends
+        self.unevaluated_steps = 0                   # steps taken that way (all levels of this instance)
         self.delta = np.zeros(6)
         self.expo = np.zeros(6)
         self.cur = None
@@ -170,7 +174,8 @@ class LevenbergMarquardt:
         return first is not None
 
     def propose(self):
-        """(delta, expo) of the damped step from the current normal equations, or None (stop)."""
+        """(delta, expo) of the damped step from the current normal equations to evaluate, or None (stop; with
+        ``take_converged_step`` a step below ``tol`` has then been taken)."""
         H, g, _, _ = self.cur
         scale = np.maximum(np.diag(H), 1e-12 * max(np.abs(np.diag(H)).max(), 1.0))
         while True:
@@ -186,9 +191,17 @@ class LevenbergMarquardt:
         self.delta_new = se3_log(se3_exp(step[:6]) @ se3_exp(self.delta))
         self.expo_new = self.expo.copy()
         self.expo_new[:self.n_params - 6] += step[6:]
+        if self.take_converged_step and self._converged(step):
+            self.delta, self.expo = self.delta_new, self.expo_new
+            self.unevaluated_steps += 1
+            self.active = False
+            return None
         self.left -= 1
         self.evaluations += 1
         return self.delta_new, self.expo_new
+
+    def _converged(self, step) -> bool:
+        return bool(np.linalg.norm(step[:3]) < self.tol and np.linalg.norm(step[3:6]) < self.tol)
 
     def update(self, new) -> None:
         """Keep or reject the proposed step given its evaluation ``new`` ((H, g, cost, ε) or None)."""
@@ -197,7 +210,7 @@ class LevenbergMarquardt:
             self.delta, self.expo, self.cur = self.delta_new, self.expo_new, new
             self.lam = max(self.lam * 0.25, 1e-9)
             self.rejections = 0
-            if np.linalg.norm(self.step[:3]) < self.tol and np.linalg.norm(self.step[3:6]) < self.tol:
+            if self._converged(self.step):
                 self.active = False
             if self.min_decrease > 0 and c0 - new[2] < self.min_decrease * abs(c0):
                 self.active = False

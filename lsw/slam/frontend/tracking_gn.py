@@ -17,13 +17,16 @@ Per frame, from the constant-motion pose T_cw0:
     ``inlier_factor`` × the median depth error of the render at T_cw0 (measured at the coarsest level)
     are left out. With ``gn_exposure`` a per-frame affine exposure is estimated too (12 parameters).
  3. **Levels**: at each level at most ``gn_iterations`` evaluations (one forward render + one reduction
-    each); a level ends early when a kept step moves less than ``gn_tol`` (m and rad).
+    each); a level ends early when a step moves less than ``gn_tol`` (m and rad): that step is taken without
+    rendering it (``gn_evaluate_converged: true`` renders and checks it first), or when a kept step lowers
+    the cost by less than ``gn_min_decrease`` (relative) or a step is rejected.
 Every evaluation is a step of ``lsw.slam.harness`` (one harness per pyramid level): eager on the CPU, a
 replayed CUDA graph on CUDA (the capacity of the previous frame's renders is kept; an overflow is
 detected with the sums and that evaluation is redone).
 
-``loss`` / ``init_loss`` are the paper's (α³-weighted, weight-normalised) L1 tracking loss ε at the
-final / initial pose, summed by the same kernel (at the finest / coarsest level).
+``loss`` / ``init_loss`` are the paper's (α³-weighted, weight-normalised) L1 tracking loss ε at the last
+evaluated pose of the finest level (< gn_tol from the final one) / at the initial pose (coarsest level),
+summed by the same kernel.
 """
 from __future__ import annotations
 
@@ -162,7 +165,8 @@ class GaussNewtonTracker:
         init_loss, loss, ok, evaluations = float("nan"), float("nan"), kept > 0, 0
         thr = 0.0
         lm = LevenbergMarquardt(self.n_params, cfg.gn_damping, cfg.gn_iterations, cfg.gn_tol,
-                                min_decrease=cfg.gn_min_decrease, max_rejections=cfg.gn_max_rejections)
+                                min_decrease=cfg.gn_min_decrease, max_rejections=cfg.gn_max_rejections,
+                                take_converged_step=not cfg.gn_evaluate_converged)
         started = False        # a level has evaluated the initial pose (ε₀, the inlier threshold)
         fine = self._level(1)[0]
         fine.set_images(rgb, depth)      # one upload; coarser levels are block-downscaled on the device
