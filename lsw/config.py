@@ -110,6 +110,9 @@ class MappingConfig:
     early_stop_window: int = checked(0, NON_NEGATIVE)      # 0 = off; N: stop when the loss over the last N iterations
     early_stop_rel: float = checked(0.01, NON_NEGATIVE)    # ... fell by less than this fraction
     overlap: bool = False              # mapping overlaps tracking (lsw.slam.frontend.mapping_job): CUDA stream + worker
+    neighbour_search: str = checked("auto", one_of("auto", "kdtree", "grid"))  # the expansion's ρ test / scales:
+                                       # SciPy KD-trees on the host or Warp hash grids on the device (the same
+                                       # Gaussians); "auto": grid on CUDA, kdtree on the CPU
     overlap_frames: int = checked(3, at_least(1))   # ... a keyframe's update is swapped in before frame kf + this
 
 

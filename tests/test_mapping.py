@@ -183,3 +183,31 @@ def test_gaussians_append_and_take_on_the_device(device, rng):
     bad["colors"][1, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         g.append_numpy(bad)
+
+
+def test_mapper_device_neighbour_search_gives_the_kdtree_gaussians(device, rng):
+    """mapping.neighbour_search grid (Warp hash grids over the submap's device means) and kdtree (SciPy on the
+    host) expand a submap into the same Gaussians, bit for bit: a fresh submap, then a keyframe over it."""
+    from lsw.slam.submap import Submap
+    params, sub = _setup(device, rng, n_kf=2)
+    runs = {}
+    for how in ("kdtree", "grid"):
+        cfg = load_config("tum-paper", overrides=[f"mapping.neighbour_search={how}", "mapping.iterations=0",
+                                                  "mapping.new_submap_iterations=0"]).mapping
+        m = Mapper(cfg, _INTR, device, seed=5)
+        assert (m._neighbours() is None) == (how == "kdtree")
+        s = Submap(id=0)
+        for k in range(2):
+            m.add_keyframe(s, k, sub.keyframe_rgb[k], sub.keyframe_depth[k], sub.keyframe_c2w[k])
+        runs[how] = s.host_gaussians()
+    assert len(runs["kdtree"]["means"]) > 100
+    for key, ref in runs["kdtree"].items():
+        np.testing.assert_array_equal(runs["grid"][key], ref, err_msg=key)
+
+
+def test_neighbour_search_auto_is_the_grid_on_cuda_only():
+    from lsw.config import MappingConfig
+    assert MappingConfig().neighbour_search == "auto"
+    assert Mapper(MappingConfig(), _INTR, "cpu")._neighbours() is None
+    with pytest.raises(ValueError):
+        load_config("tum", overrides=["mapping.neighbour_search=octree"])

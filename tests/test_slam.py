@@ -5,6 +5,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from lsw.geometry import make_pose, so3_exp
@@ -173,6 +174,40 @@ def test_sampling_scales_match_brute_force(rng):
             np.testing.assert_allclose(new["means"], ref_pts, atol=1e-6, err_msg=name)
             np.testing.assert_allclose(np.exp(new["log_scales"]), np.repeat(ref_s[:, None], 3, axis=1),
                                        rtol=1e-5, err_msg=f"{name}, {len(cand)} candidates")
+
+
+
+@pytest.mark.parametrize("min_distance", [0.01, 0.0])
+def test_sampling_with_the_device_neighbour_search_matches_the_kdtrees(rng, device, min_distance):
+    """lsw.kernels.neighbours (mapping.neighbour_search grid): the same Gaussians as the KD-trees, bit for bit —
+    existing means near (some within ρ), far outside the new points' box, duplicated, or none; given as a
+    host array or as a device array; ρ on and off."""
+    import warp as wp
+    from lsw.kernels.neighbours import NeighbourSearch
+    cfg = load_config("tum", overrides=[f"mapping.min_distance={min_distance}"]).mapping
+    h, w = 12, 16
+    intr = type("I", (), dict(fx=12.0, fy=12.0, cx=7.5, cy=5.5, width=w, height=h))
+    depth = rng.uniform(1.0, 1.3, (h, w)).astype(np.float32)
+    rgb = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+    c2w = make_pose(so3_exp([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
+    all_pts = backproject(depth, intr, c2w, np.arange(h * w))
+    near = (all_pts[::3] + rng.normal(0, 0.01, (len(all_pts[::3]), 3))).astype(np.float32)
+    far = np.array([[50.0, 0, 0], [-40.0, 3, 1]], np.float32)
+    cases = {"near": near, "near+far": np.concatenate([near, far]), "far only": far, "one far": far[:1],
+             "duplicated": np.repeat(near[:4], 2, axis=0), "none": np.zeros((0, 3), np.float32)}
+    r = max(cfg.min_distance, np.sqrt(3.0) * cfg.max_scale)
+    search = NeighbourSearch(device, cfg.min_distance if cfg.min_distance > 0 else r / 16, r)
+    rejected = 0
+    for name, existing in cases.items():
+        for cand in (np.arange(h * w), np.arange(2), np.arange(1)):
+            ref = sample_new_gaussians(rgb, depth, intr, c2w, existing, cand, -1, cfg, rng)
+            on_device = wp.array(existing, dtype=wp.vec3, device=device)
+            for base in (existing, on_device):
+                got = sample_new_gaussians(rgb, depth, intr, c2w, base, cand, -1, cfg, rng, search=search)
+                for key in ref:
+                    np.testing.assert_array_equal(got[key], ref[key], err_msg=f"{name}, {len(cand)}: {key}")
+            rejected += len(cand) - len(ref["means"])
+    assert (rejected > 0) == (min_distance > 0)          # the ρ test did reject some samples
 
 
 def test_short_slam_run_writes_outputs(tmp_path, device):

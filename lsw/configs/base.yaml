@@ -68,6 +68,8 @@ mapping:
   keyframe_rotation_deg: 5.0    # motion selection: degrees
   early_stop_window: 0     # 0 = off; N: stop when the loss over the last N iterations fell < early_stop_rel
   early_stop_rel: 0.01     # relative loss decrease that keeps mapping going (with early_stop_window)
+  neighbour_search: auto   # the expansion's rho test / initial scales: kdtree (SciPy, host) | grid (Warp hash grids,
+                           # device) — the same Gaussians; auto: grid on CUDA, kdtree on the CPU (lsw option)
   overlap: false           # mapping overlaps tracking: the update of a keyframe (not a submap's first) runs on its
                            # own CUDA stream and a worker thread while the next frames are tracked on the old map
   overlap_frames: 3        # ... and is swapped in before tracking frame keyframe + overlap_frames (or earlier:

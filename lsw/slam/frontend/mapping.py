@@ -2,8 +2,10 @@
 
 Expansion: back-project the keyframe's RGB-D; candidates are valid-depth pixels where the rendered
 alpha < α_thre or the depth error > ``depth_error_factor`` × median; sample M_k of them uniformly,
-drop those within ρ of an existing mean (scipy cKDTree); initial scale = mean distance to the 3
-nearest means of the submap (clamped), identity rotation, opacity ``opacity_init``, pixel colour.
+drop those within ρ of an existing mean; initial scale = mean distance to the 3 nearest means of the
+submap (clamped), identity rotation, opacity ``opacity_init``, pixel colour. The neighbour searches are
+SciPy KD-trees on the host or Warp hash grids on the device (``mapping.neighbour_search``, the same
+distances: ``lsw.kernels.neighbours``).
 
 Update: optimise all Gaussians of the submap for ``iterations`` over its keyframes, the first
 ``newest_fraction`` of them on the newest keyframe and the rest on keyframes drawn uniformly;
@@ -77,45 +79,33 @@ def _inside_box(means: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
     return means[inside]
 
 
-def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, candidates: np.ndarray,
-                         n_samples: int, cfg, rng: np.random.Generator) -> dict:
+def sample_new_gaussians(rgb, depth, intr, c2w, existing_means, candidates: np.ndarray,
+                         n_samples: int, cfg, rng: np.random.Generator, search=None) -> dict:
     """New Gaussians (host dict, keys of Gaussians.numpy()) from ``candidates`` pixels: at most
-    ``n_samples`` (−1 = all) sampled uniformly, none within ``cfg.min_distance`` of ``existing_means``."""
+    ``n_samples`` (−1 = all) sampled uniformly, none within ``cfg.min_distance`` of ``existing_means``
+    ((M,3) host array). With ``search`` (a ``lsw.kernels.neighbours.NeighbourSearch``; ``existing_means``
+    may then be the submap's device array) its hash grids answer the ρ test and the scales' nearest
+    neighbours instead of SciPy KD-trees — the same distances, so the same Gaussians."""
     if n_samples >= 0 and candidates.size > n_samples:
         candidates = rng.choice(candidates, size=n_samples, replace=False)
     pts = backproject(depth, intr, c2w, candidates)
     cols = rgb.reshape(-1, 3)[candidates].astype(np.float32)
     # only existing means within r of a new point can change a result (the min_distance test, or a scale
-    # below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within sqrt(3)·max_scale),
-    # so the tree holds those inside the new points' bounding box grown by r — the same results, a smaller tree
+    # below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within sqrt(3)·max_scale)
     r = max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
-    near = _inside_box(existing_means, pts, r)
-    n_near = near.shape[0]
-    k = 3                                              # neighbours a scale averages
-    d_near = None                                      # (n,3) distances to the 3 nearest existing means (≤ r)
-    if n_near > 0 and pts.shape[0] > 0:
-        # one tree over the existing means serves the ρ test (the nearest within ρ, every point) and the
-        # scales (the 3 nearest within r, only the points kept: most samples of a covered view fail ρ);
-        # unbalanced, uncompacted trees build and query faster here and find the same neighbours
-        tree = cKDTree(near, balanced_tree=False, compact_nodes=False)
-        keep = ~(tree.query(pts, k=1, distance_upper_bound=cfg.min_distance, workers=-1)[0] < cfg.min_distance)
+    if search is not None:
+        keep, d = search.expansion(existing_means, pts, cfg.min_distance, r)
         pts, cols = pts[keep], cols[keep]
-        d_near = np.asarray(tree.query(pts, k=k, distance_upper_bound=r, workers=-1)[0]).reshape(-1, k)
+    else:
+        pts, cols, d = _kdtree_neighbours(np.asarray(existing_means), pts, cols, r, cfg.min_distance)
     n = pts.shape[0]
-    n_all = existing_means.shape[0] + n   # the submap's count, not only the near ones
+    n_all = int(existing_means.shape[0]) + n   # the submap's count
     if n == 0:
         scales = np.zeros((0,), np.float64)
     elif n_all < 2:
         scales = np.full(n, cfg.max_scale)
     else:
-        # the k nearest of existing ∪ new = the k smallest of (k nearest existing) ∪ (k nearest other new
-        # points): a small tree over the new points (the point itself first, at 0, dropped); neighbours beyond
-        # r (or missing) are +inf, so the scale clips to max_scale either way
-        k_used = min(k, n_all - 1)
-        tree_new = cKDTree(pts, balanced_tree=False, compact_nodes=False)
-        d_new = np.asarray(tree_new.query(pts, k=k + 1, distance_upper_bound=r, workers=-1)[0]).reshape(n, -1)[:, 1:]
-        d = d_new if d_near is None else np.concatenate([d_near, d_new], axis=1)
-        d = np.sort(d, axis=1)[:, :k_used]
+        d = d[:, :min(3, n_all - 1)]     # neighbours beyond r (or missing) are +inf: the scale clips to max_scale
         with np.errstate(invalid="ignore", over="ignore"):
             scales = np.sqrt(np.mean(d ** 2, axis=1))
     scales = np.clip(scales, cfg.min_scale, cfg.max_scale)
@@ -127,6 +117,34 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means: np.ndarray, cand
         "opacity_logits": np.full(n, logit, np.float32),
         "colors": np.clip(cols, 0.0, 1.0),
     }
+
+
+def _kdtree_neighbours(existing_means: np.ndarray, pts: np.ndarray, cols: np.ndarray, r: float,
+                       min_distance: float):
+    """The host searches of ``sample_new_gaussians``: (kept points, their colours, (K,3) distances of each
+    kept point's 3 nearest of existing ∪ kept points closer than r, ascending, +inf where fewer)."""
+    k = 3
+    # the tree holds the existing means inside the new points' bounding box grown by r — the same results,
+    # a smaller tree
+    near = _inside_box(existing_means, pts, r)
+    d_near = None                                      # (n,3) distances to the 3 nearest existing means (≤ r)
+    if near.shape[0] > 0 and pts.shape[0] > 0:
+        # one tree over the existing means serves the ρ test (the nearest within ρ, every point) and the
+        # scales (the 3 nearest within r, only the points kept: most samples of a covered view fail ρ);
+        # unbalanced, uncompacted trees build and query faster here and find the same neighbours
+        tree = cKDTree(near, balanced_tree=False, compact_nodes=False)
+        keep = ~(tree.query(pts, k=1, distance_upper_bound=min_distance, workers=-1)[0] < min_distance)
+        pts, cols = pts[keep], cols[keep]
+        d_near = np.asarray(tree.query(pts, k=k, distance_upper_bound=r, workers=-1)[0]).reshape(-1, k)
+    n = pts.shape[0]
+    if n == 0:
+        return pts, cols, np.zeros((0, k))
+    # the k nearest of existing ∪ new = the k smallest of (k nearest existing) ∪ (k nearest other new points):
+    # a small tree over the new points (the point itself first, at 0, dropped)
+    tree_new = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+    d_new = np.asarray(tree_new.query(pts, k=k + 1, distance_upper_bound=r, workers=-1)[0]).reshape(n, -1)[:, 1:]
+    d = d_new if d_near is None else np.sort(np.concatenate([d_near, d_new], axis=1), axis=1)[:, :k]
+    return pts, cols, d
 
 
 def _concat(a: dict, b: dict) -> dict:
@@ -203,11 +221,12 @@ class Mapper:
         self._max_count = 0    # largest intersection count seen in the active submap (capacity sizing)
         self._updates = 0      # optimise() calls: the harness key (a captured graph belongs to one update)
         self.last_iterations = 0   # iterations the last update ran (< its budget after an early stop)
+        self._search = None    # lsw.kernels.neighbours.NeighbourSearch (mapping.neighbour_search grid; lazily)
 
     def __getstate__(self):
         """Pickling (checkpoints): device caches are dropped and rebuilt lazily."""
         state = dict(self.__dict__)
-        state.update(_harness=None, _step=None)
+        state.update(_harness=None, _step=None, _search=None)
         return state
 
     def __setstate__(self, state):
@@ -219,6 +238,7 @@ class Mapper:
         state.setdefault("_harness", None)
         state.setdefault("_updates", 0)
         state.setdefault("last_iterations", 0)
+        state.setdefault("_search", None)
         self.__dict__.update(state)
 
     @property
@@ -242,6 +262,20 @@ class Mapper:
     def _render(self, gaussians, camera):
         return self.harness.eager(gaussians, camera)
 
+    def _neighbours(self):
+        """The device neighbour search of the expansion (``mapping.neighbour_search``: "grid", or "auto" on
+        CUDA), or None for the host KD-trees."""
+        import warp as wp
+        how = self.cfg.neighbour_search
+        if how == "kdtree" or (how == "auto" and not wp.get_device(self.device).is_cuda):
+            return None
+        if self._search is None:
+            from lsw.kernels.neighbours import NeighbourSearch  # noqa: PLC0415
+            r = max(float(self.cfg.min_distance), math.sqrt(3.0) * float(self.cfg.max_scale))
+            cell = self.cfg.min_distance if self.cfg.min_distance > 0 else r / 16.0
+            self._search = NeighbourSearch(self.device, cell, r)
+        return self._search
+
     def reset_cache(self):
         """Drop device copies of keyframe images (call when a submap is finished)."""
         if self._step is not None:
@@ -257,22 +291,24 @@ class Mapper:
         """Stages of ``expand``: returns (the existing Gaussians as device ``Gaussians`` — the submap's own, or a
         host map uploaded once — or None when it has none, and the host dict of the new ones). With a ``pool``
         (concurrent.futures executor) the host sampling (NumPy, SciPy KD-trees: no Warp call) runs there and
-        the generator yields its future. Of a device map only the means come to the host."""
+        the generator yields its future; with the device neighbour search it runs here (Warp calls stay on this
+        thread). Of a device map only the means come to the host (none with the device search)."""
         base = submap.gaussians if len(submap) else None
         if isinstance(base, dict):
             base = _device(base, self.device)
+        search = self._neighbours()
         if base is None:
             means = np.zeros((0, 3), np.float32)
             cand = expansion_candidates(depth, None, None, 0, 0)
         else:
-            means = base.means.numpy()
+            means = base.means if search is not None else base.means.numpy()
             out = self._render(base, _camera(self.intr, c2w))
             cand = expansion_candidates(depth, out.alpha.numpy(), out.depth.numpy(),
                                         self.cfg.alpha_threshold, self.cfg.depth_error_factor)
         n = self.cfg.new_submap_samples if first else self.cfg.samples_per_keyframe
         args = (rgb, depth, self.intr, c2w, means, cand, n, self.cfg, self.rng)
-        if pool is None:
-            new = sample_new_gaussians(*args)
+        if pool is None or search is not None:
+            new = sample_new_gaussians(*args, search=search)
         else:
             fut = pool.submit(sample_new_gaussians, *args)
             yield fut
