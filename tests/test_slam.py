@@ -153,20 +153,28 @@ def _reference_new_gaussians(pts, existing, cfg):
     return pts, np.clip(s, cfg.min_scale, cfg.max_scale)
 
 
-def test_sampling_scales_match_brute_force(rng):
-    """Scales use the 3 nearest means of the submap (existing ∪ new), the ρ test the existing ones: against a
-    brute-force reference, with existing means near, far outside the new points' box, duplicated, or none."""
-    cfg = load_config("tum").mapping
+def _sampling_cases(rng, every: int):
+    """(rgb, depth, intr, c2w, {name: existing means}) of a 16x12 view: existing means near the view's points
+    (every ``every``-th, 1 cm noise), far outside their box, duplicated, or none."""
     h, w = 12, 16
     intr = type("I", (), dict(fx=12.0, fy=12.0, cx=7.5, cy=5.5, width=w, height=h))
     depth = rng.uniform(1.0, 1.3, (h, w)).astype(np.float32)
     rgb = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
     c2w = make_pose(so3_exp([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
     all_pts = backproject(depth, intr, c2w, np.arange(h * w))
-    near = (all_pts[::5] + rng.normal(0, 0.01, (len(all_pts[::5]), 3))).astype(np.float32)
+    near = (all_pts[::every] + rng.normal(0, 0.01, (len(all_pts[::every]), 3))).astype(np.float32)
     far = np.array([[50.0, 0, 0], [-40.0, 3, 1]], np.float32)
     cases = {"near": near, "near+far": np.concatenate([near, far]), "far only": far, "one far": far[:1],
              "duplicated": np.repeat(near[:4], 2, axis=0), "none": np.zeros((0, 3), np.float32)}
+    return rgb, depth, intr, c2w, cases
+
+
+def test_sampling_scales_match_brute_force(rng):
+    """Scales use the 3 nearest means of the submap (existing ∪ new), the ρ test the existing ones: against a
+    brute-force reference, with existing means near, far outside the new points' box, duplicated, or none."""
+    cfg = load_config("tum").mapping
+    rgb, depth, intr, c2w, cases = _sampling_cases(rng, every=5)
+    h, w = depth.shape
     for name, existing in cases.items():
         for cand in (np.arange(h * w), np.arange(2), np.arange(1)):
             new = sample_new_gaussians(rgb, depth, intr, c2w, existing, cand, -1, cfg, rng)
@@ -174,7 +182,6 @@ def test_sampling_scales_match_brute_force(rng):
             np.testing.assert_allclose(new["means"], ref_pts, atol=1e-6, err_msg=name)
             np.testing.assert_allclose(np.exp(new["log_scales"]), np.repeat(ref_s[:, None], 3, axis=1),
                                        rtol=1e-5, err_msg=f"{name}, {len(cand)} candidates")
-
 
 
 @pytest.mark.parametrize("min_distance", [0.01, 0.0])
@@ -185,16 +192,8 @@ def test_sampling_with_the_device_neighbour_search_matches_the_kdtrees(rng, devi
     import warp as wp
     from lsw.kernels.neighbours import NeighbourSearch
     cfg = load_config("tum", overrides=[f"mapping.min_distance={min_distance}"]).mapping
-    h, w = 12, 16
-    intr = type("I", (), dict(fx=12.0, fy=12.0, cx=7.5, cy=5.5, width=w, height=h))
-    depth = rng.uniform(1.0, 1.3, (h, w)).astype(np.float32)
-    rgb = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
-    c2w = make_pose(so3_exp([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
-    all_pts = backproject(depth, intr, c2w, np.arange(h * w))
-    near = (all_pts[::3] + rng.normal(0, 0.01, (len(all_pts[::3]), 3))).astype(np.float32)
-    far = np.array([[50.0, 0, 0], [-40.0, 3, 1]], np.float32)
-    cases = {"near": near, "near+far": np.concatenate([near, far]), "far only": far, "one far": far[:1],
-             "duplicated": np.repeat(near[:4], 2, axis=0), "none": np.zeros((0, 3), np.float32)}
+    rgb, depth, intr, c2w, cases = _sampling_cases(rng, every=3)
+    h, w = depth.shape
     r = max(cfg.min_distance, np.sqrt(3.0) * cfg.max_scale)
     search = NeighbourSearch(device, cfg.min_distance if cfg.min_distance > 0 else r / 16, r)
     rejected = 0
