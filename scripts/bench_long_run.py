@@ -251,8 +251,14 @@ def judge(curve: list, frames: int, first_submaps: int, skip_fraction: float, to
     return res
 
 
+class _TimeUp(Exception):
+    """Raised from the frame hook when ``--max-seconds`` has passed (the run stops at that frame)."""
+
+
 def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path) -> dict:
-    """Run and sample; returns the curve and the run's figures."""
+    """Run and sample; returns the curve and the run's figures. With ``args.max_seconds`` > 0 the run stops
+    at the first frame after that many seconds (``run.stopped_at_frame``; no finish, metrics or outputs):
+    the curve so far is judged as a run of that many frames."""
     import warp as wp
     device = wp.get_device(args.device)
     mempool = bool(device.is_cuda) and bool(wp.is_mempool_enabled(device))
@@ -280,6 +286,11 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
         state["slam"] = self
 
     def hook(k, load):
+        if load is not None and args.max_seconds > 0 and k and time.perf_counter() - state["t0"] > args.max_seconds:
+            if mempool:
+                wp.synchronize_device(device)
+            sample(k, "loop")
+            raise _TimeUp(k)
         if load is None or k % args.sample_every == 0:
             if mempool:
                 wp.synchronize_device(device)
@@ -291,13 +302,29 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
                  f"fds {s['open_fds']}, checkpoint {s['checkpoint_bytes'] / MIB:.1f} MiB")
 
     system.SLAM.__init__ = init_and_keep
+    stopped = None
     try:
         state["t0"] = time.perf_counter()
         slam, metrics, ds, cfg, open_s = run_like_lsw_run(dataset_path, preset, overrides, args.device, out_dir,
                                                           frame_hook=hook, checkpoint_every=args.checkpoint_every)
+    except _TimeUp as up:
+        stopped = int(up.args[0])
     finally:
         system.SLAM.__init__ = real_init
     wall = time.perf_counter() - state["t0"]
+    if stopped is not None:
+        slam = state["slam"]
+        _log(f"--max-seconds {args.max_seconds:g} reached: stopped at frame {stopped} ({wall:.1f} s)")
+        return {"curve": curve, "run": {
+            "frames": stopped, "frames_requested": int(args.frames), "stopped_at_frame": stopped,
+            "keyframes": int(sum(r.is_keyframe for r in slam.results)), "submaps": len(slam.submaps),
+            "gaussians": None, "tracking_failures": None, "loop_edges": len(getattr(slam.loop_closer, "loop_edges", [])
+                                                                             or []) if slam.loop_closer else 0,
+            "pgo_runs": int(getattr(slam.loop_closer, "pgo_count", 0) or 0) if slam.loop_closer else 0,
+            "ate_rmse_m": None, "wall_s": wall, "fps": stopped / wall if wall > 0 else None,
+            "submaps_on_device_at_end": sum(not s.finished for s in slam.submaps),
+            "config_name": slam.cfg.name if hasattr(slam, "cfg") else preset,
+            "resolution": [int(slam.intrinsics.width), int(slam.intrinsics.height)]}}
     sample(len(slam.results), "after_run")
     res = slam.results
     ate = metrics.get("ate") or {}
@@ -341,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scenes/ (generated once, reused) and the run folder go here (default %(default)s)")
     ap.add_argument("--keep-outputs", action="store_true", help="keep the lsw run output folder (WORK/runs/...)")
     ap.add_argument("--print-every", type=int, default=250, help="progress line every N frames (0: none)")
+    ap.add_argument("--max-seconds", type=float, default=0.0,
+                    help="stop the run at the first frame after this many seconds and judge what ran (0: off)")
     ap.add_argument("--out", default="bench_results/long_run.json", help="JSON output (default %(default)s)")
     ap.add_argument("--rejudge", default=None, metavar="JSON",
                     help="judge the curve of an earlier run's JSON again (window / tolerance options) into --out; "
@@ -389,7 +418,7 @@ def main(argv=None) -> int:
     tol = {"fds": args.tol_fds, "fds_range": args.tol_fds_range, "device_mib": args.tol_device_mib,
            "host_mib": args.tol_host_mib, "checkpoint_mib": args.tol_checkpoint_mib}
     loop_curve = [s for s in m["curve"] if s["phase"] == "loop"]
-    verdict = judge(loop_curve, args.frames, args.first_submaps, args.skip_fraction, tol)
+    verdict = judge(loop_curve, m["run"]["frames"], args.first_submaps, args.skip_fraction, tol)
     if not args.keep_outputs:
         import shutil
         shutil.rmtree(out_dir, ignore_errors=True)

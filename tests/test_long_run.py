@@ -88,6 +88,22 @@ def test_short_run_through_the_script(tmp_path):
     assert redo["curve"] == doc["curve"]
 
 
+
+def test_max_seconds_stops_the_run_and_judges_what_ran(tmp_path):
+    """--max-seconds: the run stops at the first frame after the limit and the JSON (curve, judgement, the
+    frame it stopped at) is still written — a long run given a fixed budget loses nothing it measured."""
+    out = tmp_path / "long.json"
+    rc = blr.main(["--frames", "12", "--sample-every", "2", "--print-every", "0", "--max-seconds", "1e-9",
+                   "--work", str(tmp_path / "work"), "--out", str(out),
+                   "--set", "loop.enabled=false", "--set", "mapping.iterations=2",
+                   "--set", "mapping.new_submap_iterations=2", "--set", "run.plot=false"])
+    doc = json.loads(out.read_text())
+    assert rc == 1 and not doc["judgement"]["pass"]                 # one frame: nothing steady to judge
+    assert doc["run"]["stopped_at_frame"] == 1 and doc["run"]["frames"] == 1
+    assert doc["run"]["frames_requested"] == 12 and doc["run"]["ate_rmse_m"] is None
+    assert [s["frame"] for s in doc["curve"] if s["phase"] == "loop"] == [0, 1]
+
+
 def test_heap_stats_count_live_allocations():
     """lsw.io.host_memory (glibc): heap_stats' in-use bytes follow a live allocation, mapped or not (what
     bench_long_run judges); release_free_heap answers. Elsewhere both are None / False."""
