@@ -312,30 +312,24 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
     finally:
         system.SLAM.__init__ = real_init
     wall = time.perf_counter() - state["t0"]
-    if stopped is not None:
-        slam = state["slam"]
+    if stopped is None:
+        sample(len(slam.results), "after_run")
+    else:
+        slam, metrics = state["slam"], {}
         _log(f"--max-seconds {args.max_seconds:g} reached: stopped at frame {stopped} ({wall:.1f} s)")
-        return {"curve": curve, "run": {
-            "frames": stopped, "frames_requested": int(args.frames), "stopped_at_frame": stopped,
-            "keyframes": int(sum(r.is_keyframe for r in slam.results)), "submaps": len(slam.submaps),
-            "gaussians": None, "tracking_failures": None, "loop_edges": len(getattr(slam.loop_closer, "loop_edges", [])
-                                                                             or []) if slam.loop_closer else 0,
-            "pgo_runs": int(getattr(slam.loop_closer, "pgo_count", 0) or 0) if slam.loop_closer else 0,
-            "ate_rmse_m": None, "wall_s": wall, "fps": stopped / wall if wall > 0 else None,
-            "submaps_on_device_at_end": sum(not s.finished for s in slam.submaps),
-            "config_name": slam.cfg.name if hasattr(slam, "cfg") else preset,
-            "resolution": [int(slam.intrinsics.width), int(slam.intrinsics.height)]}}
-    sample(len(slam.results), "after_run")
     res = slam.results
+    frames = len(res) if stopped is None else stopped
     ate = metrics.get("ate") or {}
+    failures = metrics.get("tracking_failures")
     return {"curve": curve, "run": {
-        "frames": len(res), "keyframes": int(sum(r.is_keyframe for r in res)), "submaps": len(slam.submaps),
-        "gaussians": metrics.get("gaussians"), "tracking_failures": len(metrics.get("tracking_failures") or []),
+        "frames": frames, "keyframes": int(sum(r.is_keyframe for r in res)), "submaps": len(slam.submaps),
+        "gaussians": metrics.get("gaussians"), "tracking_failures": None if stopped else len(failures or []),
         "loop_edges": len(getattr(slam.loop_closer, "loop_edges", []) or []) if slam.loop_closer else 0,
         "pgo_runs": int(getattr(slam.loop_closer, "pgo_count", 0) or 0) if slam.loop_closer else 0,
-        "ate_rmse_m": ate.get("rmse"), "wall_s": wall, "fps": len(res) / wall if wall > 0 else None,
+        "ate_rmse_m": ate.get("rmse"), "wall_s": wall, "fps": frames / wall if wall > 0 else None,
         "submaps_on_device_at_end": sum(not s.finished for s in slam.submaps),
-        "config_name": cfg.name, "resolution": [int(slam.intrinsics.width), int(slam.intrinsics.height)]}}
+        "config_name": slam.cfg.name, "resolution": [int(slam.intrinsics.width), int(slam.intrinsics.height)],
+        **({"frames_requested": int(args.frames), "stopped_at_frame": stopped} if stopped is not None else {})}}
 
 
 class _Empty:
