@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from lsw.geometry import make_pose, so3_exp
 from lsw.config import load_config
 from lsw.io import synthetic as synth
-from lsw.slam.frontend.mapping import backproject, expansion_candidates, sample_new_gaussians
+from lsw.slam.frontend.mapping import backproject, expansion_candidates, neighbour_radius, sample_new_gaussians
 from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
 
 
@@ -194,8 +194,7 @@ def test_sampling_with_the_device_neighbour_search_matches_the_kdtrees(rng, devi
     cfg = load_config("tum", overrides=[f"mapping.min_distance={min_distance}"]).mapping
     rgb, depth, intr, c2w, cases = _sampling_cases(rng, every=3)
     h, w = depth.shape
-    r = max(cfg.min_distance, np.sqrt(3.0) * cfg.max_scale)
-    search = NeighbourSearch(device, cfg.min_distance if cfg.min_distance > 0 else r / 16, r)
+    search = NeighbourSearch(device, cfg.min_distance, neighbour_radius(cfg))
     rejected = 0
     for name, existing in cases.items():
         for cand in (np.arange(h * w), np.arange(2), np.arange(1)):

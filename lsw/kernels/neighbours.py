@@ -1,8 +1,8 @@
 """Nearest-neighbour distances on the device (``wp.HashGrid``): the ρ test and the initial scales of the
 expansion's new Gaussians, the device counterpart of its SciPy KD-trees (``lsw.slam.frontend.mapping``).
 
-``NeighbourSearch(device, cell, max_radius)`` keeps two float64 hash grids (cells ``cell`` m wide, hashed
-into DIM³ buckets: far-apart cells share a bucket — more candidates, the same result); ``expansion(base,
+``NeighbourSearch(device, min_distance, max_radius)`` keeps two float64 hash grids (cells ρ = ``min_distance``
+m wide, or max_radius / 16 with ρ = 0; hashed into DIM³ buckets: far-apart cells share a bucket — more candidates, the same result); ``expansion(base,
 queries, ρ, r)`` keeps the queries with no base point closer than ρ and gives, for each kept one, the
 distances of its 3 nearest points of base ∪ kept queries (its own row left out) closer than r.
 
@@ -101,12 +101,14 @@ def _nearest3_kernel(grid_a: wp.uint64, points_a: wp.array(dtype=wp.vec3d), n_a:
 
 
 class NeighbourSearch:
-    """Two reusable hash grids on ``device`` (the base points and the queries); ``cell`` [m] is their cell width,
-    raised where needed so that a query of ``max_radius`` spans fewer than DIM cells (no bucket visited twice)."""
+    """Two reusable hash grids on ``device`` (the base points and the queries) for searches up to ``max_radius``
+    [m]; their cell width is ρ = ``min_distance`` (the ρ test's radius; max_radius / 16 when it is 0), raised
+    where needed so that a query of ``max_radius`` spans fewer than DIM cells (no bucket visited twice)."""
 
-    def __init__(self, device, cell: float, max_radius: float):
+    def __init__(self, device, min_distance: float, max_radius: float):
         self.device = wp.get_device(device)
-        self.cell = max(float(cell), 2.0 * float(max_radius) / (DIM - 3), 1e-9)
+        cell = float(min_distance) if min_distance > 0 else float(max_radius) / 16.0
+        self.cell = max(cell, 2.0 * float(max_radius) / (DIM - 3), 1e-9)
         self.max_radius = float(max_radius)
         self._grid_a = wp.HashGrid(DIM, DIM, DIM, device=self.device, dtype=wp.float64)
         self._grid_b = wp.HashGrid(DIM, DIM, DIM, device=self.device, dtype=wp.float64)

@@ -79,6 +79,13 @@ def _inside_box(means: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
     return means[inside]
 
 
+def neighbour_radius(cfg) -> float:
+    """r [m]: only existing means within r of a new point can change a result of the expansion (the ρ test,
+    or a scale below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within
+    sqrt(3)·max_scale). ``cfg``: a MappingConfig."""
+    return max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
+
+
 def sample_new_gaussians(rgb, depth, intr, c2w, existing_means, candidates: np.ndarray,
                          n_samples: int, cfg, rng: np.random.Generator, search=None) -> dict:
     """New Gaussians (host dict, keys of Gaussians.numpy()) from ``candidates`` pixels: at most
@@ -90,9 +97,7 @@ def sample_new_gaussians(rgb, depth, intr, c2w, existing_means, candidates: np.n
         candidates = rng.choice(candidates, size=n_samples, replace=False)
     pts = backproject(depth, intr, c2w, candidates)
     cols = rgb.reshape(-1, 3)[candidates].astype(np.float32)
-    # only existing means within r of a new point can change a result (the min_distance test, or a scale
-    # below max_scale: sqrt(mean of 3 squared distances) < max_scale needs all 3 within sqrt(3)·max_scale)
-    r = max(float(cfg.min_distance), math.sqrt(3.0) * float(cfg.max_scale))
+    r = neighbour_radius(cfg)
     if search is not None:
         keep, d = search.expansion(existing_means, pts, cfg.min_distance, r)
         pts, cols = pts[keep], cols[keep]
@@ -271,9 +276,7 @@ class Mapper:
             return None
         if self._search is None:
             from lsw.kernels.neighbours import NeighbourSearch  # noqa: PLC0415
-            r = max(float(self.cfg.min_distance), math.sqrt(3.0) * float(self.cfg.max_scale))
-            cell = self.cfg.min_distance if self.cfg.min_distance > 0 else r / 16.0
-            self._search = NeighbourSearch(self.device, cell, r)
+            self._search = NeighbourSearch(self.device, self.cfg.min_distance, neighbour_radius(self.cfg))
         return self._search
 
     def reset_cache(self):
