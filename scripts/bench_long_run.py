@@ -286,15 +286,13 @@ def measure(args, dataset_path: str, preset: str, overrides: list, out_dir: Path
         state["slam"] = self
 
     def hook(k, load):
-        if load is not None and args.max_seconds > 0 and k and time.perf_counter() - state["t0"] > args.max_seconds:
-            if mempool:
-                wp.synchronize_device(device)
-            sample(k, "loop")
-            raise _TimeUp(k)
-        if load is None or k % args.sample_every == 0:
+        stop = load is not None and args.max_seconds > 0 and k and time.perf_counter() - state["t0"] > args.max_seconds
+        if stop or load is None or k % args.sample_every == 0:
             if mempool:
                 wp.synchronize_device(device)
             sample(k, "loop" if load is not None else "end_of_frames")
+        if stop:
+            raise _TimeUp(k)
         if load is not None and args.print_every and k and k % args.print_every == 0:
             s = curve[-1]
             _log(f"frame {k}: {k / (time.perf_counter() - state['t0']):.2f} frames/s, {s['submaps']} submaps, "
