@@ -71,6 +71,45 @@ class Intrinsics:
         return Intrinsics(self.fx, self.fy, self.cx - b, self.cy - b, self.width - 2 * b, self.height - 2 * b)
 
 
+@dataclass(frozen=True)
+class ColorCamera:
+    """The colour camera of an RGB-D sensor whose colour and depth are two cameras (Kinect v1,
+    RealSense without alignment, ...). The depth camera is the SLAM camera (its
+    :class:`Intrinsics` are a dataset's ``intrinsics``); this is the other one.
+
+    intrinsics: pinhole model of the colour image as stored (its own size, focal length, centre);
+    T_color_depth: (4,4) float64 rigid transform taking a point in depth-camera coordinates
+        (OpenCV axes, metres) to colour-camera coordinates: ``p_c = R p_d + t``;
+    source: where the values come from (a file, a published estimate, ``lsw calibrate``), for logs.
+
+    A dataset whose colour is already registered to depth has no ColorCamera (``None``).
+    """
+
+    intrinsics: Intrinsics
+    T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    source: str = ""
+
+    def __post_init__(self):
+        if not isinstance(self.intrinsics, Intrinsics):
+            raise ValueError(f"ColorCamera.intrinsics: expected Intrinsics, got {type(self.intrinsics).__name__}")
+        T = np.array(self.T_color_depth, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"ColorCamera.T_color_depth: expected a finite 4x4 matrix, got shape {T.shape}")
+        R = T[:3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1.0) > 1e-6 or \
+                np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
+            raise ValueError("ColorCamera.T_color_depth: not a rigid transform (rotation not orthonormal "
+                             "or last row not 0 0 0 1)")
+        T.setflags(write=False)
+        object.__setattr__(self, "T_color_depth", T)
+
+    @property
+    def baseline(self) -> float:
+        """Distance between the two camera centres [m]."""
+        R, t = self.T_color_depth[:3, :3], self.T_color_depth[:3, 3]
+        return float(np.linalg.norm(R.T @ t))
+
+
 @dataclass
 class Frame:
     """One RGB-D frame.
