@@ -68,6 +68,10 @@ class TrackingConfig:
     gn_max_depth_step: float = checked(0.05, NON_NEGATIVE)  # ... no depth residual across a step > this × depth
                                                             # between neighbours
     gn_exposure: bool = False          # gn: also estimate a per-frame affine exposure
+    gn_depth_residual: str = checked("blended", one_of("blended", "surface"))  # gn: blended D − O_d, or the surface
+    #                                    depth D / A − O_d (no pull of partly transparent renders towards the camera)
+    gn_depth_noise: str = checked("constant", one_of("constant", "z2"))  # gn: "z2" weights depth residuals by the
+    #                                    structured-light noise σ ∝ z² relative to the frame's median depth
     cull: bool = True                  # render only the Gaussians that can reach the predicted frustum
     cull_margin: float = checked(0.1, NON_NEGATIVE)        # ... fraction of the image size added around the frustum
     recovery: bool = True              # on a detected tracking failure re-localise, else start a new submap
@@ -125,6 +129,9 @@ class SubmapConfig:
     interval: int = checked(50, at_least(1))               # frames per submap when trigger == "interval"
     max_keyframe_side: int = checked(640, NON_NEGATIVE)    # finished submaps keep keyframe images downsampled
                                                            # to this (0 = keep them as they are)
+    carry_over: bool = False           # lsw: a new submap starts with the finished one's Gaussians on the surface the
+                                       # new keyframe sees (lsw.slam.submap.gaussians_on_surface), so the frames after a
+                                       # submap change track against a whole map instead of one keyframe's
 
 
 _LOOP_PRESET_ALIASES = {"generic": "replica", "7scenes": "scannet"}   # dataset kinds without a preset

@@ -464,9 +464,12 @@ def test_registration_rejects_bad_mode(device):
         localize_keyframes([], RegistrationConfig(gn_iterations=0), device=device)
 
 
-def test_dense_align_gradient_matches_finite_differences(device):
+@pytest.mark.parametrize("depth_normalized,sigma_ref", [(False, 0.0), (True, 0.0), (True, 0.3), (False, 0.3)],
+                         ids=["blended", "surface", "surface-z2", "blended-z2"])
+def test_dense_align_gradient_matches_finite_differences(device, depth_normalized, sigma_ref):
     """The Gauss–Newton gradient g (lsw.kernels.dense_align, plain least squares) is the derivative of
-    the cost it reports, within the linearisation of the render (direct-alignment Jacobians)."""
+    the cost it reports, within the linearisation of the render (direct-alignment Jacobians) — for the
+    blended and the surface depth residual, with and without the z² depth-noise weights."""
     import warp as wp
 
     from lsw.kernels import Camera, Gaussians, Renderer
@@ -482,12 +485,13 @@ def test_dense_align_gradient_matches_finite_differences(device):
     renderer = Renderer(device)
     sums = wp.zeros(N_OUT, dtype=wp.float64, device=device)
     expo = np.array([0.05, -0.03, 0.02, 0.01, 0.0, -0.02])
+    sigma = wp.array(np.array([sigma_ref], np.float32), dtype=float, device=device)
 
     def evaluate(T_cw, ex):
         out = renderer(G, Camera(*pin, _W, _H, T_cw))
         launch_align(out.color, out.depth, out.alpha, obs_rgb, obs_depth,
                      wp.array(np.asarray(ex, np.float32), dtype=float, device=device), pin, sums,
-                     huber_color=0.0, huber_depth=0.0)
+                     huber_color=0.0, huber_depth=0.0, depth_normalized=depth_normalized, depth_sigma_ref=sigma)
         return unpack_normal_equations(sums.numpy())
 
     T_base = se3_exp([0.01, -0.005, 0.008, 0.004, -0.006, 0.003]) @ invert_pose(c2w)   # r ≠ 0

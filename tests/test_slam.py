@@ -12,7 +12,8 @@ from lsw.geometry import make_pose, so3_exp
 from lsw.config import load_config
 from lsw.io import synthetic as synth
 from lsw.slam.frontend.mapping import backproject, expansion_candidates, neighbour_radius, sample_new_gaussians
-from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
+from lsw.slam.submap import (Submap, downscale_depth, downscale_rgb, gaussians_on_surface,
+                             should_start_new_submap)
 
 
 class _Intr:
@@ -206,6 +207,57 @@ def test_sampling_with_the_device_neighbour_search_matches_the_kdtrees(rng, devi
                     np.testing.assert_array_equal(got[key], ref[key], err_msg=f"{name}, {len(cand)}: {key}")
             rejected += len(cand) - len(ref["means"])
     assert (rejected > 0) == (min_distance > 0)          # the ρ test did reject some samples
+
+
+def test_gaussians_on_surface_keeps_the_seen_surface_only():
+    """carry_over's selection: Gaussians on the observed surface stay; those in front of it, behind it
+    (occluded) or outside the view go; float32 copies of every parameter."""
+    from lsw.io.types import Intrinsics
+    intr = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[:, :8] = 0.0                                     # no depth in the left columns
+    c2w = make_pose(so3_exp([0.0, 0.1, 0.0]), [0.3, -0.2, 0.1])
+
+    def world(u, v, z):
+        p = np.array([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z])
+        return c2w[:3, :3] @ p + c2w[:3, 3]
+
+    pts = [world(32, 24, 2.0), world(20, 10, 2.05),       # on the surface (within 2 cm + 5 %)
+           world(32, 24, 1.5), world(40, 30, 2.6),        # in front of it, behind it
+           world(4, 24, 2.0), world(200, 24, 2.0), world(32, 24, -2.0)]   # no depth, outside, behind the camera
+    n = len(pts)
+    g = {"means": np.array(pts, np.float32), "log_scales": np.zeros((n, 3), np.float32),
+         "quats": np.tile(np.float32([1, 0, 0, 0]), (n, 1)), "opacity_logits": np.arange(n, dtype=np.float32),
+         "colors": np.zeros((n, 3), np.float32)}
+    kept = gaussians_on_surface(g, c2w, intr, depth)
+    assert kept["opacity_logits"].tolist() == [0.0, 1.0]
+    assert all(kept[k].dtype == np.float32 and len(kept[k]) == 2 for k in kept)
+    assert set(kept) == set(g)
+
+
+def test_carry_over_seeds_new_submaps(tmp_path, device, caplog):
+    """submaps.carry_over: every submap after the first starts with Gaussians of the finished one (said in
+    the debug log), and the run stays accurate."""
+    import logging
+    import re
+    from lsw.eval.metrics import ate
+    from lsw.io.datasets import open_dataset
+    from lsw.slam.system import SLAM
+    caplog.set_level(logging.DEBUG, logger="lsw.slam.system")
+    ds = open_dataset(synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0, frames=17))
+    cfg = load_config("demo", ["loop.enabled=false", "submaps.trigger=interval", "submaps.interval=8",
+                               "mapping.keyframe_selection=every", "mapping.keyframe_every=4",
+                               "submaps.carry_over=true"])
+    slam = SLAM(cfg, ds.intrinsics, device=device)
+    slam.run(ds)
+    assert sum(r.new_submap for r in slam.results) == 3
+    _, est = slam.trajectory()
+    assert ate(est, ds.gt_poses[:len(est)])["rmse"] < 0.02
+    carried = [(int(m[1]), int(m[2]), int(m[3])) for m in
+               (re.match(r"submap (\d+) starts with (\d+) Gaussians of submap (\d+)", r.getMessage())
+                for r in caplog.records) if m]
+    assert [(new, old) for new, _, old in carried] == [(1, 0), (2, 1)]
+    assert all(n > 100 for _, n, _ in carried), carried
 
 
 def test_short_slam_run_writes_outputs(tmp_path, device):

@@ -31,6 +31,8 @@ tracking:
   gn_huber_depth: 0.02     # gn: Huber threshold of the depth residual (m)
   gn_max_depth_step: 0.05  # gn: no depth residual across a step > this x depth between neighbours
   gn_exposure: false       # gn: also estimate a per-frame affine exposure
+  gn_depth_residual: blended  # gn: blended (D − O_d, the rendered depth the paper's loss uses) | surface (D / A − O_d)
+  gn_depth_noise: constant    # gn: constant | z2 (depth residuals / (O_d / median O_d)², structured-light noise)
   cull: false              # render only the Gaussians that can reach the predicted frustum (fast.yaml: on)
   cull_margin: 0.1         # fraction of the image size added around the predicted frustum
   recovery: false          # on a detected tracking failure re-localise, else start a new submap (fast.yaml: on)
@@ -80,6 +82,7 @@ submaps:
   rotation_threshold_deg: 50.0
   interval: 50
   max_keyframe_side: 640
+  carry_over: false        # lsw: seed a new submap with the finished one's Gaussians on the surface its first keyframe sees
 loop:
   enabled: false
 run:

@@ -5,7 +5,9 @@ pose T_cw is compared with an observed keyframe (colour O, depth O_d, 0 = invali
 left perturbation of the camera δ = (ρ, φ) (T_cw' = exp(δ)·T_cw, translation first, camera frame) and the
 exposure of lsw.kernels.exposure (out_c = exp(a_c)·C_c + b_c), 12 in all: [ρ, φ, a_rgb, b_rgb].
 
-Residuals per pixel (u, v): colour r_c = exp(a_c)·C_c − O_c + b_c (3) and depth r_d = D − O_d (1). Their
+Residuals per pixel (u, v): colour r_c = exp(a_c)·C_c − O_c + b_c (3) and depth r_d = D − O_d (1) (or, with
+``depth_normalized``, the surface depth z̄ = D / A − O_d; either optionally divided by the relative z² noise
+of the observed depth, ``depth_sigma_ref``). Their
 pose Jacobians linearise the render about T_cw (the direct-alignment model of dense visual odometry):
 the surface point seen at the pixel, p = (u − cx, v − cy, ·)·z̄ with z̄ = D / A, moves to
 p + ρ + φ × p, so the image content moves by Δu = ∂π/∂p · (ρ + φ × p) and
@@ -64,6 +66,27 @@ def pose_row(q: wp.vec3, p: wp.vec3):
     return wp.spatial_vector(q[0], q[1], q[2], c[0], c[1], c[2])
 
 
+@wp.func
+def surface_depth(depth: wp.array2d(dtype=float), alpha: wp.array2d(dtype=float), i: int, j: int):
+    """The α-normalised depth z̄ = D / A of a pixel (0 where A < 1e-3): the depth of the surface the
+    render sees, without the blended depth's pull towards the camera where A < 1."""
+    a = alpha[i, j]
+    if a < 1.0e-3:
+        return 0.0
+    return depth[i, j] / a
+
+
+@wp.func
+def depth_information(od: float, sigma_ref: float):
+    """1 / σ_rel of an observed depth ``od`` [m] under the structured-light noise model σ(z) ∝ z²,
+    relative to the noise at ``sigma_ref`` [m] (σ_rel = (z / sigma_ref)², clamped to [0.1, 10]);
+    1 when sigma_ref ≤ 0 (every depth equally reliable)."""
+    if sigma_ref <= 0.0:
+        return 1.0
+    rel = (od / sigma_ref) * (od / sigma_ref)
+    return 1.0 / wp.clamp(rel, 0.1, 10.0)
+
+
 @wp.kernel
 def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float),
                   alpha: wp.array2d(dtype=float), obs_rgb: wp.array2d(dtype=wp.vec3),
@@ -71,7 +94,8 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
                   fx: float, fy: float, cx: float, cy: float,
                   color_weight: float, depth_weight: float, alpha_power: float, min_alpha: float,
                   huber_color: float, huber_depth: float, max_depth_step: float,
-                  max_depth_residual: wp.array(dtype=float), n_threads: int, out: wp.array2d(dtype=wp.float64)):
+                  max_depth_residual: wp.array(dtype=float), depth_normalized: int,
+                  depth_sigma_ref: wp.array(dtype=float), n_threads: int, out: wp.array2d(dtype=wp.float64)):
     t = wp.tid()
     gain = wp.vec3(wp.exp(exposure[0]), wp.exp(exposure[1]), wp.exp(exposure[2]))
     bias = wp.vec3(exposure[3], exposure[4], exposure[5])
@@ -81,6 +105,9 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
     max_res = float(0.0)
     if max_depth_residual.shape[0] > 0:
         max_res = max_depth_residual[0]
+    sigma_ref = float(0.0)
+    if depth_sigma_ref.shape[0] > 0:
+        sigma_ref = depth_sigma_ref[0]
     Hpp = wp.spatial_matrix()
     gp = wp.spatial_vector()
     hpa = mat36()         # row c: Σ w·∂r_c/∂a_c·∂r_c/∂δ (pose × exposure gain of channel c)
@@ -105,7 +132,10 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
         if od <= 0.0 or a <= min_alpha:
             continue
         d = depth[i, j]
-        if max_res > 0.0 and wp.abs(d - od) > max_res:
+        dres = d          # the depth the residual compares: blended D, or the surface depth D / A
+        if depth_normalized != 0:
+            dres = surface_depth(depth, alpha, i, j)
+        if max_res > 0.0 and wp.abs(dres - od) > max_res:
             continue      # the tracking inlier mask: depth error above a multiple of its median
         s = float(1.0)
         if alpha_power > 0.0:
@@ -118,7 +148,7 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
                                    + wp.abs(gain[2] * c[2] + bias[2] - o[2])) + depth_weight * wp.abs(d - od))
         if i == 0 or j == 0 or i == h - 1 or j == w - 1 or a < 1.0e-3:
             continue
-        z = d / a
+        z = depth[i, j] / a
         if z <= 1.0e-4:
             continue
         p = wp.vec3((float(j) - cx) * z / fx, (float(i) - cy) * z / fy, z)
@@ -150,14 +180,22 @@ def _align_kernel(color: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=floa
             dxp = depth[i, j + 1]
             dym = depth[i - 1, j]
             dyp = depth[i + 1, j]
+            ez = a        # ∂D/∂z of the blended depth D = A·z̄; the surface depth z̄ moves with z itself
+            if depth_normalized != 0:
+                dxm = surface_depth(depth, alpha, i, j - 1)
+                dxp = surface_depth(depth, alpha, i, j + 1)
+                dym = surface_depth(depth, alpha, i - 1, j)
+                dyp = surface_depth(depth, alpha, i + 1, j)
+                ez = 1.0
             step = max_depth_step * z
-            if (wp.abs(dxp - d) <= step and wp.abs(d - dxm) <= step and wp.abs(dyp - d) <= step
-                    and wp.abs(d - dym) <= step):
+            if (wp.abs(dxp - dres) <= step and wp.abs(dres - dxm) <= step and wp.abs(dyp - dres) <= step
+                    and wp.abs(dres - dym) <= step):
                 ndep += 1.0
-                r = d - od
+                inv_sigma = depth_information(od, sigma_ref)
+                r = (dres - od) * inv_sigma
                 wr = s * depth_weight * huber_weight(r, huber_depth)
                 cost += s * depth_weight * huber_cost(r, huber_depth)
-                q = wp.vec3(0.0, 0.0, a) - ((dxp - dxm) * 0.5 * du + (dyp - dym) * 0.5 * dv)
+                q = (wp.vec3(0.0, 0.0, ez) - ((dxp - dxm) * 0.5 * du + (dyp - dym) * 0.5 * dv)) * inv_sigma
                 J = pose_row(q, p)
                 Hpp += wr * wp.outer(J, J)
                 gp += (wr * r) * J
@@ -203,17 +241,23 @@ def _no_threshold(device):
 
 def launch_align(color, depth, alpha, obs_rgb, obs_depth, exposure, pinhole, out, *, color_weight=1.0,
                  depth_weight=1.0, alpha_power=3.0, min_alpha=0.0, huber_color=0.05, huber_depth=0.02,
-                 max_depth_step=0.05, max_depth_residual=None, stream=None) -> None:
+                 max_depth_step=0.05, max_depth_residual=None, depth_normalized=False, depth_sigma_ref=None,
+                 stream=None) -> None:
     """Write the sums into ``out`` (N_OUT,) float64 (no host read: capturable): each of a fixed number of
     grid-stride threads sums its pixels into a row of a scratch array kept with ``out``, and one thread per
     output adds the rows in order — so the sums are the same on every run (no float atomics).
     color/depth/alpha: a render (H,W); obs_rgb (H,W) vec3, obs_depth (H,W) float m; exposure (6,) float
     device array (a_rgb, b_rgb); pinhole (fx, fy, cx, cy) of the (H,W) image. ``max_depth_residual``: None, or a
     (1,) float device array m whose value > 0 leaves out the pixels with |D − O_d| above it from every sum
-    (the tracking inlier mask; a device array so a captured launch follows a new threshold)."""
+    (the tracking inlier mask; a device array so a captured launch follows a new threshold).
+    ``depth_normalized``: the depth residual compares the surface depth D / A (not the blended D) with O_d.
+    ``depth_sigma_ref``: None, or a (1,) float device array m: when > 0 each depth residual and its Jacobian
+    are divided by (O_d / ref)² (the z² noise of structured-light depth, relative to depth ``ref``)."""
     fx, fy, cx, cy = (float(v) for v in pinhole)
     if max_depth_residual is None:
         max_depth_residual = _no_threshold(out.device)
+    if depth_sigma_ref is None:
+        depth_sigma_ref = _no_threshold(out.device)
     cap = _REDUCE_THREADS_CUDA if out.device.is_cuda else _REDUCE_THREADS_CPU
     n_threads = min(cap, max(1, depth.shape[0] * depth.shape[1]))
     partials = getattr(out, "_lsw_partials", None)      # per-thread sums, kept with ``out`` (capturable)
@@ -224,7 +268,7 @@ def launch_align(color, depth, alpha, obs_rgb, obs_depth, exposure, pinhole, out
               inputs=[color, depth, alpha, obs_rgb, obs_depth, exposure, fx, fy, cx, cy,
                       float(color_weight), float(depth_weight), float(alpha_power), float(min_alpha),
                       float(huber_color), float(huber_depth), float(max_depth_step),
-                      max_depth_residual, n_threads, partials])
+                      max_depth_residual, int(bool(depth_normalized)), depth_sigma_ref, n_threads, partials])
     wp.launch(_sum_partials_kernel, dim=N_OUT, device=out.device, stream=stream, inputs=[partials, n_threads, out])
 
 

@@ -52,6 +52,9 @@ class AlignWeights:
     huber_color: float = 0.05        # Huber thresholds (multiplied by the pyramid factor)
     huber_depth: float = 0.02        # m
     max_depth_step: float = 0.05     # relative depth step that drops a depth residual
+    depth_residual: str = "blended"  # "blended": D − O_d (the paper's rendered depth); "surface": D / A − O_d
+    depth_noise: str = "constant"    # "z2": depth residuals divided by (O_d / median O_d)², the z² noise of
+                                     # structured-light depth relative to the frame's median depth
 
 
 class AlignStep:
@@ -78,6 +81,7 @@ class AlignStep:
         self.expo_host = wp.zeros(6, dtype=float, device="cpu", pinned=cuda)
         self.inlier_dev = wp.zeros(1, dtype=float, device=d)     # tracking's depth inlier threshold [m], 0 = off
         self.inlier_host = wp.zeros(1, dtype=float, device="cpu", pinned=cuda)
+        self.sigma_ref_dev = wp.zeros(1, dtype=float, device=d)  # depth-noise reference depth [m], 0 = off
         self.gaussians = None
         self.camera = None
         self.n_valid = 0
@@ -89,7 +93,11 @@ class AlignStep:
             raise ValueError(f"align: image {depth.shape} does not match the step's size {self.hw}")
         self.obs_rgb.assign(np.ascontiguousarray(rgb, np.float32))
         self.obs_depth.assign(np.ascontiguousarray(depth, np.float32))
-        self.n_valid = int((depth > 0).sum())
+        valid = depth > 0
+        self.n_valid = int(valid.sum())
+        if self.weights.depth_noise == "z2":
+            ref = float(np.median(depth[valid])) if self.n_valid else 0.0
+            self.sigma_ref_dev.assign(np.array([ref], np.float32))
 
     def set_images_from(self, finer: "AlignStep", factor: int) -> None:
         """Fill the observed images by block-downscaling (on the device, lsw.kernels.image) those of a step
@@ -98,6 +106,7 @@ class AlignStep:
         downscale_rgb(finer.obs_rgb, factor, self.obs_rgb)
         downscale_depth(finer.obs_depth, factor, self.obs_depth)
         self.n_valid = int(finer.n_valid // (factor * factor))
+        wp.copy(self.sigma_ref_dev, finer.sigma_ref_dev)
 
     def set_target(self, gaussians, camera) -> None:
         self.gaussians, self.camera = gaussians, camera
@@ -132,7 +141,8 @@ class AlignStep:
                      (cam.fx, cam.fy, cam.cx, cam.cy), self.sums, color_weight=w.color_weight,
                      depth_weight=w.depth_weight, alpha_power=w.alpha_power, min_alpha=w.min_alpha,
                      huber_color=w.huber_color * f, huber_depth=w.huber_depth * f,
-                     max_depth_step=w.max_depth_step, max_depth_residual=self.inlier_dev)
+                     max_depth_step=w.max_depth_step, max_depth_residual=self.inlier_dev,
+                     depth_normalized=w.depth_residual == "surface", depth_sigma_ref=self.sigma_ref_dev)
         wp.copy(self.sums_host, self.sums)
 
     def read(self, n_params: int, min_coverage: float = 0.0):

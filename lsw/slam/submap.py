@@ -42,6 +42,28 @@ def empty_gaussians() -> dict:
             "colors": np.zeros((0, 3), np.float32)}
 
 
+def gaussians_on_surface(g: dict, c2w: np.ndarray, intr, depth: np.ndarray, rel_tol: float = 0.05,
+                         abs_tol: float = 0.02) -> dict:
+    """The host Gaussians ``g`` (submap-local frame) whose means lie on the surface a frame sees: the mean
+    projects (camera ``c2w`` (4,4) local c2w, pinhole ``intr`` of ``depth``) into a pixel with valid
+    depth d [m] and its camera depth z is within ``abs_tol + rel_tol·d`` of d (not occluded, not behind the
+    surface, not outside the view). Returns a dict of float32 copies of the ``GAUSSIAN_KEYS`` rows kept."""
+    means = np.asarray(g["means"], np.float64).reshape(-1, 3)
+    T_cw = invert_pose(np.asarray(c2w, np.float64))
+    p = means @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = p[:, 2]
+    h, w = depth.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(intr.fx * p[:, 0] / z + intr.cx)
+        v = np.rint(intr.fy * p[:, 1] / z + intr.cy)
+    inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    keep = np.zeros(len(means), bool)
+    idx = np.flatnonzero(inside)
+    d = depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]
+    keep[idx] = (d > 0) & (np.abs(z[idx] - d) <= abs_tol + rel_tol * d)
+    return {k: np.asarray(g[k], np.float32)[keep].copy() for k in GAUSSIAN_KEYS}
+
+
 @dataclass
 class Submap:
     id: int

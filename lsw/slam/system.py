@@ -35,7 +35,7 @@ from lsw.kernels.deterministic import set_deterministic
 from lsw.slam import records
 from lsw.slam.checkpoint import RunInterrupted
 from lsw.slam.frontend.mapping import Mapper, is_keyframe
-from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, should_start_new_submap
+from lsw.slam.submap import Submap, downscale_depth, downscale_rgb, gaussians_on_surface, should_start_new_submap
 from lsw.slam.frontend.tracking import Tracker, constant_motion
 from lsw.slam.loop.closer import LoopCloser
 from lsw.slam.runner import run_sequence
@@ -239,6 +239,8 @@ class SLAM:
             report = self._finish_active()
             loop_s = time.perf_counter() - t_loop
             self._start_submap(j, c2w)
+            if self.cfg.submaps.carry_over and not restart:
+                self._carry_over(self.submaps[-2], self.submaps[-1], c2w, depth)
             new_submap = True
         if is_kf:
             sm = self.submaps[-1]
@@ -314,6 +316,14 @@ class SLAM:
         T = np.array(self.submaps[-1].T_correction) if self.submaps else np.eye(4)
         self.submaps.append(Submap(id=len(self.submaps), T_correction=T, first_frame=j))
         self.mapper.reset_cache()
+
+    def _carry_over(self, old: Submap, new: Submap, c2w: np.ndarray, depth: np.ndarray) -> None:
+        """``submaps.carry_over``: seed ``new`` with the Gaussians of the finished ``old`` on the surface the
+        frame (local ``c2w``, working-resolution ``depth``) sees; both share the tracking frame."""
+        carried = gaussians_on_surface(old.host_gaussians(), c2w, self.intrinsics, depth)
+        if len(carried["means"]):
+            new.gaussians = carried
+        log.debug("submap %d starts with %d Gaussians of submap %d", new.id, len(carried["means"]), old.id)
 
     def _finish_active(self):
         """Finish the active submap (Gaussians to the host) and hand it to the loop closer;

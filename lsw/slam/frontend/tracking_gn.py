@@ -84,7 +84,8 @@ class GaussNewtonTracker:
         lc = float(cfg.lambda_color)
         self.weights = AlignWeights(color_weight=lc, depth_weight=1.0 - lc, alpha_power=3.0, min_alpha=0.0,
                                     huber_color=cfg.gn_huber_color, huber_depth=cfg.gn_huber_depth,
-                                    max_depth_step=cfg.gn_max_depth_step)
+                                    max_depth_step=cfg.gn_max_depth_step, depth_residual=cfg.gn_depth_residual,
+                                    depth_noise=cfg.gn_depth_noise)
         self.n_params = 12 if cfg.gn_exposure else 6
         self.culler = FrustumCuller(self.device)
         self.g_cam = None            # camera-frame, culled Gaussians (n_cap rows)
