@@ -10,6 +10,8 @@ from pathlib import Path
 
 import yaml
 
+from lsw.io.text_file import checked_file_size, read_text_file  # noqa: F401 (checked_file_size: re-exported)
+
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
 
@@ -143,29 +145,12 @@ def _check_size(data, path) -> None:
     measure(data, 0)
 
 
-def checked_file_size(path: Path, limit: int, what: str) -> int:
-    """Size [bytes] of the file at ``path``, checked before it is read: a one-line ValueError naming the
-    file when it exceeds ``limit`` ("PATH: N bytes is too large for WHAT (limit L)")."""
-    size = path.stat().st_size
-    if size > limit:
-        raise ValueError(f"{path}: {size} bytes is too large for {what} (limit {limit})")
-    return size
-
-
 def read_yaml_file(path) -> object:
     """``yaml.safe_load`` (libyaml's CSafeLoader where PyYAML has it) of a file from a stranger: at most MAX_YAML_BYTES of UTF-8, flow nesting at most
     MAX_YAML_DEPTH, at most MAX_YAML_NODES values after alias expansion; every problem is a one-line
     ValueError naming the file (FileNotFoundError if missing)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    checked_file_size(path, MAX_YAML_BYTES, "a YAML config")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    if "\x00" in text:
-        raise ValueError(f"{path}: not a text file (NUL byte)")
+    text = read_text_file(path, MAX_YAML_BYTES, "a YAML config", reject_nul=True)
     if _flow_depth(text) > MAX_YAML_DEPTH:
         raise ValueError(f"{path}: nested deeper than {MAX_YAML_DEPTH} levels")
     try:

@@ -9,7 +9,9 @@ contributes to a pixel only if |u − mean_x| ≤ r and |v − mean_y| ≤ r (r 
 1e-4 is not composited and ends the pixel.
 Outputs: color = Σ T_i α_i c_i + T_final·background, depth = Σ T_i α_i z_i, alpha = 1 − T_final (= Σ T_i α_i).
 The arithmetic every kernel shares is here as ``wp.func``: ``gaussian_power``, the adjoint step of one
-(pixel, Gaussian) ``unblend_entry`` (per-pixel kernels) and its conic / mean gradients ``entry_grads`` (all).
+(pixel, Gaussian) ``unblend_entry`` (per-pixel kernels) and its conic / mean gradients ``entry_grads`` (all),
+and the per-entry bodies of the per-pixel kernels, ``blend_entry`` (forward) and ``adjoint_entry`` (adjoint),
+which composite_pixel.py and composite_staged.py walk in their own load orders.
 """
 from __future__ import annotations
 
@@ -74,6 +76,59 @@ def entry_grads(Q: wp.vec4, dx: float, dy: float, G: float, a0: float, dL_dalpha
     return (wp.vec4(-0.5 * g_pow * dx * dx, -g_pow * dx * dy, -0.5 * g_pow * dy * dy, G * dL_dalpha),
             wp.vec2(g_pow * (Q[0] * dx + Q[1] * dy), g_pow * (Q[1] * dx + Q[2] * dy)))
 
+
+
+@wp.func
+def blend_entry(P: wp.vec4, Q: wp.vec4, colors: wp.array(dtype=wp.vec3), g: int, fu: float, fv: float, T: float,
+                C: wp.vec3, D: float):
+    """One front-to-back step of a per-pixel forward: Gaussian ``g`` (pix P = (x, y, radius, z), conic Q) over
+    pixel (fu, fv) with transmittance T, colour C and depth D composited so far. Returns (state, T, C, D):
+    state 0 = no contribution (outside the box, power > 0 or α < 1/255), 1 = composited, 2 = it would take T
+    below T_MIN: not composited, the pixel is finished."""
+    dx = fu - P[0]
+    dy = fv - P[1]
+    if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
+        return 0, T, C, D
+    power = gaussian_power(Q, dx, dy)
+    if power > 0.0:
+        return 0, T, C, D
+    alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
+    if alpha < ALPHA_MIN:
+        return 0, T, C, D
+    T_next = T * (1.0 - alpha)
+    if T_next < T_MIN:
+        return 2, T, C, D
+    w = alpha * T
+    return 1, T_next, C + w * colors[g], D + w * P[3]
+
+
+@wp.func
+def adjoint_entry(P: wp.vec4, Q: wp.vec4, colors: wp.array(dtype=wp.vec3), g: int, in_list: bool, fu: float,
+                  fv: float, T: float, S_C: wp.vec3, S_D: float, gC: wp.vec3, gD: float, gA: float, Tf: float):
+    """One back-to-front step of a per-pixel adjoint for Gaussian ``g`` over pixel (fu, fv) (``in_list``: the
+    entry is before the pixel's last contributor; state T, S_C, S_D and output gradients as unblend_entry).
+    Returns (valid, T, S_C, S_D, d conic_o (4), d (mean_x, mean_y, z) (3), d colour (3)): valid = 0 and zero
+    gradients, state unchanged, where the entry did not contribute to the pixel."""
+    dx = fu - P[0]
+    dy = fv - P[1]
+    power = gaussian_power(Q, dx, dy)
+    G = wp.exp(wp.min(power, 0.0))
+    a0 = Q[3] * G
+    alpha = wp.min(ALPHA_MAX, a0)
+    valid = in_list and wp.abs(dx) <= P[2] and wp.abs(dy) <= P[2] and power <= 0.0 and alpha >= ALPHA_MIN
+    T_out = T
+    S_C_out = S_C
+    S_D_out = S_D
+    acc_co = wp.vec4(0.0)
+    acc_pix = wp.vec3(0.0)
+    acc_c = wp.vec3(0.0)
+    if valid:
+        T_out, S_C_out, S_D_out, w, dL_dalpha = unblend_entry(colors[g], P[3], alpha, T, S_C, S_D, gC, gD, gA,
+                                                              Tf)
+        acc_c = w * gC
+        acc_co, d_mean = entry_grads(Q, dx, dy, G, a0, dL_dalpha)
+        acc_pix = wp.vec3(d_mean[0], d_mean[1], w * gD)
+    return int(valid), T_out, S_C_out, S_D_out, acc_co, acc_pix, acc_c
 
 # ------------------------------------------------------------------------------------------------------------
 # CPU variants: Warp runs a CPU kernel on one thread, so instead of every pixel scanning its whole tile list,

@@ -11,6 +11,9 @@ the tile's list is kept uniform across the warp (it starts at the warp's largest
 lane masks the entries it must skip), Gaussians that touch no lane of the warp are skipped with one vote, and
 the others have their 10 gradient components summed across the warp with register shuffles before lane 0
 issues one atomic per array (as gsplat does) — instead of three vector atomics per (pixel, Gaussian).
+Both per-pixel adjoints run the same per-entry body (``composite.adjoint_entry``) and the same accumulation
+(``add_warp_grads``): float atomics, or with ``det`` (lsw.kernels.deterministic, the ``run.deterministic``
+mode) order-independent split fixed-point adds that ``fixed_to_grads_kernel`` moves into the gradients.
 
 The warp intrinsics (warp_lanes.py) are native CUDA snippets guarded by ``__CUDA_ARCH__``: on the CPU every
 thread is its own "warp", so the same kernels are exact there too and the CPU tests (``tile_major=False``)
@@ -20,10 +23,35 @@ from __future__ import annotations
 
 import warp as wp
 
-from lsw.kernels.composite import (ALPHA_MAX, ALPHA_MIN, T_MIN, entry_grads, gaussian_power, pixel_of,
-                                  unblend_entry)
+from lsw.kernels.composite import adjoint_entry, blend_entry, pixel_of
+from lsw.kernels.deterministic import fixed_add, fixed_value
 from lsw.kernels.types import RASTER_MODULE
 from lsw.kernels.warp_lanes import lane_id, warp_any, warp_max, warp_sum3, warp_sum4
+
+GRAD_SLOTS = 10   # fixed-point slots per Gaussian of the deterministic adjoint: conic_o (4), pix x, y, depth, colour (3)
+
+
+@wp.func
+def add_warp_grads(leader: bool, g: int, acc_co: wp.vec4, acc_pix: wp.vec3, acc_c: wp.vec3,
+                   g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4), g_color: wp.array(dtype=wp.vec3),
+                   det: int, fixed: wp.array(dtype=wp.int64), flag: int):
+    """Sum one list entry's gradient contributions over the warp (every lane calls it: register shuffles) and
+    let lane 0 add them to Gaussian ``g``: float atomics into g_* (det == 0), or order-independent split
+    fixed-point adds into ``fixed`` (GRAD_SLOTS per Gaussian, flag word ``flag``; det != 0)."""
+    co = warp_sum4(acc_co)
+    px = warp_sum3(acc_pix)
+    c = warp_sum3(acc_c)
+    if leader:
+        if det != 0:
+            for q in range(4):
+                fixed_add(fixed, GRAD_SLOTS * g + q, flag, co[q])
+            for q in range(3):
+                fixed_add(fixed, GRAD_SLOTS * g + 4 + q, flag, px[q])
+                fixed_add(fixed, GRAD_SLOTS * g + 7 + q, flag, c[q])
+        else:
+            wp.atomic_add(g_conic_o, g, co)
+            wp.atomic_add(g_pix, g, wp.vec4(px[0], px[1], 0.0, px[2]))
+            wp.atomic_add(g_color, g, c)
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -66,30 +94,16 @@ def composite_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=int), pi
             gn = ids[j + 1]
             Pn = pix[gn]
             Qn = conic_o[gn]
-        dx = fu - P[0]
-        dy = fv - P[1]
-        if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
-            continue
-        power = gaussian_power(Q, dx, dy)
-        if power > 0.0:
-            continue
-        alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
-        if alpha < ALPHA_MIN:
-            continue
-        T_next = T * (1.0 - alpha)
-        if T_next < T_MIN:
+        state, T, C, D = blend_entry(P, Q, colors, g, fu, fv, T, C, D)
+        if state == 2:
             break
-        w = alpha * T
-        C += w * colors[g]
-        D += w * P[3]
-        T = T_next
-        last_j = j + 1
+        if state == 1:
+            last_j = j + 1
     out_color[v, u] = C + T * background
     out_depth[v, u] = D
     out_alpha[v, u] = 1.0 - T
     T_final[v, u] = T
     last[v, u] = last_j
-
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -100,11 +114,12 @@ def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=
                              d_color: wp.array2d(dtype=wp.vec3), d_depth: wp.array2d(dtype=float),
                              d_alpha: wp.array2d(dtype=float),
                              g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
-                             g_color: wp.array(dtype=wp.vec3)):
+                             g_color: wp.array(dtype=wp.vec3), det: int, fixed: wp.array(dtype=wp.int64),
+                             flag: int):
     """Back to front from the saved T_final and last contributor: dL/d(mean2d, z) -> g_pix (x, y, -, z),
-    dL/d(conic, opacity) -> g_conic_o, dL/dcolor -> g_color (one atomic per warp and Gaussian). Launch with
-    dim = tiles·256 and block_dim 256: every warp is full; pixels outside the image take part with no
-    contribution."""
+    dL/d(conic, opacity) -> g_conic_o, dL/dcolor -> g_color (one add per warp and Gaussian, add_warp_grads).
+    Launch with dim = tiles·256 and block_dim 256: every warp is full; pixels outside the image take part
+    with no contribution."""
     tid = wp.tid()
     tile, u, v = pixel_of(tid, tiles_x)
     inside = u < width and v < height
@@ -143,28 +158,25 @@ def composite_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=
             gn = ids[j - 1]
             Pn = pix[gn]
             Qn = conic_o[gn]
-        dx = fu - P[0]
-        dy = fv - P[1]
-        power = gaussian_power(Q, dx, dy)
-        G = wp.exp(wp.min(power, 0.0))
-        a0 = Q[3] * G
-        alpha = wp.min(ALPHA_MAX, a0)
-        valid = (j < stop and wp.abs(dx) <= P[2] and wp.abs(dy) <= P[2] and power <= 0.0
-                 and alpha >= ALPHA_MIN)
-        if warp_any(int(valid)) == 0:
+        valid, T, S_C, S_D, acc_co, acc_pix, acc_c = adjoint_entry(P, Q, colors, g, j < stop, fu, fv, T, S_C, S_D,
+                                                                    gC, gD, gA, Tf)
+        if warp_any(valid) == 0:
             continue
-        acc_co = wp.vec4(0.0)
-        acc_pix = wp.vec3(0.0)   # (d mean_x, d mean_y, d z)
-        acc_c = wp.vec3(0.0)
-        if valid:
-            T, S_C, S_D, w, dL_dalpha = unblend_entry(colors[g], P[3], alpha, T, S_C, S_D, gC, gD, gA, Tf)
-            acc_c = w * gC
-            acc_co, d_mean = entry_grads(Q, dx, dy, G, a0, dL_dalpha)
-            acc_pix = wp.vec3(d_mean[0], d_mean[1], w * gD)
-        acc_co = warp_sum4(acc_co)
-        acc_pix = warp_sum3(acc_pix)
-        acc_c = warp_sum3(acc_c)
-        if leader:
-            wp.atomic_add(g_conic_o, g, acc_co)
-            wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
-            wp.atomic_add(g_color, g, acc_c)
+        add_warp_grads(leader, g, acc_co, acc_pix, acc_c, g_pix, g_conic_o, g_color, det, fixed, flag)
+
+
+@wp.kernel(module=RASTER_MODULE, enable_backward=False)
+def fixed_to_grads_kernel(fixed: wp.array(dtype=wp.int64), flag: int, g_pix: wp.array(dtype=wp.vec4),
+                          g_conic_o: wp.array(dtype=wp.vec4), g_color: wp.array(dtype=wp.vec3)):
+    """g_* += the fixed-point sums of the deterministic adjoint (one thread per Gaussian); clears its slots
+    (the flag word is cleared by deterministic.clear_flag_kernel after this kernel)."""
+    g = wp.tid()
+    b = GRAD_SLOTS * g
+    g_conic_o[g] = g_conic_o[g] + wp.vec4(fixed_value(fixed, b, flag), fixed_value(fixed, b + 1, flag),
+                                          fixed_value(fixed, b + 2, flag), fixed_value(fixed, b + 3, flag))
+    g_pix[g] = g_pix[g] + wp.vec4(fixed_value(fixed, b + 4, flag), fixed_value(fixed, b + 5, flag), 0.0,
+                                  fixed_value(fixed, b + 6, flag))
+    g_color[g] = g_color[g] + wp.vec3(fixed_value(fixed, b + 7, flag), fixed_value(fixed, b + 8, flag),
+                                      fixed_value(fixed, b + 9, flag))
+    for k in range(2 * GRAD_SLOTS):
+        fixed[2 * b + k] = wp.int64(0)

@@ -1,5 +1,7 @@
 """Per-pixel compositing, warp-staged (the default per-pixel path, ``Renderer(staged=True)``): forward and
-adjoint with the per-pixel arithmetic and warp reductions of composite_pixel.py.
+adjoint with the per-entry bodies of composite.py (``blend_entry``, ``adjoint_entry``) and the warp reduction
+and accumulation of composite_pixel.py (``add_warp_grads``: float atomics or, with ``det``, the deterministic
+mode's fixed-point sums); only the order in which list entries are loaded differs.
 
 Warp-staged variants (the default): a warp loads 32 consecutive list entries at once (lane l loads entry
 base + l: ids → pix, conic, 32 loads in flight instead of one dependent chain per entry) and then walks them
@@ -10,12 +12,10 @@ from __future__ import annotations
 
 import warp as wp
 
-from lsw.kernels.composite import (ALPHA_MAX, ALPHA_MIN, T_MIN, entry_grads, gaussian_power, pixel_of,
-                                  unblend_entry)
-from lsw.kernels.deterministic import fixed_add, fixed_value
+from lsw.kernels.composite import adjoint_entry, blend_entry, pixel_of
+from lsw.kernels.composite_pixel import add_warp_grads
 from lsw.kernels.types import RASTER_MODULE
-from lsw.kernels.warp_lanes import (lane_id, warp_all, warp_any, warp_bcast4, warp_bcast_int, warp_max, warp_sum3,
-                                    warp_sum4, warp_width)
+from lsw.kernels.warp_lanes import lane_id, warp_all, warp_any, warp_bcast4, warp_bcast_int, warp_max, warp_width
 
 
 @wp.kernel(module=RASTER_MODULE, enable_backward=False)
@@ -62,25 +62,11 @@ def composite_staged_kernel(ranges: wp.array2d(dtype=int), ids: wp.array(dtype=i
             g = warp_bcast_int(gl, k)
             if done != 0:
                 continue
-            dx = fu - P[0]
-            dy = fv - P[1]
-            if wp.abs(dx) > P[2] or wp.abs(dy) > P[2]:
-                continue
-            power = gaussian_power(Q, dx, dy)
-            if power > 0.0:
-                continue
-            alpha = wp.min(ALPHA_MAX, Q[3] * wp.exp(power))
-            if alpha < ALPHA_MIN:
-                continue
-            T_next = T * (1.0 - alpha)
-            if T_next < T_MIN:
+            state, T, C, D = blend_entry(P, Q, colors, g, fu, fv, T, C, D)
+            if state == 2:
                 done = 1
-                continue
-            w = alpha * T
-            C += w * colors[g]
-            D += w * P[3]
-            T = T_next
-            last_j = base + k + 1
+            elif state == 1:
+                last_j = base + k + 1
         base += ws
     if inside:
         grad_color[v, u] = wp.vec3(0.0)
@@ -104,9 +90,8 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
                                     g_pix: wp.array(dtype=wp.vec4), g_conic_o: wp.array(dtype=wp.vec4),
                                     g_color: wp.array(dtype=wp.vec3), det: int, fixed: wp.array(dtype=wp.int64),
                                     flag: int):
-    """As composite_adjoint_kernel, warp-staged (batches of 32 entries walked back to front). ``det``
-    (lsw.kernels.deterministic): instead of float atomics into g_*, order-independent split fixed-point adds
-    into ``fixed`` (10 slots per Gaussian, flag word ``flag``), moved into g_* by fixed_to_grads_kernel."""
+    """As composite_adjoint_kernel, warp-staged (batches of 32 entries walked back to front); ``det``,
+    ``fixed``, ``flag`` as add_warp_grads."""
     tid = wp.tid()
     tile, u, v = pixel_of(tid, tiles_x)
     inside = u < width and v < height
@@ -146,56 +131,9 @@ def composite_staged_adjoint_kernel(ranges: wp.array2d(dtype=int), ids: wp.array
             P = warp_bcast4(Pl, k)
             Q = warp_bcast4(Ql, k)
             g = warp_bcast_int(gl, k)
-            dx = fu - P[0]
-            dy = fv - P[1]
-            power = gaussian_power(Q, dx, dy)
-            G = wp.exp(wp.min(power, 0.0))
-            a0 = Q[3] * G
-            alpha = wp.min(ALPHA_MAX, a0)
-            valid = (j < stop and wp.abs(dx) <= P[2] and wp.abs(dy) <= P[2] and power <= 0.0
-                     and alpha >= ALPHA_MIN)
-            if warp_any(int(valid)) == 0:
+            valid, T, S_C, S_D, acc_co, acc_pix, acc_c = adjoint_entry(P, Q, colors, g, j < stop, fu, fv, T, S_C,
+                                                                        S_D, gC, gD, gA, Tf)
+            if warp_any(valid) == 0:
                 continue
-            acc_co = wp.vec4(0.0)
-            acc_pix = wp.vec3(0.0)
-            acc_c = wp.vec3(0.0)
-            if valid:
-                T, S_C, S_D, w, dL_dalpha = unblend_entry(colors[g], P[3], alpha, T, S_C, S_D, gC, gD, gA, Tf)
-                acc_c = w * gC
-                acc_co, d_mean = entry_grads(Q, dx, dy, G, a0, dL_dalpha)
-                acc_pix = wp.vec3(d_mean[0], d_mean[1], w * gD)
-            acc_co = warp_sum4(acc_co)
-            acc_pix = warp_sum3(acc_pix)
-            acc_c = warp_sum3(acc_c)
-            if leader:
-                if det != 0:
-                    for q in range(4):
-                        fixed_add(fixed, 10 * g + q, flag, acc_co[q])
-                    for q in range(3):
-                        fixed_add(fixed, 10 * g + 4 + q, flag, acc_pix[q])
-                        fixed_add(fixed, 10 * g + 7 + q, flag, acc_c[q])
-                else:
-                    wp.atomic_add(g_conic_o, g, acc_co)
-                    wp.atomic_add(g_pix, g, wp.vec4(acc_pix[0], acc_pix[1], 0.0, acc_pix[2]))
-                    wp.atomic_add(g_color, g, acc_c)
+            add_warp_grads(leader, g, acc_co, acc_pix, acc_c, g_pix, g_conic_o, g_color, det, fixed, flag)
         top -= nb
-
-
-GRAD_SLOTS = 10   # fixed-point slots per Gaussian: conic_o (4), pix x, y, depth (3), colour (3)
-
-
-@wp.kernel(module=RASTER_MODULE, enable_backward=False)
-def fixed_to_grads_kernel(fixed: wp.array(dtype=wp.int64), flag: int, g_pix: wp.array(dtype=wp.vec4),
-                          g_conic_o: wp.array(dtype=wp.vec4), g_color: wp.array(dtype=wp.vec3)):
-    """g_* += the fixed-point sums of the deterministic adjoint (one thread per Gaussian); clears its slots
-    (the flag word is cleared by deterministic.clear_flag_kernel after this kernel)."""
-    g = wp.tid()
-    b = GRAD_SLOTS * g
-    g_conic_o[g] = g_conic_o[g] + wp.vec4(fixed_value(fixed, b, flag), fixed_value(fixed, b + 1, flag),
-                                          fixed_value(fixed, b + 2, flag), fixed_value(fixed, b + 3, flag))
-    g_pix[g] = g_pix[g] + wp.vec4(fixed_value(fixed, b + 4, flag), fixed_value(fixed, b + 5, flag), 0.0,
-                                  fixed_value(fixed, b + 6, flag))
-    g_color[g] = g_color[g] + wp.vec3(fixed_value(fixed, b + 7, flag), fixed_value(fixed, b + 8, flag),
-                                      fixed_value(fixed, b + 9, flag))
-    for k in range(2 * GRAD_SLOTS):
-        fixed[2 * b + k] = wp.int64(0)

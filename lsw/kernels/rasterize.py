@@ -121,8 +121,6 @@ class Renderer:
                     if staged else (composite_pixel.composite_kernel, composite_pixel.composite_adjoint_kernel))
         self._launch_composite = Launcher(fwd, d, block_dim=tile_block)
         self._launch_composite_adj = Launcher(adj, d, block_dim=tile_block)
-        self._staged = bool(staged)
-        self._launch_staged_adj = self._launch_composite_adj if staged else None   # deterministic mode's adjoint
         self._fixed = None   # split fixed-point gradient sums of the deterministic adjoint (lsw.kernels.deterministic)
         self._chunk_sums = None   # per-chunk pose-gradient sums of the deterministic pose reduction
         # tile-major path: on the CPU the tiles are split over a few host threads (Warp runs one CPU kernel
@@ -343,7 +341,7 @@ class Renderer:
 
     # ------------------------------------------------------------------------------------ backward
     def _g_dummy(self) -> wp.array:
-        """Stand-in fixed-point array of the staged adjoint when the deterministic mode is off."""
+        """Stand-in fixed-point array of the per-pixel adjoint when the deterministic mode is off."""
         if getattr(self, "_fixed_dummy", None) is None:
             self._fixed_dummy = wp.zeros(1, dtype=wp.int64, device=self.device)
         return self._fixed_dummy
@@ -370,26 +368,22 @@ class Renderer:
                     for k in range(parts)])
                 for extra in part_outs[1:]:
                     self._launch_accumulate(n, outs + extra)
-            elif det:
-                # order-independent per-Gaussian sums (the staged kernel, whatever ``staged`` says: the same
-                # per-pixel results), then moved into g_* by one thread per Gaussian
-                slots = composite_staged.GRAD_SLOTS * self._cap_n
-                if self._fixed is None or self._fixed.shape[0] != 2 * slots + 1:
-                    self._fixed = wp.zeros(2 * slots + 1, dtype=wp.int64, device=d)
-                if self._launch_staged_adj is None:
-                    self._launch_staged_adj = Launcher(composite_staged.composite_staged_adjoint_kernel, d,
-                                                       block_dim=composite.TILE_PIXELS)
-                self._launch_staged_adj(n_tiles * composite.TILE_PIXELS,
-                                        lists + common + outs + [1, self._fixed, 2 * slots])
-                wp.launch(composite_staged.fixed_to_grads_kernel, dim=n, inputs=[self._fixed, 2 * slots] + outs,
-                          device=d, record_tape=False)
-                wp.launch(deterministic.clear_flag_kernel, dim=1, inputs=[self._fixed, 2 * slots], device=d,
-                          record_tape=False)
-            elif self._staged:
-                self._launch_composite_adj(n_tiles * composite.TILE_PIXELS,
-                                           lists + common + outs + [0, self._g_dummy(), 0])
             else:
-                self._launch_composite_adj(n_tiles * composite.TILE_PIXELS, lists + common + outs)
+                # per-pixel adjoint; in the deterministic mode (also on a tile-major renderer) its order-independent
+                # per-Gaussian sums, moved into g_* by one thread per Gaussian
+                slots = composite_pixel.GRAD_SLOTS * self._cap_n
+                fixed = self._g_dummy()
+                if det:
+                    if self._fixed is None or self._fixed.shape[0] != 2 * slots + 1:
+                        self._fixed = wp.zeros(2 * slots + 1, dtype=wp.int64, device=d)
+                    fixed = self._fixed
+                self._launch_composite_adj(n_tiles * composite.TILE_PIXELS,
+                                           lists + common + outs + [int(det), fixed, 2 * slots])
+                if det:
+                    wp.launch(composite_pixel.fixed_to_grads_kernel, dim=n, inputs=[self._fixed, 2 * slots] + outs,
+                              device=d, record_tape=False)
+                    wp.launch(deterministic.clear_flag_kernel, dim=1, inputs=[self._fixed, 2 * slots], device=d,
+                              record_tape=False)
             flags = 0
             bits = (project.GRAD_MEANS, project.GRAD_LOG_SCALES, project.GRAD_QUATS, project.GRAD_OPACITY,
                     project.GRAD_COLORS)

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lsw.config_support import checked_file_size
 from lsw.io.datasets.base import FrameRecord, RGBDDataset
+from lsw.io.text_file import read_text_file
 from lsw.io.types import Intrinsics
 
 SCANNETPP_DEPTH_SCALE = 1000.0
@@ -33,12 +33,10 @@ _MAX_JSON_BYTES = 256 << 20   # the transforms of ~10^5 frames
 
 def _load_json(path):
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
-    checked_file_size(path, _MAX_JSON_BYTES, "a ScanNet++ index")
+    text = read_text_file(path, _MAX_JSON_BYTES, "a ScanNet++ index", missing=f"{path}: file not found")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
     except RecursionError:
         raise ValueError(f"{path}: not valid JSON (nested too deeply)") from None

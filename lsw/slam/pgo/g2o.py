@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsw.config_support import checked_file_size
+from lsw.io.text_file import read_text_file
 from lsw.geometry import quat_to_rotmat
 from lsw.slam.pgo.graph import Edge, PoseGraph, rotmat_to_quat_b
 
@@ -117,11 +117,11 @@ def _poses_from_xyzq(vals, linenos, path):
     return T
 
 
-def _tokenise(path):
+def _tokenise(path, max_bytes: int):
     """All whitespace-separated tokens of the file (object array of str) and, per line, the number of tokens
     and the index of its first token. Lines are those of a text-mode read (universal newlines)."""
-    with open(path, "r", encoding="ascii", errors="replace") as fh:
-        text = fh.read()
+    text = read_text_file(path, max_bytes, "a g2o pose graph (max_bytes)", encoding="ascii", errors="replace",
+                          missing=f"g2o file not found: {path}")
     rows = list(map(str.split, text.split("\n")))
     del text
     n_tok = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
@@ -141,11 +141,7 @@ def read_g2o(path, max_bytes: int = 1 << 31) -> PoseGraph:
     Line errors (field counts, ids, duplicates, self-loops, tags) are reported for the earliest bad line;
     then numbers (vertices before edges), then edges naming missing vertices.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"g2o file not found: {path}")
-    checked_file_size(path, max_bytes, "a g2o pose graph (max_bytes)")
-    flat, n_tok, first = _tokenise(path)
+    flat, n_tok, first = _tokenise(Path(path), max_bytes)
     has = n_tok > 0
     tag = np.full(len(n_tok), None, dtype=object)
     tag[has] = flat[first[has]]
