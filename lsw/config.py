@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import yaml
 
 from lsw.config_support import (FRACTION, NON_NEGATIVE, POSITIVE, PRESET_DIR, Check, at_least,  # noqa: F401
-                                between, checked, load_raw, one_of, resolve_preset)
+                                between, checked, describe_fields, load_raw_sourced, one_of, resolve_preset)
 
 
 # ------------------------------------------------------------------------------------ dataclasses
@@ -45,7 +45,7 @@ class TrackingConfig:
     inlier_factor: float = checked(50.0, POSITIVE)         # drop pixels whose depth error > factor × median error
     inlier_refresh_every: int = checked(0, NON_NEGATIVE)   # recompute the inlier mask every N iterations (0: only at init)
     reinit_loss_ratio: float = checked(50.0, POSITIVE)     # init loss > ratio × running average → RGB-D odometry re-init
-    reinit_with_odometry: bool = True
+    reinit_with_odometry: bool = True  # re-initialise from RGB-D odometry (cv2.Odometry) on such a jump / failure
     first_pose_from_gt: bool = False   # True: the first frame takes its ground-truth pose (default: identity,
                                        # no ground truth inside SLAM; evaluation aligns the trajectory)
     cuda_graph: bool = True            # CUDA: capture one iteration as a CUDA graph, replay it (lsw.slam.frontend.tracking)
@@ -87,19 +87,19 @@ class MappingConfig:
     new_submap_samples: int = checked(100000, at_least(-1))   # points seeded into a fresh submap (-1 = all)
     min_distance: float = checked(0.01, NON_NEGATIVE)      # ρ [m]: no new mean within this radius of an existing one
     min_scale: float = checked(0.0005, POSITIVE)           # clamp of the nearest-neighbour initial scale [m] (≤ max_scale)
-    max_scale: float = checked(0.1, POSITIVE)
-    opacity_init: float = checked(0.5, between(0, 1, open_lo=True, open_hi=True))
+    max_scale: float = checked(0.1, POSITIVE)              # ... and its upper clamp [m]
+    opacity_init: float = checked(0.5, between(0, 1, open_lo=True, open_hi=True))  # opacity of a new Gaussian
     prune_opacity: float = checked(0.5, FRACTION)          # o_thre
-    lambda_color: float = checked(1.0, NON_NEGATIVE)
-    lambda_depth: float = checked(1.0, NON_NEGATIVE)
-    lambda_reg: float = checked(1.0, NON_NEGATIVE)
-    lambda_ssim: float = checked(0.2, FRACTION)
+    lambda_color: float = checked(1.0, NON_NEGATIVE)       # mapping loss weight of the colour term
+    lambda_depth: float = checked(1.0, NON_NEGATIVE)       # ... of the depth L1 term
+    lambda_reg: float = checked(1.0, NON_NEGATIVE)         # ... of the isotropic scale regulariser
+    lambda_ssim: float = checked(0.2, FRACTION)            # colour term = (1 − λ)·L1 + λ·(1 − SSIM)
     # Gaussian-SLAM learning rates (VladimirYugay/Gaussian-SLAM src/entities/arguments.py)
-    lr_means: float = checked(0.0001, POSITIVE)
-    lr_log_scales: float = checked(0.005, POSITIVE)
-    lr_quats: float = checked(0.001, POSITIVE)
-    lr_opacity: float = checked(0.05, POSITIVE)
-    lr_colors: float = checked(0.0025, POSITIVE)
+    lr_means: float = checked(0.0001, POSITIVE)            # Adam learning rate of the means [m]
+    lr_log_scales: float = checked(0.005, POSITIVE)        # ... of the log scales
+    lr_quats: float = checked(0.001, POSITIVE)             # ... of the rotations (quaternions)
+    lr_opacity: float = checked(0.05, POSITIVE)            # ... of the opacity logits
+    lr_colors: float = checked(0.0025, POSITIVE)           # ... of the colours
     cuda_graph: bool = True            # CUDA: capture one iteration per update as a CUDA graph (lsw.slam.frontend.mapping)
     # keyframe selection, early stop and overlap with tracking (lsw options)
     keyframe_selection: str = checked("every", one_of("every", "motion"))  # "every": every keyframe_every frames;
@@ -152,26 +152,27 @@ class LoopClosureConfig:
     overlap_max_points: int = checked(4000, at_least(1))  # subsample of each submap's centres for the overlap ratio
     max_candidates: int = checked(0, NON_NEGATIVE)  # register at most this many candidates per query (0 = all)
     # descriptors (lsw.slam.loop.detection.PlaceRecognizer)
-    orb_features: int = checked(500, at_least(1))
-    orb_image_width: int = checked(320, at_least(1))
-    vocab_size: int = checked(256, at_least(1))
-    vocab_iterations: int = checked(8, NON_NEGATIVE)
+    orb_features: int = checked(500, at_least(1))   # ORB features per keyframe
+    orb_image_width: int = checked(320, at_least(1))  # ... detected on the image resized to this width
+    vocab_size: int = checked(256, at_least(1))     # words of the bag-of-words vocabulary (k-means of the ORB descriptors)
+    vocab_iterations: int = checked(8, NON_NEGATIVE)  # ... k-means iterations
     bow_weight: float = checked(0.5, FRACTION)      # cosine = w·cos_BoW + (1 − w)·cos_thumbnail
-    thumb_width: int = checked(32, at_least(1))
-    thumb_height: int = checked(24, at_least(1))
+    thumb_width: int = checked(32, at_least(1))     # thumbnail descriptor size (pixels)
+    thumb_height: int = checked(24, at_least(1))    # ...
     # odometry edge information
-    odometry_correspondence_distance: float = checked(0.05, POSITIVE)
-    odometry_min_correspondences: int = checked(100, NON_NEGATIVE)
-    odometry_fallback_information: float = checked(1.0e4, POSITIVE)
+    odometry_correspondence_distance: float = checked(0.05, POSITIVE)  # [m] centre pairs counted for the information
+    odometry_min_correspondences: int = checked(100, NON_NEGATIVE)     # fewer: the fixed information below
+    odometry_fallback_information: float = checked(1.0e4, POSITIVE)    # information · I₆ (1e4 ≈ 1 cm / 0.6° std)
     information_max_points: int = checked(20000, NON_NEGATIVE)   # (0 = all)
     # PGO (lsw.slam.pgo.solver.optimize_pose_graph)
-    pgo_robust: bool = True
-    pgo_max_iterations: int = checked(100, NON_NEGATIVE)
-    pgo_init: str = checked("file", one_of("file", "chordal", "tree", "spanning_tree"))
+    pgo_robust: bool = True               # line processes on the loop edges (robust PGO; false: plain least squares)
+    pgo_max_iterations: int = checked(100, NON_NEGATIVE)   # Levenberg-Marquardt iterations, at most
+    pgo_init: str = checked("file", one_of("file", "chordal", "tree", "spanning_tree"))  # initial poses: the current
+                                          # ones, chordal relaxation or a spanning tree of the odometry
     pgo_max_correspondence_distance: float = checked(0.03, POSITIVE)   # μ = preference · d² · mean Ω[2,2] (Open3D rule)
-    pgo_preference_loop_closure: float = checked(1.0, POSITIVE)
-    pgo_edge_prune_threshold: float = checked(0.25, FRACTION)
-    seed: int = checked(0, NON_NEGATIVE)
+    pgo_preference_loop_closure: float = checked(1.0, POSITIVE)   # the preference factor of μ (above)
+    pgo_edge_prune_threshold: float = checked(0.25, FRACTION)    # loop edges whose line process ends below this are dropped
+    seed: int = checked(0, NON_NEGATIVE)  # random seed of the vocabulary and the subsamples
 
     @classmethod
     def preset(cls, kind: str, **overrides) -> "LoopClosureConfig":
@@ -212,10 +213,10 @@ class RegistrationConfig:
     # exposure oscillation drags the pose (tests/test_registration.py scene: 1.2-1.6 cm per-view error and 3x
     # the residual at 200 iterations vs 0.03-0.1 cm with 0.01), so the default here is 0.01.
     lr_exposure: float = checked(0.01, POSITIVE)  # exposure a (log gain) and b (offset); paper 0.1, see above
-    optimize_exposure: bool = True
+    optimize_exposure: bool = True     # also estimate an affine exposure per view
     lr_decay: float = checked(1.0, POSITIVE)      # learning rates decay geometrically to lr·lr_decay at the end
     color_weight: float = checked(1.0, NON_NEGATIVE)  # L = color_weight·L1(colour) + depth_weight·L1(depth)
-    depth_weight: float = checked(1.0, NON_NEGATIVE)
+    depth_weight: float = checked(1.0, NON_NEGATIVE)  # ...
     alpha_power: float = checked(3.0, NON_NEGATIVE)  # pixel weight α^p (not differentiated; 0 = 0/1 valid mask)
     min_alpha: float = checked(0.0, between(0, 1, open_hi=True))  # pixels with α ≤ min_alpha get weight 0
     min_coverage: float = checked(0.2, FRACTION)  # a view fails if Σ weight < this × its valid-depth pixels
@@ -253,7 +254,8 @@ class RegistrationConfig:
 
 @dataclass
 class LoopConfig:
-    enabled: bool = False
+    """Loop closure: detection, registration of Gaussian submaps, PGO and map correction (paper §3.2-3.4)."""
+    enabled: bool = False    # loop detection, registration, PGO and map correction on finished submaps
     closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
 
@@ -263,9 +265,9 @@ class RunConfig:
     """Input handling and outputs."""
     downscale: int = checked(1, at_least(1))     # integer image downscale before SLAM (rgb box filter, depth nearest)
     max_depth: float = checked(0.0, NON_NEGATIVE)  # depth beyond this [m] is treated as invalid (0 = keep all)
-    seed: int = checked(0, NON_NEGATIVE)
-    save_ply: bool = True
-    plot: bool = True
+    seed: int = checked(0, NON_NEGATIVE)       # random seed of mapping (expansion samples)
+    save_ply: bool = True   # write submaps/*.ply (standard 3DGS PLY)
+    plot: bool = True       # write trajectory.png and report.html
     deterministic: bool = False   # CUDA: order-independent reductions instead of float atomics (loss sums, pose /
                                   # exposure gradients, per-Gaussian gradients): repeatable runs, some speed
                                   # cost (lsw.kernels.deterministic); no effect on the CPU (deterministic already)
@@ -273,12 +275,13 @@ class RunConfig:
 
 @dataclass
 class Config:
+    """The whole SLAM configuration (one section per dataclass above)."""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     submaps: SubmapConfig = field(default_factory=SubmapConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     run: RunConfig = field(default_factory=RunConfig)
-    name: str = "base"
+    name: str = "base"   # the preset name (the file name when the file does not set it)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -392,11 +395,28 @@ def config_from_dict(data: dict, source: str = "<dict>") -> Config:
 def load_config(name_or_path="base", overrides=None) -> Config:
     """Load a preset by name (``tum``) or path, resolve ``inherit_from``, apply ``overrides``
     (a list of ``"section.key=value"`` strings). Raises ValueError/FileNotFoundError."""
+    return resolve_config(name_or_path, overrides)[0]
+
+
+def resolve_config(name_or_path="base", overrides=None) -> tuple:
+    """(the Config of :func:`load_config`, {dotted key: where its value comes from}) for every key: the
+    preset file that set it last along the ``inherit_from`` chain (a Path), ``"--set"`` for an override,
+    or ``"default"`` (the dataclass default in this module) when no file sets it."""
     path = resolve_preset(name_or_path)
-    data = load_raw(path)
-    data.setdefault("name", path.stem)
-    cfg = config_from_dict(data, str(path))
-    return apply_overrides(cfg, overrides or [])
+    data, files, _ = load_raw_sourced(path)
+    if "name" not in data:
+        data["name"], files["name"] = path.stem, path
+    cfg = apply_overrides(config_from_dict(data, str(path)), overrides or [])
+    sources = {k.key: files.get(k.key, "default") for k in config_keys()}
+    for item in overrides or []:
+        sources[item.split("=", 1)[0].strip()] = "--set"
+    return cfg, sources
+
+
+def config_keys() -> list:
+    """:class:`lsw.config_support.KeyInfo` of every key of :class:`Config` (type, dataclass default, check,
+    the comment beside it here), in declaration order."""
+    return describe_fields(Config)
 
 
 def apply_overrides(cfg: Config, overrides) -> Config:

@@ -1,11 +1,19 @@
 """Helpers of ``lsw.config`` (the one config module): the per-field value checks its dataclasses declare,
-and reading YAML preset files with ``inherit_from`` (one parent or a list, merged in order).
+reading YAML preset files with ``inherit_from`` (one parent or a list, merged in order) and remembering
+which file gave each key (:func:`load_raw_sourced`), and the description of every key — type, default,
+check and the comment next to it in lsw/config.py (:func:`describe_fields`), which ``lsw config`` and the
+documentation's configuration page print.
 
 YAML files are untrusted (:func:`read_yaml_file`, also used for a dataset's intrinsics.yaml): safe_load only,
 size, nesting and alias expansion bounded before anything walks or prints the loaded values."""
 from __future__ import annotations
 
-from dataclasses import field
+import dataclasses
+import inspect
+import io
+import tokenize
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
@@ -182,26 +190,120 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _leaves(data: dict, prefix: str = ""):
+    """Dotted keys of the non-mapping values of ``data``."""
+    for k, v in data.items():
+        if isinstance(v, dict) and v:
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}"
+
+
 def load_raw(path: Path, chain: tuple = ()) -> dict:
+    """The merged mapping of preset file ``path`` with its ``inherit_from`` parents (no validation)."""
+    return load_raw_sourced(path, chain)[0]
+
+
+def load_raw_sourced(path: Path, chain: tuple = ()) -> tuple:
+    """(merged mapping, {dotted key: the file whose value it holds}, [the files read: ``path``, then its
+    parents depth first in inherit_from order, each once]) of preset file ``path``: parents merged in
+    order, later ones overriding earlier ones, the file's own keys overriding all."""
     if path in chain:
         raise ValueError(f"{path}: inherit_from cycle ({' -> '.join(str(c) for c in chain + (path,))})")
     data = _read_yaml(path)
     parent = data.pop("inherit_from", None)
+    own = {key: path for key in _leaves(data)}
     if parent is None:
-        return data
+        return data, own, [path]
     parents = [parent] if isinstance(parent, str) else parent
     if not isinstance(parents, list) or not parents or not all(isinstance(p, str) for p in parents):
         raise ValueError(f"{path}: inherit_from must be a file name or a list of file names, got {parent!r}")
     merged: dict = {}
+    sources: dict = {}
+    files = [path]
     for p in parents:          # later parents override earlier ones, the file's own keys override all
         try:
             parent_path = resolve_preset(p, path.parent)
         except FileNotFoundError as exc:
             raise FileNotFoundError(f"{path}: inherit_from: {exc}") from None
         try:
-            parent_data = load_raw(parent_path, chain + (path,))
+            parent_data, parent_sources, parent_files = load_raw_sourced(parent_path, chain + (path,))
         except ValueError as exc:
             text = str(exc)
             raise ValueError(text if str(path) in text else f"{path}: inherit_from {p}: {text}") from None
         merged = _merge(merged, parent_data)
-    return _merge(merged, data)
+        sources.update(parent_sources)
+        files += [f for f in parent_files if f not in files]
+    merged = _merge(merged, data)
+    sources.update(own)
+    return merged, {key: sources[key] for key in _leaves(merged) if key in sources}, files
+
+
+# -------------------------------------------------------------------------------- key descriptions
+
+@dataclass(frozen=True)
+class KeyInfo:
+    """One config key: dotted ``key``, ``type`` (int, float, bool, str), ``default`` (the dataclass
+    default), ``check`` (the range / choices text of its :class:`Check`, "" if none), ``meaning`` (the
+    comment beside the field in its dataclass), ``section_doc`` (the docstring of the dataclass it is in)."""
+    key: str
+    type: str
+    default: object
+    check: str
+    meaning: str
+    section_doc: str
+
+
+def field_comments(cls) -> dict:
+    """{field name: its comment} from the source of dataclass ``cls``: the comment on the field's line and
+    the comment-only lines below it indented further than the field (a comment-only line at the fields'
+    indentation heads the next fields and belongs to none)."""
+    lines = inspect.getsource(cls)
+    comments: dict = {}
+    fields = {f.name for f in dataclasses.fields(cls)}
+    current, field_col, line_of = None, None, {}
+    tokens = list(tokenize.generate_tokens(io.StringIO(lines).readline))
+    for i, tok in enumerate(tokens):
+        if tok.type == tokenize.NAME and tok.string in fields and i + 1 < len(tokens) \
+                and tokens[i + 1].string == ":" and tok.start[0] not in line_of \
+                and (i == 0 or tokens[i - 1].type in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT,
+                                                      tokenize.NL, tokenize.COMMENT)):
+            current, field_col = tok.string, tok.start[1]
+            line_of[tok.start[0]] = current
+        elif tok.type == tokenize.COMMENT and current is not None:
+            text = tok.string.lstrip("#").strip()
+            own_line = tok.line[:tok.start[1]].strip() == ""
+            if own_line and tok.start[1] <= field_col:
+                current = None            # a heading of the next fields
+                continue
+            comments[current] = f"{comments[current]} {text}" if current in comments else text
+    return comments
+
+
+def describe_fields(cls, prefix: str = "", section_doc: str = "") -> list:
+    """:class:`KeyInfo` of every leaf field of dataclass ``cls`` (nested dataclasses walked in order)."""
+    hints = typing.get_type_hints(cls)
+    comments = field_comments(cls)
+    doc = inspect.cleandoc(cls.__doc__ or "") if cls.__doc__ and not cls.__doc__.startswith(cls.__name__ + "(") \
+        else section_doc
+    out = []
+    for f in dataclasses.fields(cls):
+        typ = hints[f.name]
+        if dataclasses.is_dataclass(typ):
+            out.extend(describe_fields(typ, f"{prefix}{f.name}.", doc))
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        check = f.metadata.get("check")
+        out.append(KeyInfo(f"{prefix}{f.name}", getattr(typ, "__name__", str(typ)), default,
+                           check.text if check is not None else "", comments.get(f.name, ""), doc))
+    return out
+
+
+def preset_summary(path: Path) -> str:
+    """The leading comment block of a preset file, as one paragraph."""
+    lines = []
+    for line in read_text_file(path, MAX_YAML_BYTES, "a YAML config").splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    return " ".join(x for x in lines if x)
