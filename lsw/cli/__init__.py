@@ -1,13 +1,16 @@
 """The ``lsw`` command line: argument parsing and printing only; the work is in the library.
 
 Each sub-command lives in its own module exposing ``add_parser(subparsers)`` and ``run(args) -> int``.
+``-q/--quiet`` and ``-v/--verbose`` are accepted before or after the sub-command; log lines and progress
+bars go through lsw.io.console, so a log line never cuts a bar.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
+
+from lsw.io.console import NORMAL, QUIET, VERBOSE, setup_logging
 
 # sub-command name -> module under lsw.cli
 _COMMANDS = {
@@ -23,17 +26,35 @@ _COMMANDS = {
 
 
 def quiet_warp() -> None:
-    """No Warp banner or per-module load lines in the command's output (Warp 1.19 prints module loads
-    at log level INFO; ``quiet`` only covers the init banner)."""
+    """No Warp banner or per-module load lines in the command's output (Warp prints module loads at log
+    level INFO; ``quiet`` only covers the init banner)."""
     import warp as wp
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
 
 
+def _add_verbosity_flags(parser, default) -> None:
+    """-q/--quiet and -v/--verbose on ``parser``; sub-command parsers get them with SUPPRESS as default, so
+    the flags work before or after the sub-command."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("-q", "--quiet", action="store_true", default=default,
+                       help="warnings and errors only: no progress bars, no info lines")
+    group.add_argument("-v", "--verbose", action="store_true", default=default,
+                       help="debug lines (with the logger's name), Warp's messages, tracebacks of errors")
+
+
+def _subparsers_of(parser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                yield sub
+                yield from _subparsers_of(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lsw", description="Gaussian-splatting RGB-D SLAM (LoopSplat) in NVIDIA Warp")
     parser.add_argument("--version", action="version", version=f"lsw {importlib.import_module('lsw').__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    _add_verbosity_flags(parser, False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     seen = set()
     for mod_name in _COMMANDS.values():
@@ -47,16 +68,24 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         mod.add_parser(sub)
+    for p in _subparsers_of(parser):
+        _add_verbosity_flags(p, argparse.SUPPRESS)
     return parser
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
-    if not args.verbose and getattr(args, "uses_warp", True):
-        quiet_warp()  # commands that never touch Warp (pgo) set uses_warp=False and skip its import (~1 s)
+    if args.quiet and args.verbose:
+        parser.error("-q/--quiet and -v/--verbose: give one")
+    setup_logging(VERBOSE if args.verbose else QUIET if args.quiet else NORMAL)
+    if getattr(args, "uses_warp", True):   # commands that never touch Warp (pgo, config) skip its import (~1 s)
+        if args.verbose:
+            import warp
+            warp.config.quiet = False          # Warp's banner and module loads too
+            warp.config.log_level = warp.LOG_INFO
+        else:
+            quiet_warp()
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

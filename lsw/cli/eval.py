@@ -7,7 +7,6 @@ table at the end (``--table PATH`` also writes it as markdown).
 """
 from __future__ import annotations
 
-import sys
 
 
 def add_parser(subparsers) -> None:
@@ -69,7 +68,7 @@ def run(args) -> int:
                                  holdout_every=args.holdout_every, lpips=not args.no_lpips,
                                  f1_threshold=args.f1_threshold, mesh_points=args.mesh_points,
                                  mesh_views=args.mesh_views,
-                                 progress=not args.no_progress and sys.stderr.isatty())
+                                 progress=not args.no_progress)
         print(f"lsw eval: {run_dir}" + (f" against {ev['dataset']}" if ev.get("dataset") else ""))
         print(format_eval(ev))
         print(f"  table: {Path(run_dir) / 'eval.md'}")

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.io import console
+
 log = logging.getLogger(__name__)
 
 
@@ -139,7 +141,6 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     from lsw.slam.checkpoint import RunCheckpointer, RunInterrupted
     from lsw.slam.runner import resume_point, run_sequence
     from lsw.slam.system import SLAM
-    wp.config.quiet = True
     wp.init()
     if resume is not None:
         slam, where = resume.slam, resume_point(resume)
@@ -154,13 +155,12 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
     ckpt = RunCheckpointer(out, checkpoint_every or 0, run_info) if out is not None else None
     bar = None
     if progress:
-        from tqdm import tqdm
         try:
             total = len(dataset)
         except TypeError:
             total = None
-        bar = tqdm(total=total, initial=where.get("start", 0), unit="frame", desc=getattr(dataset, "name", "slam"),
-                   file=sys.stderr)
+        bar = console.progress(total, desc=getattr(dataset, "name", "slam"), unit="frame",
+                               initial=where.get("start", 0))
 
     def on_frame(r):
         post = {"kf": sum(x.is_keyframe for x in slam.results), "submaps": len(slam.submaps), "G": r.n_gaussians}
@@ -171,18 +171,13 @@ def run_slam(dataset, cfg, device="cpu", progress=True, out=None, checkpoint_eve
                 post["ATE"] = f"{ate_summary(est, np.stack(gts))['rmse'] * 100:.2f}cm"
             except Exception as exc:  # a progress figure must never stop a run
                 log.debug("live ATE failed: %s", exc)
-        bar.set_postfix(post, refresh=False)
-        bar.update(1)
+        bar.update(1, post)
 
-    import contextlib
-    redirect = contextlib.nullcontext()
-    if bar is not None:  # log lines above the bar instead of through it
-        from tqdm.contrib.logging import logging_redirect_tqdm
-        redirect = logging_redirect_tqdm()
-    with redirect:
+    try:   # log lines go through the display's writer (lsw.io.console): the bar stays whole
         run = run_sequence(slam, dataset, **where, checkpointer=ckpt, progress=on_frame if bar is not None else None)
-    if bar is not None:
-        bar.close()
+    finally:
+        if bar is not None:
+            bar.close()
     metrics = collect_metrics(slam, gts, run.wall_s, dataset, cfg)
     if out is not None:
         write_outputs(Path(out), slam, gts, metrics, cfg)     # with run.plot: report.html and the figures
@@ -215,13 +210,7 @@ def format_metrics(m: dict) -> str:
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 
 
-def _quiet_warp():
-    import warp as wp
-    wp.config.quiet = True
-
-
 def run(args) -> int:
-    _quiet_warp()
     from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     check_viz_arguments(args)
@@ -276,7 +265,7 @@ def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:
         if logger is not None:
             logger.close()
     if args.rrd is not None:
-        print(f"lsw run: rerun recording {args.rrd} (open with: rerun {args.rrd})", file=sys.stderr)
+        log.info("lsw run: rerun recording %s (open with: rerun %s)", args.rrd, args.rrd)
     print(f"lsw run: {ds.name} ({ds.kind}, preset {cfg.name}) -> {out}")
     print(format_metrics(m))
     return 0
@@ -303,13 +292,12 @@ def _resume(args) -> int:
                 raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
             info["checkpoint_every"] = args.checkpoint_every
         out = Path(args.resume)
-        print(f"lsw run: resuming {out} at frame {ck.extra['next_index']} of {len(ds)} "
-              f"({len(ck.slam.results)} frames done)", file=sys.stderr)
+        log.info("lsw run: resuming %s at frame %d of %d (%d frames done)", out, ck.extra["next_index"], len(ds),
+                 len(ck.slam.results))
         return _run_and_report(ds, ck.slam.cfg, ck.slam.device, args, out, info, resume=ck)
 
 
 def run_demo(args) -> int:
-    _quiet_warp()
     from lsw.config import load_config
     from lsw.io.datasets import open_dataset
     from lsw.io.synthetic import generate_sequence
@@ -326,11 +314,11 @@ def run_demo(args) -> int:
         out = _prepare_out(args.out, args.overwrite)
         scene_dir = out / "scene"
     t0 = time.perf_counter()
-    print("lsw demo: generating the synthetic loop scene ...", file=sys.stderr)
+    log.info("lsw demo: generating the synthetic loop scene ...")
     scene = generate_sequence(scene_dir, size="small", seed=0)
     ds = open_dataset(scene)
-    print(f"lsw demo: {len(ds)} frames {ds.intrinsics.width}x{ds.intrinsics.height}, running SLAM "
-          f"(preset demo) on {args.device} ...", file=sys.stderr)
+    log.info("lsw demo: %d frames %dx%d, running SLAM (preset demo) on %s ...", len(ds), ds.intrinsics.width,
+             ds.intrinsics.height, args.device)
     logger = make_viz_logger(args)
     try:
         _, m = run_slam(ds, cfg, device=args.device, progress=not args.no_progress, out=out,

@@ -30,12 +30,8 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    import warp as wp
-
+    from lsw.io.console import progress as progress_display
     from lsw.io.synthetic import SIZES, generate_sequence
-
-    if not getattr(args, "verbose", False):
-        wp.config.quiet = True  # no Warp banner in the command's output
 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
@@ -48,11 +44,7 @@ def run(args) -> int:
     def progress(done, total):
         nonlocal bar
         if bar is None:
-            try:
-                from tqdm import tqdm
-            except ImportError:
-                return
-            bar = tqdm(total=total, unit="frame", desc=f"synth {args.size}", leave=False)
+            bar = progress_display(total, desc=f"synth {args.size}", unit="frame", leave=False)
         bar.update(done - bar.n)
 
     t0 = time.perf_counter()

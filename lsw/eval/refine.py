@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lsw.io import console
+
 log = logging.getLogger(__name__)
 
 C0 = 0.28209479177387814
@@ -174,7 +176,7 @@ def refine_map(gaussians: dict, views, intrinsics, cfg: RefineConfig | None = No
     views: a sequence (``len``, indexing, may load lazily) of (rgb (H,W,3) float32 [0,1], depth (H,W) m
     (0 = invalid), c2w (4,4) world) — any uniform scaling of the ``intrinsics`` image
     (lsw.eval.global_map.camera_for_image); cfg: RefineConfig (default: 3DGS, 30000 iterations);
-    progress: a tqdm bar; callback(iteration, n_gaussians) after every iteration (it may raise, e.g.
+    progress: a progress display (lsw.io.console); callback(iteration, n_gaussians) after every iteration (it may raise, e.g.
     KeyboardInterrupt, which propagates); extent: scene extent [m] (None: :func:`camera_extent` of the
     views' poses, ``views.poses`` when the sequence has it); max_cache_bytes: device memory for the
     training images (8 GiB: 640×480 views take 4.9 MB each); losses: if a list, (iteration, loss) is
@@ -212,8 +214,7 @@ def refine_map(gaussians: dict, views, intrinsics, cfg: RefineConfig | None = No
     stack: list = []
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=iters, desc="refine", unit="it", dynamic_ncols=True)
+        bar = console.progress(iters, desc="refine", unit="it")
     try:
         for it in range(1, iters + 1):
             opt.set_lr(0, position_lr(it, iters, cfg.position_lr_init * extent, cfg.position_lr_final * extent))
@@ -257,7 +258,7 @@ def refine_map(gaussians: dict, views, intrinsics, cfg: RefineConfig | None = No
                     if losses is not None:
                         losses.append((it, lv))
                     if bar is not None:
-                        bar.set_postfix(loss=f"{lv:.4f}", gaussians=len(g), refresh=False)
+                        bar.set_postfix({"loss": f"{lv:.4f}", "gaussians": len(g)})
             if bar is not None:
                 bar.update(1)
             if callback is not None:

@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from lsw.io import console
+
 log = logging.getLogger(__name__)
 
 
@@ -199,8 +201,7 @@ def render_metrics(gaussians, intrinsics, views, device="cpu", lpips: bool = Tru
     it = iter(views)
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(desc=desc, unit="view", dynamic_ncols=True)
+        bar = console.progress(None, desc=desc, unit="view")
     try:
         while True:
             t0 = time.perf_counter()
