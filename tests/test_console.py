@@ -115,9 +115,46 @@ def test_plain_progress_lines_are_rate_limited():
     assert len(lines) == 2                    # nothing in between within PLAIN_EVERY_S
 
 
+def test_log_lines_print_above_a_live_status_line(capsys):
+    term = _Terminal()
+    console.setup_logging(console.NORMAL)
+    live = console.LiveLine(term)
+    live.show("batch: 1/4 done, 0 failed, 1 running")
+    handler = console.ConsoleHandler(term)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    handler.emit(logging.LogRecord("lsw.batch", logging.INFO, __file__, 1, "job a started", None, None))
+    live.show("batch: 2/4 done, 0 failed, 1 running")
+    live.close()
+    text = term.getvalue()
+    assert "job a started\n" in text
+    before, _, after = text.partition("job a started\n")
+    assert before.endswith("\r\033[K") and after.startswith("batch: 1/4")   # cleared, written, redrawn
+    assert text.endswith("batch: 2/4 done, 0 failed, 1 running\n")
+
+
 def test_library_use_prints_no_warp_banner():
     code = ("import numpy as np\nfrom lsw.eval.lpips import lpips\n"
             "a = np.random.default_rng(0).random((40, 40, 3), dtype=np.float32)\nprint(lpips(a, a * 0.9))\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "initialized" not in res.stdout + res.stderr and "Module " not in res.stdout + res.stderr
+
+
+@pytest.mark.parametrize("tty", [False, True])
+def test_batch_summary_and_job_lines(tty):
+    from lsw.batch.progress import Progress as BatchProgress
+    from lsw.cli.batch import _printer
+    stream = _Terminal() if tty else io.StringIO()
+    on_event = _printer(stream)
+    prog = BatchProgress(total=2)
+    on_event("plan", prog, None, None)
+    prog.started("a")
+    on_event("start", prog, {"id": "a"}, None)
+    prog.finished("a", "failed", 1.0)
+    on_event("done", prog, {"id": "a"}, {"status": "failed", "error": "bad input"})
+    on_event("end", prog, None, None)
+    segs = _segments(stream.getvalue().replace("\033[K", ""))
+    assert "  failed      a: bad input" in segs                     # the job's line, whole
+    assert all(s.startswith(("batch:", "  failed")) for s in segs)
+    assert segs[-1].startswith("batch: 1/2 done") or segs[-1].startswith("batch: 0/2 done")
+    assert ("\r" in stream.getvalue()) == tty

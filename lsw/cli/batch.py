@@ -37,34 +37,25 @@ def add_parser(subparsers) -> None:
 
 
 def _printer(stream):
-    """on_event for run_batch: one line per finished job, and on a terminal a live summary line."""
-    tty = stream.isatty()
-    state = {"last": ""}
-
-    def show(line, final=False):
-        if tty:
-            stream.write("\r\033[K" + line + ("\n" if final else ""))
-        elif final or line != state["last"]:
-            stream.write(line + "\n")
-        stream.flush()
-        state["last"] = line
+    """on_event for run_batch: one line per finished job, and on a terminal a live summary line
+    (lsw.io.console.LiveLine: log lines print above it)."""
+    from lsw.io.console import LiveLine, write_line
+    live = LiveLine(stream)
 
     def on_event(kind, prog, job, rec):
         if kind == "plan":
-            show(prog.line(), final=not tty)
+            live.show(prog.line(), final=not live.tty)
         elif kind == "done":
             st = rec.get("status", "failed")
-            msg = f"  {st:<11} {job['id']}" + (f": {rec['error']}" if rec.get("error") and st != "ok" else "")
-            if tty:
-                stream.write("\r\033[K" + msg + "\n")
-            else:
-                stream.write(msg + "\n")
-            show(prog.line(), final=not tty)
-        elif kind in ("start", "tick") and tty:
-            show(prog.line())
+            write_line(f"  {st:<11} {job['id']}" + (f": {rec['error']}" if rec.get("error") and st != "ok" else ""),
+                       stream)
+            live.show(prog.line(), final=not live.tty)
+        elif kind in ("start", "tick") and live.tty:
+            live.show(prog.line())
         elif kind == "end":
-            if tty:
-                show(prog.line(), final=True)
+            if live.tty:
+                live.show(prog.line(), final=True)
+            live.close()
     return on_event
 
 

@@ -6,6 +6,8 @@
 * :class:`ConsoleHandler` — the ``lsw`` command's logging handler: every record is one whole line written
   through the bars' own writer (``tqdm.write``: the bars are cleared, the line written, the bars redrawn),
   so a log line never lands inside a bar line.
+* :class:`LiveLine` — one status line rewritten in place on a terminal (``lsw batch``'s summary), each
+  new text on a line of its own elsewhere; log lines are written above it the same way.
 * :func:`set_verbosity` — ``QUIET`` (warnings and errors only, no progress), ``NORMAL``, ``VERBOSE`` (debug
   lines with the logger's name): the CLI's ``--quiet`` / ``--verbose``.
 
@@ -124,16 +126,65 @@ def progress(total=None, desc: str = "", unit: str = "it", initial: int = 0, ena
     return Progress(total, desc, unit, initial, enabled, leave=leave)
 
 
+class LiveLine:
+    """A status line on ``stream`` (stderr): on a terminal rewritten in place (``show(text)``), with
+    :func:`write_line` lines printed above it; elsewhere a changed text is a new line. ``show(text,
+    final=True)`` ends the line (it stays, the next one starts below). Nothing with ``--quiet`` unless
+    ``final``."""
+
+    def __init__(self, stream=None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = _is_terminal(self.stream)
+        self.text = ""
+        self._last_plain = None
+        with _LOCK:
+            _OPEN.append(self)
+
+    def show(self, text: str, final: bool = False) -> None:
+        with _LOCK:
+            self.text = "" if final else text
+            if verbosity() <= QUIET and not final:
+                return
+            if self.tty:
+                self.stream.write("\r\033[K" + text + ("\n" if final else ""))
+            elif final or text != self._last_plain:
+                self.stream.write(text + "\n")
+            self._last_plain = text
+            self.stream.flush()
+
+    def _clear(self) -> None:
+        if self.tty and self.text:
+            self.stream.write("\r\033[K")
+
+    def _redraw(self) -> None:
+        if self.tty and self.text and verbosity() > QUIET:
+            self.stream.write(self.text)
+            self.stream.flush()
+
+    def close(self) -> None:
+        with _LOCK:
+            if self in _OPEN:
+                _OPEN.remove(self)
+            if self.tty and self.text:
+                self.stream.write("\n")
+                self.text = ""
+
+
 def write_line(text: str, stream=None) -> None:
-    """Write one whole line to ``stream`` (stderr) without cutting a progress bar shown there."""
+    """Write one whole line to ``stream`` (stderr) without cutting a progress bar or live line shown there."""
     stream = stream if stream is not None else sys.stderr
     with _LOCK:
-        if any(p._bar is not None for p in _OPEN):
+        lives = [x for x in _OPEN if isinstance(x, LiveLine) and x.stream is stream]
+        for live in lives:
+            live._clear()
+        if any(getattr(p, "_bar", None) is not None for p in _OPEN):
             from tqdm import tqdm
             tqdm.write(text, file=stream)
         else:
             stream.write(text + "\n")
             stream.flush()
+        for live in lives:
+            live._redraw()
 
 
 class ConsoleHandler(logging.Handler):
