@@ -129,3 +129,23 @@ def test_unstaged_per_pixel_adjoint_matches_finite_differences(device):
     fd = np.array([(L(host, d0 + eps * e) - L(host, d0 - eps * e)) / (2 * eps) for e in np.eye(6)])
     errors["pose_delta"] = np.linalg.norm(pd.grad.numpy() - fd) / np.linalg.norm(fd)
     assert all(v <= 2e-3 for v in errors.values()), errors
+
+
+def test_staged_and_unstaged_kernels_share_one_body():
+    """composite_pixel.py and composite_staged.py walk the same per-entry bodies (composite.blend_entry /
+    adjoint_entry) and the same accumulation (add_warp_grads): on the CPU, where a warp is one lane and a
+    staged batch one entry, they give the same bits — images and every gradient, with the deterministic
+    mode's fixed-point sums off and on."""
+    from lsw.kernels.deterministic import set_deterministic
+    g, cam = _scene("cpu", n=600, seed=9)
+    seeds = _seed(cam, np.random.default_rng(3))
+    try:
+        for det in (False, True):
+            set_deterministic(det, on_cpu=True)
+            _, img_s, grads_s = _render_and_grads(Renderer("cpu", tile_major=False), g, cam, seeds)
+            _, img_p, grads_p = _render_and_grads(Renderer("cpu", tile_major=False, staged=False), g, cam, seeds)
+            for a, b in zip(img_s + grads_s, img_p + grads_p):
+                assert a.tobytes() == b.tobytes(), f"deterministic={det}"
+            assert any(np.abs(x).max() > 0 for x in grads_s)
+    finally:
+        set_deterministic(False)
