@@ -158,3 +158,16 @@ def test_batch_summary_and_job_lines(tty):
     assert all(s.startswith(("batch:", "  failed")) for s in segs)
     assert segs[-1].startswith("batch: 1/2 done") or segs[-1].startswith("batch: 0/2 done")
     assert ("\r" in stream.getvalue()) == tty
+
+
+def test_cli_start_up_prints_nothing_of_warp_unless_verbose(tmp_path):
+    """Warp's banner (Python) and its native start-up notes (C, straight to fd 2: "Warp CUDA warning: ...
+    driver" on a machine without one) stay off a command's output; -v shows the banner."""
+    def synth(*flags):
+        res = subprocess.run([sys.executable, "-m", "lsw", *flags, "synth", str(tmp_path / "s"), "--size", "tiny",
+                              "--frames", "2", "--overwrite"], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        return res.stdout, res.stderr
+    out, err = synth()
+    assert "Warp" not in out + err and err.splitlines()[-1].startswith("synth tiny: 2/2 frames")
+    assert "initialized" in "".join(synth("-v"))

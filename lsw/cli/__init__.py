@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from lsw.io.console import NORMAL, QUIET, VERBOSE, setup_logging
@@ -27,10 +28,28 @@ _COMMANDS = {
 
 def quiet_warp() -> None:
     """No Warp banner or per-module load lines in the command's output (Warp prints module loads at log
-    level INFO; ``quiet`` only covers the init banner)."""
+    level INFO; ``quiet`` only covers the init banner), and Warp started with its native start-up notes
+    (on a machine without an NVIDIA driver: "Warp CUDA warning: Could not find or load the NVIDIA CUDA
+    driver", printed by Warp's C library straight to file descriptor 2) kept off the terminal; ``-v``
+    shows them. A device that is not there is still an error when a command asks for it."""
     import warp as wp
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
+    if getattr(getattr(wp, "_src", None), "context", None) is not None and wp._src.context.runtime is not None:
+        return                                   # already started
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:                              # no file descriptor 2 (an embedding without stderr)
+        wp.init()
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _add_verbosity_flags(parser, default) -> None:
