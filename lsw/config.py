@@ -272,7 +272,30 @@ class RunConfig:
 
 
 @dataclass
+class InputConfig:
+    """How a recording (ROS 1 / ROS 2 bag, RealSense SDK file) or a live camera becomes frames
+    (lsw.io.recordings, lsw.io.realsense). An empty topic name: found by message type and layout."""
+    rgb_topic: str = ""                # sensor_msgs/Image or CompressedImage of the colour stream
+    depth_topic: str = ""              # sensor_msgs/Image (16UC1 / 32FC1) or CompressedImage (compressedDepth)
+    color_info_topic: str = ""         # sensor_msgs/CameraInfo of the colour stream
+    depth_info_topic: str = ""         # sensor_msgs/CameraInfo of the depth stream
+    gt_topic: str = ""                 # ground truth: PoseStamped / PoseWithCovarianceStamped / Odometry /
+                                       # TransformStamped / tf2_msgs/TFMessage ("" = none)
+    gt_frame: str = ""                 # with a TF gt_topic: the child frame whose pose is the camera's
+    max_dt: float = checked(0.02, POSITIVE)        # colour-depth pairing tolerance [s]
+    gt_max_dt: float = checked(0.1, POSITIVE)      # ground truth: interpolate across gaps up to this [s]
+    depth_scale: float = checked(0.0, NON_NEGATIVE)  # 16-bit depth units per metre (0: the recording's,
+                                                     # RealSense depth units, else 1000 = millimetres)
+    camera_width: int = checked(640, at_least(1))   # live camera (lsw run --camera): stream size and rate
+    camera_height: int = checked(480, at_least(1))
+    camera_fps: int = checked(30, at_least(1))
+    camera_align: bool = True          # live camera: depth aligned to colour by the SDK (rs.align); false: the
+                                       # unregistered streams and their ColorCamera
+
+
+@dataclass
 class Config:
+    input: InputConfig = field(default_factory=InputConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     submaps: SubmapConfig = field(default_factory=SubmapConfig)

@@ -150,8 +150,8 @@ def _slam_stage(job: dict, job_dir: Path, device: str, checkpoint_every: int, re
     from lsw.slam.runner import resume_point, run_sequence
     from lsw.slam.system import SLAM
 
-    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"])
     cfg = config_from_dict(job["config"], f"job {job['id']}")
+    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"], input=cfg.input)
     info = {"dataset": job["dataset"], "stride": job["stride"], "max_frames": job["max_frames"],
             "dataset_len": len(ds), "checkpoint_every": checkpoint_every, "batch_job": job["fingerprint"]}
     slam, where = None, {}

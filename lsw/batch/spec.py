@@ -38,6 +38,8 @@ from pathlib import Path
 
 import yaml
 
+from lsw.io.recordings import is_recording
+
 MAX_JOBS = 100000
 _TOP_KEYS = ("datasets", "configs", "repeats", "device", "stride", "max_frames", "eval")
 _DATASET_KEYS = ("path", "preset", "name", "stride", "max_frames")
@@ -271,9 +273,9 @@ def _parse_datasets(source, items, base, stride, max_frames) -> list:
         p = Path(pattern).expanduser()
         full = p if p.is_absolute() else base / p
         if glob.has_magic(pattern):
-            paths = sorted(Path(m) for m in glob.glob(str(full)) if Path(m).is_dir())
+            paths = sorted(Path(m) for m in glob.glob(str(full)) if Path(m).is_dir() or is_recording(m))
             if not paths:
-                _fail(source, f"{key}.path", f"glob {pattern!r} matches no folder (from {base})")
+                _fail(source, f"{key}.path", f"glob {pattern!r} matches no folder or recording (from {base})")
             if opts["name"] is not None and len(paths) > 1:
                 _fail(source, f"{key}.name", f"one name for the {len(paths)} folders of a glob")
         else:

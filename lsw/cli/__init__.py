@@ -18,6 +18,7 @@ _COMMANDS = {
     "eval": "eval",     # lsw eval RUN_DIR
     "batch": "batch",   # lsw batch SPEC.yaml --out DIR
     "view": "view",     # lsw view RUN_DIR: the map in a browser (lsw[viz])
+    "inspect": "inspect",  # lsw inspect RECORDING|DIR: topics / kind, and what lsw would use
 }
 
 

@@ -22,8 +22,10 @@ log = logging.getLogger(__name__)
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run", help="run SLAM on an RGB-D dataset folder",
                               description="Run SLAM on DATASET_DIR and write trajectory, submaps, metrics and a plot.")
-    p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", default=None,
-                   help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder (not with --resume)")
+    p.add_argument("dataset", metavar="DATASET", nargs="?", default=None,
+                   help="TUM / Replica / ScanNet / ScanNet++ / 7-Scenes folder, or a recording: ROS 1 .bag, ROS 2 "
+                        "bag folder / .mcap, RealSense SDK .bag (needs lsw[ros]; topics: --set input.*) (not with "
+                        "--resume or --camera)")
     p.add_argument("--config", default=None, help="preset name (tum, replica, scannet, scannetpp, synthetic: the fast "
                    "front end; tum-paper, replica-paper, ...: the paper's settings; cpu; demo) or YAML file; "
                    "default: chosen from the dataset kind")
@@ -43,6 +45,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the interrupted run in RUN_DIR from its checkpoint.pkl (same dataset, "
                         "config and options) and write its outputs there")
+    p.add_argument("--camera", default=None, choices=["realsense"],
+                   help="run on a live camera (needs lsw[realsense]); Ctrl-C ends the run and writes every output")
+    p.add_argument("--camera-file", default=None, metavar="BAG",
+                   help="with --camera realsense: play this RealSense SDK recording through the SDK instead of a "
+                        "connected camera (as fast as SLAM takes frames)")
     add_viz_arguments(p)
     p.set_defaults(func=run)
 
@@ -59,7 +66,7 @@ def add_parser(subparsers) -> None:
 
 
 _PRESET_FOR_KIND = {"tum": "tum", "replica": "replica", "scannet": "scannet", "scannetpp": "scannetpp",
-                    "7scenes": "tum", "generic": "tum"}
+                    "7scenes": "tum", "generic": "tum", "rosbag": "tum", "realsense": "tum"}
 
 
 def default_preset(ds) -> str:
@@ -227,18 +234,13 @@ def run(args) -> int:
     check_viz_arguments(args)
     if args.resume is not None:
         return _resume(args)
+    if args.camera is not None or args.camera_file is not None:
+        from lsw.cli.live import run_camera
+        return run_camera(args)
     if args.dataset is None or args.out is None:
-        raise ValueError("lsw run needs DATASET_DIR and --out DIR (or --resume RUN_DIR)")
-    if args.checkpoint_every is not None and args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if args.stride < 1:
-        raise ValueError(f"--stride must be >= 1, got {args.stride}")
-    if args.max_frames is not None and args.max_frames < 1:
-        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
-    if not Path(args.dataset).is_dir():
-        raise FileNotFoundError(f"DATASET_DIR {args.dataset}: no such folder")
-    ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames)
-    cfg = load_config(args.config or default_preset(ds), overrides=args.overrides)
+        raise ValueError("lsw run needs DATASET (a folder or recording) and --out DIR (or --resume RUN_DIR)")
+    check_run_counts(args)
+    ds, cfg = open_with_config(args.dataset, args.config, args.overrides, args.stride, args.max_frames)
     from lsw.io.run_lock import RunLock
     with RunLock(args.out):        # one writer per --out (refused while another run writes it)
         out = _prepare_out(args.out, args.overwrite)
@@ -246,6 +248,31 @@ def run(args) -> int:
         info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
                 "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
         return _run_and_report(ds, cfg, device, args, out, info, resume=None)
+
+
+def check_run_counts(args) -> None:
+    """--checkpoint-every / --stride / --max-frames in range (one-line errors before any work)."""
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.stride < 1:
+        raise ValueError(f"--stride must be >= 1, got {args.stride}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+
+
+def open_with_config(dataset, config, overrides, stride=1, max_frames=None):
+    """(dataset, Config) for ``lsw run``: a folder is opened first and picks its preset; a recording needs
+    the config first (its ``input`` section names topics and tolerances; default preset tum)."""
+    from lsw.config import load_config
+    from lsw.io.datasets import open_dataset
+    from lsw.io.recordings import is_recording
+    if not Path(dataset).exists():
+        raise FileNotFoundError(f"DATASET {dataset}: no such folder or recording")
+    if is_recording(dataset):
+        cfg = load_config(config or "tum", overrides=overrides)
+        return open_dataset(dataset, stride=stride, max_frames=max_frames, input=cfg.input), cfg
+    ds = open_dataset(dataset, stride=stride, max_frames=max_frames)
+    return ds, load_config(config or default_preset(ds), overrides=overrides)
 
 
 def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:

@@ -1,5 +1,19 @@
 # Base preset: every key of lsw.config.Config with the TUM-RGBD values of the LoopSplat
 # supplementary ("Per-dataset Hyperparameters", "Implementation Details"); other presets inherit it.
+input:                     # recordings and live cameras (docs/recordings.md); "" = found by type / layout
+  rgb_topic: ""            # colour: sensor_msgs/Image (rgb8, bgr8, mono8, ...) or CompressedImage (JPEG / PNG)
+  depth_topic: ""          # depth: Image 16UC1 / 32FC1, or CompressedImage "compressedDepth"
+  color_info_topic: ""     # sensor_msgs/CameraInfo of the colour camera
+  depth_info_topic: ""     # sensor_msgs/CameraInfo of the depth camera (the SLAM camera)
+  gt_topic: ""             # ground truth (PoseStamped, PoseWithCovarianceStamped, Odometry, TransformStamped, TF)
+  gt_frame: ""             # with a TF ground-truth topic: the child frame to use
+  max_dt: 0.02             # colour-depth pairing tolerance [s]
+  gt_max_dt: 0.1           # ground truth interpolated to frame times across gaps up to this [s]
+  depth_scale: 0.0         # 16-bit depth units per metre; 0: RealSense depth units from the file, else 1000 (mm)
+  camera_width: 640        # lsw run --camera realsense: stream size and frame rate
+  camera_height: 480
+  camera_fps: 30
+  camera_align: true       # live camera: depth aligned to colour by the SDK (rs.align)
 tracking:
   iterations: 200          # iter_t
   lambda_color: 0.6        # λ_c

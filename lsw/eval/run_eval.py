@@ -114,16 +114,16 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
         raise FileNotFoundError(f"--gt-mesh {gt_mesh}: no such file")
 
 
-def _open_dataset(dataset, metrics):
+def _open_dataset(dataset, metrics, cfg):
     from lsw.io.datasets import open_dataset
     what = "--dataset"
     if dataset is None and metrics.get("dataset_path"):
         dataset, what = metrics["dataset_path"], "the run's dataset (metrics.json dataset_path)"
     if dataset is None:
         return None
-    if not Path(dataset).is_dir():
-        raise FileNotFoundError(f"{what} {dataset}: no such folder (pass --dataset DIR)")
-    return open_dataset(dataset)
+    if not Path(dataset).exists():
+        raise FileNotFoundError(f"{what} {dataset}: no such folder or recording (pass --dataset DIR)")
+    return open_dataset(dataset, input=getattr(cfg, "input", None))     # a recording: the run's input keys
 
 
 def _trajectory(ev, ds, ts, est, staged_dir):
@@ -275,7 +275,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
     submaps = read_submap_plys(run_dir)
     if not submaps:
         raise FileNotFoundError(f"{run_dir / 'submaps'}: no submap_NNN.ply files (the run folder holds no map)")
-    ds = _open_dataset(dataset, metrics)
+    ds = _open_dataset(dataset, metrics, cfg)
     ref_mesh = Path(gt_mesh) if gt_mesh is not None else (Path(ds.root) / "mesh.ply" if ds is not None else None)
     if mesh and ref_mesh is not None and ref_mesh.is_file():
         from lsw.io.mesh import read_mesh

@@ -48,18 +48,27 @@ def _imread(path, flags) -> np.ndarray:
         raise FileNotFoundError(f"{path}: image file not found")
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: image file is empty")
-    cv2 = _cv2()
     # np.fromfile + imdecode: handles non-ASCII paths and never returns a partial image silently
-    buf = np.fromfile(str(path), dtype=np.uint8)
-    _check_complete(path, buf)
-    _check_declared_size(path, buf)
+    return decode_image(np.fromfile(str(path), dtype=np.uint8), path, flags)
+
+
+def decode_image(buf, source, flags=None) -> np.ndarray:
+    """Decode an encoded image (PNG / JPEG / TIFF / EXR bytes or a uint8 array) as stored (OpenCV
+    channel order, ``IMREAD_UNCHANGED`` unless ``flags``), with the checks of the module doc; errors
+    name ``source`` (a file, or e.g. "bag.mcap /camera/color/image_raw/compressed message 12")."""
+    cv2 = _cv2()
+    buf = np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray) else buf.reshape(-1).view(np.uint8)
+    if buf.size == 0:
+        raise ValueError(f"{source}: image is empty")
+    _check_complete(source, buf)
+    _check_declared_size(source, buf)
     try:
-        img = cv2.imdecode(buf, flags)
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED if flags is None else flags)
     except cv2.error as exc:
         first = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
-        raise ValueError(f"{path}: cannot decode image ({first.strip()[:200]})") from None
+        raise ValueError(f"{source}: cannot decode image ({first.strip()[:200]})") from None
     if img is None or img.size == 0:
-        raise ValueError(f"{path}: cannot decode image (corrupt or unsupported format)")
+        raise ValueError(f"{source}: cannot decode image (corrupt or unsupported format)")
     return img
 
 
@@ -205,7 +214,14 @@ def read_color(path) -> np.ndarray:
     Accepts 8-bit or 16-bit, 1/3/4 channels (grey is replicated, alpha dropped).
     """
     cv2 = _cv2()
-    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    return color_from_bgr(_imread(path, cv2.IMREAD_UNCHANGED), path)
+
+
+def color_from_bgr(img, source) -> np.ndarray:
+    """A decoded colour image as OpenCV stores it (grey, BGR or BGRA; 8- or 16-bit) -> (H,W,3) float32
+    RGB in [0,1]; ValueError naming ``source`` for another dtype or channel count."""
+    cv2 = _cv2()
+    path = source
     if img.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"{path}: colour image has dtype {img.dtype}, expected 8- or 16-bit")
     if img.ndim == 3 and img.shape[2] == 1:
@@ -245,7 +261,12 @@ def read_depth(path, depth_scale: float, invalid_value: int | None = None) -> np
     """
     if not (depth_scale > 0 and np.isfinite(depth_scale)):
         raise ValueError(f"{path}: depth_scale must be a positive number, got {depth_scale!r}")
-    raw = read_depth_raw(path)
+    return depth_from_raw(read_depth_raw(path), depth_scale, invalid_value)
+
+
+def depth_from_raw(raw, depth_scale: float, invalid_value: int | None = None) -> np.ndarray:
+    """Stored depth (H,W) uint16 or float32 -> float32 metres = stored / depth_scale, 0 = invalid (NaN,
+    inf, negative and ``invalid_value`` of uint16 depth)."""
     depth = raw.astype(np.float32) / np.float32(depth_scale)
     bad = ~np.isfinite(depth) | (depth < 0)
     if invalid_value is not None and raw.dtype == np.uint16:

@@ -364,7 +364,8 @@ def open_resume(run_dir, device=None):
         raise ValueError(f"{path}: not a checkpoint of 'lsw run' (no dataset information)")
     _check_run_extra(path, ck.extra)
     try:
-        ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"))
+        ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"),
+                          input=getattr(ck.slam.cfg, "input", None))   # a recording's topics / tolerances
     except (ValueError, OSError) as exc:
         raise type(exc)(f"--resume {run_dir}: {exc}") from None
     if "dataset_len" in info and len(ds) != info["dataset_len"]:

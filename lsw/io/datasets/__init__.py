@@ -11,6 +11,10 @@ these rules, in this order; the first that matches wins:
 5. ``7scenes``   — ``frame-NNNNNN.color.png|jpg`` files
 6. ``generic``   — ``rgb/`` and ``depth/`` folders (intrinsics must be given as options)
 
+A recording — a ROS 1 ``.bag`` (RealSense SDK files too), a ROS 2 bag folder or ``.mcap`` / ``.db3``
+file — is kind ``rosbag`` (:mod:`lsw.io.recordings`; the dataset reports ``realsense`` for SDK files);
+its topics and tolerances come from ``input=`` (an ``lsw.config.InputConfig``), which folder kinds ignore.
+
 A missing folder raises FileNotFoundError; a folder matching no rule raises ValueError naming
 it and listing what was looked for. Options a loader does not take raise ValueError.
 """
@@ -21,6 +25,7 @@ import inspect
 from pathlib import Path
 
 from lsw.io.datasets.base import BadFrameError, FrameRecord, RGBDDataset
+from lsw.io.recordings import is_recording
 
 KINDS = {
     "tum": ("lsw.io.datasets.tum", "TUMDataset"),
@@ -29,7 +34,9 @@ KINDS = {
     "scannetpp": ("lsw.io.datasets.scannetpp", "ScanNetPPDataset"),
     "7scenes": ("lsw.io.datasets.sevenscenes", "SevenScenesDataset"),
     "generic": ("lsw.io.datasets.generic", "GenericDataset"),
+    "rosbag": ("lsw.io.recordings.dataset", "RecordingDataset"),
 }
+RECORDING_KINDS = ("rosbag", "realsense")
 
 _RULES = [
     ("tum", "rgb.txt and depth.txt"),
@@ -59,10 +66,12 @@ def _matches(kind: str, root: Path) -> bool:
 
 
 def detect_kind(path) -> str:
-    """The dataset kind of a folder by the rules in the module docstring."""
+    """The dataset kind of a folder (or recording) by the rules in the module docstring."""
     root = Path(path)
     if not root.exists():
         raise FileNotFoundError(f"{root}: dataset folder not found")
+    if is_recording(root):
+        return "rosbag"
     if not root.is_dir():
         raise ValueError(f"{root}: is not a folder")
     for kind, _ in _RULES:
@@ -79,10 +88,11 @@ def dataset_class(kind: str):
     return getattr(importlib.import_module(mod), name)
 
 
-def open_dataset(path, kind=None, stride=1, max_frames=None, **options) -> RGBDDataset:
-    """Open an RGB-D dataset folder -> RGBDDataset (``len``, ``ds[i]`` -> Frame, iteration).
+def open_dataset(path, kind=None, stride=1, max_frames=None, input=None, **options) -> RGBDDataset:
+    """Open an RGB-D dataset folder or recording -> RGBDDataset (``len``, ``ds[i]`` -> Frame, iteration).
 
-    kind: None (detect), "tum", "replica", "scannet", "scannetpp", "7scenes" or "generic";
+    kind: None (detect), "tum", "replica", "scannet", "scannetpp", "7scenes", "generic" or "rosbag";
+    input: the recording options (``lsw.config.InputConfig``; ignored by folder kinds);
     stride / max_frames: keep every stride-th frame, then at most max_frames; options: the
     loader's keyword options (e.g. ``crop``, ``intrinsics``, ``fx``...; see each loader).
     Options set to None are ignored.
@@ -90,12 +100,14 @@ def open_dataset(path, kind=None, stride=1, max_frames=None, **options) -> RGBDD
     root = Path(path)
     if not root.exists():
         raise FileNotFoundError(f"{root}: dataset folder not found")
-    if not root.is_dir():
-        raise ValueError(f"{root}: is not a folder")
     kind = detect_kind(root) if kind is None else str(kind).lower()
     if kind in ("7-scenes", "sevenscenes"):
         kind = "7scenes"
-    cls = dataset_class(kind)
+    if kind in RECORDING_KINDS:
+        options["input"] = input
+    elif not root.is_dir():
+        raise ValueError(f"{root}: is not a folder")
+    cls = dataset_class("rosbag" if kind in RECORDING_KINDS else kind)
     options = {k: v for k, v in options.items() if v is not None}
     accepted = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "root")]
     unknown = sorted(set(options) - set(accepted))
@@ -105,4 +117,4 @@ def open_dataset(path, kind=None, stride=1, max_frames=None, **options) -> RGBDD
     return cls(root, stride=stride, max_frames=max_frames, **options)
 
 
-__all__ = ["open_dataset", "detect_kind", "dataset_class", "KINDS", "RGBDDataset", "BadFrameError", "FrameRecord"]
+__all__ = ["open_dataset", "detect_kind", "dataset_class", "KINDS", "RECORDING_KINDS", "is_recording", "RGBDDataset", "BadFrameError", "FrameRecord"]

@@ -1,0 +1,280 @@
+"""A recording as an RGB-D dataset: :class:`RecordingDataset` (kind ``rosbag``, or ``realsense`` for a
+RealSense SDK file), the same sequence protocol as the folder loaders (``len``, ``ds[i]``, iteration).
+
+Opening reads the bag's index, the first message of each image and CameraInfo topic, the extrinsics
+and the ground-truth topic — never the images. Then:
+
+- pairing: each colour message takes the nearest depth message within ``input.max_dt`` seconds by log
+  time (the time the recorder stored; a RealSense SDK file stores the frame time), one to one (a
+  depth message contested by two colour ones goes to the nearer); ``pairing`` holds the counts of
+  frames and of unpaired colour and depth messages (logged);
+- frame times: the colour message's log time [s]; ground truth (``input.gt_topic``) interpolated to it
+  (translation linear, rotation on SO(3)) across gaps up to ``input.gt_max_dt``, else None;
+- iteration streams the paired messages in file order (each chunk read once, a message kept only until
+  its frame is made: memory independent of the bag's length); ``ds[i]`` reads the two messages through
+  the bag's index;
+- depth: 16-bit units / depth scale (``input.depth_scale``, RealSense depth units, else 1000 = mm),
+  32FC1 in metres; CameraInfo distortion (plumb_bob, rational_polynomial) undistorted with OpenCV to the
+  same K (colour bilinear, depth nearest);
+- unregistered streams: ``color_camera`` is the :class:`lsw.io.types.ColorCamera` of the colour stream
+  (None when registered). Until colour registration is merged, :func:`color_on_depth_grid` is the
+  interim: the colour image resized to the depth grid with a warning that the colour camera is not
+  applied yet.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lsw.geometry import make_pose, so3_exp, so3_log
+from lsw.io import images
+from lsw.io.datasets.base import BadFrameError, FrameRecord, RGBDDataset
+from lsw.io.recordings import calibration as calib
+from lsw.io.recordings.bag import BagSource
+from lsw.io.recordings.messages import decode_color, decode_depth
+from lsw.io.recordings.streams import INFO_TYPE, is_realsense, select_streams
+
+log = logging.getLogger("lsw.io")
+
+_OPTION_DEFAULTS = {"rgb_topic": "", "depth_topic": "", "color_info_topic": "", "depth_info_topic": "",
+                    "gt_topic": "", "gt_frame": "", "max_dt": 0.02, "gt_max_dt": 0.1, "depth_scale": 0.0}
+
+
+@dataclass
+class InputOptions:
+    """The recording keys of ``lsw.config.InputConfig`` (see there); built by :func:`input_options`."""
+    rgb_topic: str = ""
+    depth_topic: str = ""
+    color_info_topic: str = ""
+    depth_info_topic: str = ""
+    gt_topic: str = ""
+    gt_frame: str = ""
+    max_dt: float = 0.02
+    gt_max_dt: float = 0.1
+    depth_scale: float = 0.0
+
+
+def input_options(value) -> InputOptions:
+    """InputOptions from an InputConfig (or any object with those attributes), a dict, or None."""
+    if value is None:
+        return InputOptions()
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(_OPTION_DEFAULTS))
+        if unknown:
+            raise ValueError(f"input options: unknown key(s) {', '.join(unknown)}")
+        return InputOptions(**value)
+    return InputOptions(**{k: getattr(value, k, d) for k, d in _OPTION_DEFAULTS.items()})
+
+
+@dataclass
+class MessageFrame(FrameRecord):
+    """A frame of a recording: the positions of its colour and depth messages in their topics."""
+    rgb_k: int = 0
+    depth_k: int = 0
+
+
+def pair_by_time(t_color: np.ndarray, t_depth: np.ndarray, max_dt_ns: int) -> list[tuple[int, int]]:
+    """One-to-one (colour index, depth index) pairs, nearest within ``max_dt_ns``, in colour order."""
+    if len(t_color) == 0 or len(t_depth) == 0:
+        return []
+    j = np.clip(np.searchsorted(t_depth, t_color), 1, len(t_depth) - 1) if len(t_depth) > 1 else \
+        np.zeros(len(t_color), dtype=np.int64)
+    if len(t_depth) > 1:
+        left = np.abs(t_color - t_depth[j - 1]) <= np.abs(t_depth[j] - t_color)
+        j = np.where(left, j - 1, j)
+    dt = np.abs(t_depth[j] - t_color)
+    taken: dict[int, int] = {}
+    for i in np.argsort(dt, kind="stable"):
+        if dt[i] <= max_dt_ns and int(j[i]) not in taken:
+            taken[int(j[i])] = int(i)
+    return sorted((i, d) for d, i in taken.items())
+
+
+def interpolate_poses(t_query: np.ndarray, t_pose: np.ndarray, poses: np.ndarray, max_gap_ns: int) -> list:
+    """Poses at ``t_query`` [ns]: linear in translation, geodesic in rotation between the two samples
+    around each query when they are at most ``max_gap_ns`` apart (a query on a sample takes it); None
+    outside the samples or across a longer gap."""
+    out = []
+    for t in t_query:
+        k = int(np.searchsorted(t_pose, t))
+        if k < len(t_pose) and t_pose[k] == t:
+            out.append(poses[k].copy())
+            continue
+        if k == 0 or k == len(t_pose) or t_pose[k] - t_pose[k - 1] > max_gap_ns:
+            out.append(None)
+            continue
+        s = float(t - t_pose[k - 1]) / float(t_pose[k] - t_pose[k - 1])
+        A, B = poses[k - 1], poses[k]
+        R = A[:3, :3] @ so3_exp(s * so3_log(A[:3, :3].T @ B[:3, :3]))
+        out.append(make_pose(R, (1 - s) * A[:3, 3] + s * B[:3, 3]))
+    return out
+
+
+def color_on_depth_grid(rgb: np.ndarray, depth_shape, color_camera, warned: list) -> np.ndarray:
+    """INTERIM colour-to-depth step for unregistered streams (``color_camera`` not None): the colour
+    image resized (bilinear) to the depth grid, the colour camera's intrinsics and extrinsic NOT applied
+    (one warning per dataset says so). To be replaced by ``lsw.io.color_registration.register_color``."""
+    if not warned:
+        log.warning("colour and depth are separate cameras (%s); the colour camera model is not applied yet: "
+                    "colour is resized to the depth grid", color_camera.source)
+        warned.append(True)
+    h, w = depth_shape
+    if rgb.shape[:2] == (h, w):
+        return rgb
+    import cv2
+    return np.clip(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
+
+
+class RecordingDataset(RGBDDataset):
+    """A ROS 1 / ROS 2 bag or RealSense SDK file (module doc). Extra attributes: ``source`` (BagSource),
+    ``streams`` (the topics used and why), ``color_camera`` (ColorCamera or None), ``pairing`` (counts),
+    ``damage`` (None, or why the bag's end is unusable)."""
+
+    kind = "rosbag"
+
+    def __init__(self, root, *, stride=1, max_frames=None, crop=0, max_consecutive_bad=10, input=None):
+        opts = input_options(input)
+        self.source = BagSource(root)
+        self.damage = self.source.damage
+        if is_realsense(self.source.topics):
+            self.kind = "realsense"
+        self.streams = select_streams(self.source, opts)
+        self._cameras(opts)
+        records = self._frames(opts)
+        self._buffer: dict = {}
+        self._maps: dict = {}
+        self._warned: list = []
+        super().__init__(root, records, calib.intrinsics_of(self.depth_model), self._scale, stride=stride,
+                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
+                         name=Path(root).name.split(".")[0] or Path(root).name)
+
+    # ---- opening -----------------------------------------------------------------------------
+    def _cameras(self, opts) -> None:
+        src, st = self.source, self.streams
+        color = calib.read_camera(src, st.color_info, "colour")
+        depth = calib.read_camera(src, st.depth_info, "depth")
+        registered = calib.is_registered(st, depth, color)
+        if depth is None:
+            if color is None or not registered:
+                infos = [t for t, i in src.topics.items() if i.msgtype == INFO_TYPE]
+                raise ValueError(f"{src.path}: no CameraInfo for the depth topic {st.depth} (CameraInfo topics: "
+                                 f"{', '.join(infos) or 'none'}); name one with --set input.depth_info_topic=TOPIC")
+            depth = color
+        self.depth_model, self.color_model = depth, color or depth
+        self.color_camera = None if registered else calib.color_camera_of(src, st, depth, color,
+                                                                          self.kind == "realsense")
+        units = calib.realsense_depth_units(src) if self.kind == "realsense" else None
+        self._scale = opts.depth_scale or (1.0 / units if units else 1000.0)
+
+    def _frames(self, opts) -> list:
+        src, st = self.source, self.streams
+        src.index([st.rgb, st.depth])
+        t_rgb, t_depth = src.times(st.rgb), src.times(st.depth)
+        pairs = pair_by_time(t_rgb, t_depth, int(round(opts.max_dt * 1e9)))
+        self.pairing = {"frames": len(pairs), "color_messages": len(t_rgb), "depth_messages": len(t_depth),
+                        "unpaired_color": len(t_rgb) - len(pairs), "unpaired_depth": len(t_depth) - len(pairs),
+                        "max_dt": opts.max_dt}
+        log.info("%s: %d frames from %s + %s; %d colour and %d depth messages without a partner within %.3f s",
+                 src.path, len(pairs), st.rgb, st.depth, self.pairing["unpaired_color"],
+                 self.pairing["unpaired_depth"], opts.max_dt)
+        if not pairs:
+            raise ValueError(f"{src.path}: no colour message of {st.rgb} has a depth message of {st.depth} within "
+                             f"{opts.max_dt} s (raise input.max_dt)")
+        t_frames = np.array([t_rgb[i] for i, _ in pairs], dtype=np.int64)
+        c2ws = [None] * len(pairs)
+        if opts.gt_topic:
+            t_gt, poses = calib.gt_poses(src, opts.gt_topic, opts.gt_frame)
+            c2ws = interpolate_poses(t_frames, t_gt, poses, int(round(opts.gt_max_dt * 1e9)))
+        return [MessageFrame(f"{src.path}:{st.rgb}#{i}", f"{src.path}:{st.depth}#{d}", float(t) * 1e-9, c2w,
+                             rgb_k=i, depth_k=d) for (i, d), t, c2w in zip(pairs, t_frames, c2ws)]
+
+    # ---- reading -----------------------------------------------------------------------------
+    def _message(self, topic: str, k: int, label: str):
+        raw = self._buffer.get((topic, k))
+        if raw is None:
+            try:
+                raw = self.source.read(topic, k)
+            except ValueError:
+                raise
+            except Exception as exc:   # rosbags' reader errors on a damaged chunk
+                raise BadFrameError(f"{label}: cannot be read ({' '.join(map(str, exc.args)) or type(exc).__name__})") from None
+        return self.source.deserialize(raw, self.source.topics[topic].msgtype, label)
+
+    def _read_rgb(self, rec: MessageFrame) -> np.ndarray:
+        return decode_color(self._message(self.streams.rgb, rec.rgb_k, rec.rgb_path), rec.rgb_path)
+
+    def _read_depth(self, rec: MessageFrame) -> np.ndarray:
+        arr, unit = decode_depth(self._message(self.streams.depth, rec.depth_k, rec.depth_path), rec.depth_path)
+        m = self.depth_model
+        if arr.shape != (m.height, m.width):
+            raise BadFrameError(f"{rec.depth_path}: depth is {arr.shape[1]}x{arr.shape[0]}, its CameraInfo "
+                                f"({self.streams.depth_info}) says {m.width}x{m.height}")
+        if unit == "metres":
+            return images.depth_from_raw(arr, 1.0)
+        return images.depth_from_raw(arr, self.depth_scale, self.depth_invalid_value)
+
+    def _undistort(self, img, model, nearest: bool):
+        if not model.distorted:
+            return img
+        import cv2
+        key = (id(model), nearest)
+        if key not in self._maps:
+            self._maps[key] = cv2.initUndistortRectifyMap(model.K, model.D, None, model.K,
+                                                          (model.width, model.height), cv2.CV_32FC1)
+        if img.shape[:2] != (model.height, model.width):
+            return img            # the size checks report it
+        mx, my = self._maps[key]
+        return cv2.remap(img, mx, my, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+    def _adjust(self, rgb, depth, rec):
+        depth = self._undistort(depth, self.depth_model, nearest=True)
+        rgb = np.clip(self._undistort(rgb, self.color_model, nearest=False), 0.0, 1.0) \
+            if self.color_model.distorted else rgb
+        if self.color_camera is not None:
+            rgb = color_on_depth_grid(rgb, depth.shape, self.color_camera, self._warned)
+        return rgb, depth
+
+    # ---- streaming ---------------------------------------------------------------------------
+    def __iter__(self):
+        return self._iterate(self._streamed_getter())
+
+    def iter_prefetch(self, workers: int = 2, ahead: int = 4):
+        """Streamed from the file in order (decoding raw images costs little next to reading them)."""
+        return self._iterate(self._streamed_getter())
+
+    def _streamed_getter(self):
+        st, recs = self.streams, self._records
+        last_use = {}
+        for n, r in enumerate(recs):
+            last_use[(st.rgb, r.rgb_k)] = n
+            last_use[(st.depth, r.depth_k)] = n
+        wanted = {st.rgb: {r.rgb_k for r in recs}, st.depth: {r.depth_k for r in recs}}
+        stream = [self.source.stream(wanted)]
+        buf = self._buffer = {}
+
+        def get(i):
+            r = recs[i]
+            keys = ((st.rgb, r.rgb_k), (st.depth, r.depth_k))
+            while stream[0] is not None and any(k not in buf for k in keys):
+                try:
+                    topic, k, raw = next(stream[0])
+                except StopIteration:
+                    stream[0] = None
+                    break
+                except Exception as exc:   # a damaged chunk: the rest is read message by message
+                    log.warning("%s: streaming stopped (%s); reading the remaining frames one by one",
+                                self.source.path, " ".join(map(str, exc.args)) or type(exc).__name__)
+                    stream[0] = None
+                    break
+                buf[(topic, k)] = raw
+            try:
+                return self[i]
+            finally:
+                for k in keys:
+                    if last_use.get(k, -1) <= i:
+                        buf.pop(k, None)
+        return get

@@ -1,0 +1,225 @@
+"""A ROS 1 bag without a usable index, read by scanning its records from the start.
+
+A bag whose recorder was killed (``rosbag record`` writes the index only on close: ``index_pos`` is 0)
+or a file cut short (the index at its end is gone) cannot be opened by rosbags ("Bag is not indexed").
+:class:`Ros1Scan` walks the records (bag format 2.0: ``u32 header_len, header fields name=value,
+u32 data_len, data``): connection records, and chunks (none / bz2 / lz4) whose message records it
+indexes by (time, chunk position, offset). The walk stops at the first record that does not parse or is
+cut short; the messages before it are used and ``damage`` says where it stopped. The scan keeps only
+the index (one chunk is in memory at a time); reading a message afterwards reads its chunk again.
+
+Every declared length is checked against the file size before anything is allocated.
+"""
+from __future__ import annotations
+
+import bz2
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+OP_MSG, OP_BAG_HEADER, OP_INDEX, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
+_MAX_HEADER = 1 << 20          # a record header is a few hundred bytes; refuse absurd declared sizes
+
+
+@dataclass
+class ScanConnection:
+    """One connection of the scanned bag (the fields BagSource uses of a rosbags Connection)."""
+    id: int
+    topic: str
+    msgtype: str
+    msgdef: str
+    msgcount: int = 0
+    owner: object = None
+
+
+class _Cut(Exception):
+    """A record that is cut short or does not parse."""
+
+
+def _fields(buf: bytes) -> dict:
+    out, i = {}, 0
+    while i < len(buf):
+        if i + 4 > len(buf):
+            raise _Cut("header field length cut short")
+        (n,) = struct.unpack_from("<I", buf, i)
+        i += 4
+        if n > len(buf) - i:
+            raise _Cut("header field longer than its header")
+        name, sep, value = buf[i:i + n].partition(b"=")
+        if not sep:
+            raise _Cut("header field without '='")
+        out[name.decode("latin-1")] = value
+        i += n
+    return out
+
+
+def _record(buf, pos: int, end: int):
+    """(fields, data_start, data_len, next_pos) of the record at ``pos`` of ``buf`` (bytes or mmap-like)."""
+    if pos + 4 > end:
+        raise _Cut(f"record header cut short at byte {pos}")
+    (hlen,) = struct.unpack_from("<I", buf, pos)
+    if hlen > _MAX_HEADER or pos + 8 + hlen > end:
+        raise _Cut(f"record at byte {pos} is cut short (header of {hlen} bytes)")
+    fields = _fields(bytes(buf[pos + 4:pos + 4 + hlen]))
+    (dlen,) = struct.unpack_from("<I", buf, pos + 4 + hlen)
+    start = pos + 8 + hlen
+    if start + dlen > end:
+        raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, {end - start} left)")
+    if "op" not in fields or len(fields["op"]) != 1:
+        raise _Cut(f"record at byte {pos} has no op field")
+    return fields, start, dlen, start + dlen
+
+
+def _u32(fields, name) -> int:
+    v = fields.get(name, b"")
+    if len(v) != 4:
+        raise _Cut(f"field {name} is not a uint32")
+    return struct.unpack("<I", v)[0]
+
+
+def _time(fields) -> int:
+    v = fields.get("time", b"")
+    if len(v) != 8:
+        raise _Cut("message time is not 8 bytes")
+    sec, nsec = struct.unpack("<II", v)
+    return sec * 1_000_000_000 + nsec
+
+
+def _decompress(kind: bytes, data: bytes, size: int) -> bytes:
+    if kind == b"none":
+        return data
+    if kind == b"bz2":
+        out = bz2.decompress(data)
+    elif kind == b"lz4":
+        from lz4.frame import decompress    # installed with rosbags
+        out = decompress(data)
+    else:
+        raise _Cut(f"unknown chunk compression {kind.decode('latin-1')!r}")
+    if len(out) != size:
+        raise _Cut(f"chunk decompresses to {len(out)} bytes, {size} declared")
+    return out
+
+
+class Ros1Scan:
+    """The scanned bag: ``connections`` (ScanConnection), ``message_count``, ``damage`` (None or a line)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.damage = None
+        self._f = self.path.open("rb")
+        self._size = self.path.stat().st_size
+        self._conns: dict[int, ScanConnection] = {}
+        self._chunks: dict[int, tuple] = {}          # chunk data position -> (compression, data_len, size)
+        rows = []                                    # (time, chunk position, offset in chunk, conn)
+        magic = self._f.readline()
+        if not magic.startswith(b"#ROSBAG V2.0"):
+            self._f.close()
+            raise ValueError(f"{self.path}: not a ROS 1 bag (version 2.0 magic line missing)")
+        try:
+            self._walk(self._f.tell(), rows)
+        except (_Cut, struct.error, OSError, ValueError) as exc:
+            self.damage = f"the file is damaged or cut short ({exc})"
+        rows.sort()
+        self._rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
+        for c in self._conns.values():
+            c.msgcount = int(np.count_nonzero(self._rows[:, 3] == c.id))
+        self.connections = list(self._conns.values())
+        self.message_count = len(self._rows)
+        self._cache = (-1, b"")
+        self._typestore = None
+
+    def _walk(self, pos: int, rows: list) -> None:
+        while pos < self._size:
+            fields, start, dlen = self._file_record(pos)
+            op = fields["op"][0]
+            if op == OP_CONNECTION:
+                self._f.seek(start)
+                self._add_connection(fields, self._f.read(dlen))
+            elif op == OP_CHUNK:
+                self._chunks[start] = (fields.get("compression", b"none"), dlen, _u32(fields, "size"))
+                self._index_chunk(start, rows)
+            pos = start + dlen
+
+    def _file_record(self, pos: int):
+        """(fields, data position, data length) of the record at file position ``pos``; its data is
+        not read (checked to lie inside the file)."""
+        self._f.seek(pos)
+        head = self._f.read(4)
+        if len(head) < 4:
+            raise _Cut(f"record header cut short at byte {pos}")
+        (hlen,) = struct.unpack("<I", head)
+        if hlen > _MAX_HEADER or pos + 8 + hlen > self._size:
+            raise _Cut(f"record at byte {pos} is cut short (header of {hlen} bytes)")
+        body = self._f.read(hlen + 4)
+        fields = _fields(body[:hlen])
+        (dlen,) = struct.unpack_from("<I", body, hlen)
+        start = pos + 8 + hlen
+        if start + dlen > self._size:
+            raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, "
+                       f"{self._size - start} left)")
+        if "op" not in fields or len(fields["op"]) != 1:
+            raise _Cut(f"record at byte {pos} has no op field")
+        return fields, start, dlen
+
+    def _index_chunk(self, chunk_pos: int, rows: list) -> None:
+        data = self._chunk(chunk_pos)
+        pos = 0
+        while pos < len(data):
+            fields, start, dlen, nxt = _record(data, pos, len(data))
+            op = fields["op"][0]
+            if op == OP_CONNECTION:
+                self._add_connection(fields, data[start:start + dlen])
+            elif op == OP_MSG:
+                rows.append((_time(fields), chunk_pos, pos, _u32(fields, "conn")))
+            pos = nxt
+
+    def _add_connection(self, fields: dict, data: bytes) -> None:
+        from rosbags.typesys.msg import normalize_msgtype
+        cid = _u32(fields, "conn")
+        if cid in self._conns:
+            return
+        info = _fields(data)
+        topic = fields.get("topic", b"").decode("utf-8", "replace")
+        msgtype = normalize_msgtype(info.get("type", b"").decode("utf-8", "replace"))
+        self._conns[cid] = ScanConnection(cid, topic, msgtype, info.get("message_definition", b"").decode("utf-8"))
+
+    def _chunk(self, chunk_pos: int) -> bytes:
+        if self._cache[0] == chunk_pos:
+            return self._cache[1]
+        kind, dlen, size = self._chunks[chunk_pos]
+        if size > 64 * max(dlen, 1) + (1 << 20):
+            raise _Cut(f"chunk at byte {chunk_pos} declares {size} bytes uncompressed from {dlen}")
+        self._f.seek(chunk_pos)
+        data = _decompress(kind, self._f.read(dlen), size)
+        self._cache = (chunk_pos, data)
+        return data
+
+    def messages(self, conns, start=None, stop=None):
+        """Yield (topic, time [ns], raw) of the given connections in time order, [start, stop) if given."""
+        ids = np.array([c.id for c in conns], dtype=np.int64)
+        rows = self._rows[np.isin(self._rows[:, 3], ids)]
+        if start is not None:
+            rows = rows[rows[:, 0] >= start]
+        if stop is not None:
+            rows = rows[rows[:, 0] < stop]
+        for t, chunk_pos, offset, cid in rows.tolist():
+            data = self._chunk(chunk_pos)
+            _, s, dlen, _ = _record(data, offset, len(data))
+            yield self._conns[cid].topic, t, data[s:s + dlen]
+
+    def deserialize(self, raw: bytes, msgtype: str):
+        if self._typestore is None:
+            from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+            types = {}
+            for c in self._conns.values():
+                if c.msgdef:
+                    types.update(get_types_from_msg(c.msgdef, c.msgtype))
+            self._typestore = get_typestore(Stores.EMPTY)
+            self._typestore.register(types)
+        return self._typestore.deserialize_ros1(raw, msgtype)
+
+    def close(self) -> None:
+        self._f.close()
+        self._cache = (-1, b"")
