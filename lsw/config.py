@@ -271,17 +271,22 @@ class RunConfig:
                                   # cost (lsw.kernels.deterministic); no effect on the CPU (deterministic already)
 
 
+# a ROS topic or frame name ('' = found by message type / layout); RealSense option topics hold spaces
+ROS_NAME = Check(lambda v: v == "" or (len(v) <= 255 and all(c.isalnum() or c in "/_~-. " for c in v)),
+                 "a ROS topic / frame name (letters, digits, / _ ~ - . or space; '' = found by type)")
+
+
 @dataclass
 class InputConfig:
     """How a recording (ROS 1 / ROS 2 bag, RealSense SDK file) or a live camera becomes frames
     (lsw.io.recordings, lsw.io.realsense). An empty topic name: found by message type and layout."""
-    rgb_topic: str = ""                # sensor_msgs/Image or CompressedImage of the colour stream
-    depth_topic: str = ""              # sensor_msgs/Image (16UC1 / 32FC1) or CompressedImage (compressedDepth)
-    color_info_topic: str = ""         # sensor_msgs/CameraInfo of the colour stream
-    depth_info_topic: str = ""         # sensor_msgs/CameraInfo of the depth stream
-    gt_topic: str = ""                 # ground truth: PoseStamped / PoseWithCovarianceStamped / Odometry /
-                                       # TransformStamped / tf2_msgs/TFMessage ("" = none)
-    gt_frame: str = ""                 # with a TF gt_topic: the child frame whose pose is the camera's
+    rgb_topic: str = checked("", ROS_NAME)          # sensor_msgs/Image or CompressedImage of the colour stream
+    depth_topic: str = checked("", ROS_NAME)        # Image (16UC1 / 32FC1) or CompressedImage (compressedDepth)
+    color_info_topic: str = checked("", ROS_NAME)   # sensor_msgs/CameraInfo of the colour stream
+    depth_info_topic: str = checked("", ROS_NAME)   # sensor_msgs/CameraInfo of the depth stream
+    gt_topic: str = checked("", ROS_NAME)           # ground truth: PoseStamped / PoseWithCovarianceStamped /
+                                                    # Odometry / TransformStamped / TFMessage ("" = none)
+    gt_frame: str = checked("", ROS_NAME)           # with a TF gt_topic: the child frame whose pose is the camera's
     max_dt: float = checked(0.02, POSITIVE)        # colour-depth pairing tolerance [s]
     gt_max_dt: float = checked(0.1, POSITIVE)      # ground truth: interpolate across gaps up to this [s]
     depth_scale: float = checked(0.0, NON_NEGATIVE)  # 16-bit depth units per metre (0: the recording's,

@@ -11,7 +11,9 @@ optional ``groundtruth.txt`` ("timestamp tx ty tz qx qy qz qw"), images under ``
 - A line whose timestamp does not increase over the previous line of its file is skipped
   with a logged warning.
 - Intrinsics: ``intrinsics.yaml`` in the folder if present (keys fx, fy, cx, cy, width,
-  height, optional depth_scale; no distortion), else the Freiburg camera named by the folder
+  height, optional depth_scale; no distortion), else ``calibration.txt`` (``fx fy cx cy``, the ETH3D
+  SLAM benchmark's convention) or ``camera-intrinsics.txt`` (a 3x3 K) with the size of the first colour
+  image (no distortion, depth 5000 units per metre), else the Freiburg camera named by the folder
   (freiburg1/2/3 or fr1/fr2/fr3) or by ``camera=``; fr1/fr2 are undistorted with OpenCV
   (bilinear for colour, nearest for depth; same K after undistortion). ``crop`` removes a
   border of pixels on every side (intrinsics shifted accordingly).
@@ -110,6 +112,29 @@ def load_intrinsics_yaml(path) -> tuple[Intrinsics, float | None]:
     return K, (float(ds) if ds is not None else None)
 
 
+TEXT_INTRINSICS = ("calibration.txt", "camera-intrinsics.txt")
+
+
+def text_intrinsics(root) -> Intrinsics:
+    """Intrinsics from ``calibration.txt`` (one line ``fx fy cx cy``: the ETH3D SLAM benchmark) or
+    ``camera-intrinsics.txt`` (a 3x3 K, e.g. 3DMatch / 7-Scenes exports); the image size from the first
+    colour image listed in ``rgb.txt``. ValueError naming the file."""
+    from lsw.io.datasets.base import first_image_size, intrinsics_from_K, read_matrix
+    root = Path(root)
+    _, rows = read_tum_list(root / "rgb.txt", 1, "rgb list")
+    size = first_image_size([root / r[0] for r in rows], "colour image")
+    path = root / "calibration.txt"
+    if path.is_file():
+        fx, fy, cx, cy = read_matrix(path, (4,), "calibration (fx fy cx cy)")
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    else:
+        path = root / "camera-intrinsics.txt"
+        K = read_matrix(path, (3, 3), "camera intrinsics (3x3 K)")
+        if abs(K[0, 1]) > 1e-9 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9 or abs(K[1, 0]) > 1e-9:
+            raise ValueError(f"{path}: not a pinhole K (expected [[fx 0 cx] [0 fy cy] [0 0 1]])")
+    return intrinsics_from_K(K, *size, source=path)
+
+
 def camera_from_name(name: str) -> str | None:
     m = re.search(r"(?:freiburg|fr)([123])(?![0-9])", name.lower())
     return f"fr{m.group(1)}" if m else None
@@ -130,11 +155,14 @@ class TUMDataset(RGBDDataset):
             K = intrinsics if isinstance(intrinsics, Intrinsics) else Intrinsics(**intrinsics)
         elif yaml_path.is_file():
             K, yaml_scale = load_intrinsics_yaml(yaml_path)
+        elif any((root / n).is_file() for n in TEXT_INTRINSICS):
+            K = text_intrinsics(root)
         else:
             cam = camera or camera_from_name(root.resolve().name)
             if cam not in FREIBURG:
                 raise ValueError(f"{root}: cannot tell the TUM camera (folder name has no freiburg1/2/3 and there "
-                                 f"is no intrinsics.yaml); pass camera='fr1'|'fr2'|'fr3' or intrinsics")
+                                 f"is no intrinsics.yaml, calibration.txt or camera-intrinsics.txt); pass "
+                                 f"camera='fr1'|'fr2'|'fr3' or intrinsics")
             (fx, fy, cx, cy), dist = FREIBURG[cam]
             K = Intrinsics(fx, fy, cx, cy, 640, 480)
             if undistort and dist is not None:

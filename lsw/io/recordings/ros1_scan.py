@@ -5,7 +5,8 @@ or a file cut short (the index at its end is gone) cannot be opened by rosbags (
 :class:`Ros1Scan` walks the records (bag format 2.0: ``u32 header_len, header fields name=value,
 u32 data_len, data``): connection records, and chunks (none / bz2 / lz4) whose message records it
 indexes by (time, chunk position, offset). The walk stops at the first record that does not parse or is
-cut short; the messages before it are used and ``damage`` says where it stopped. The scan keeps only
+cut short (of an uncompressed chunk cut short, the messages that are whole); the messages before it
+are used and ``damage`` says where it stopped. The scan keeps only
 the index (one chunk is in memory at a time); reading a message afterwards reads its chunk again.
 
 Every declared length is checked against the file size before anything is allocated.
@@ -112,6 +113,7 @@ class Ros1Scan:
         self._size = self.path.stat().st_size
         self._conns: dict[int, ScanConnection] = {}
         self._chunks: dict[int, tuple] = {}          # chunk data position -> (compression, data_len, size)
+        self._cache = (-1, b"")
         rows = []                                    # (time, chunk position, offset in chunk, conn)
         magic = self._f.readline()
         if not magic.startswith(b"#ROSBAG V2.0"):
@@ -127,13 +129,17 @@ class Ros1Scan:
             c.msgcount = int(np.count_nonzero(self._rows[:, 3] == c.id))
         self.connections = list(self._conns.values())
         self.message_count = len(self._rows)
-        self._cache = (-1, b"")
         self._typestore = None
 
     def _walk(self, pos: int, rows: list) -> None:
         while pos < self._size:
-            fields, start, dlen = self._file_record(pos)
+            fields, start, dlen, missing = self._file_record(pos)
             op = fields["op"][0]
+            if missing and op == OP_CHUNK and fields.get("compression", b"none") == b"none":
+                self._chunks[start] = (b"none", dlen - missing, dlen - missing)   # the part that is there
+                self._index_chunk(start, rows)
+            if missing:
+                raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, {dlen - missing} left)")
             if op == OP_CONNECTION:
                 self._f.seek(start)
                 self._add_connection(fields, self._f.read(dlen))
@@ -143,8 +149,8 @@ class Ros1Scan:
             pos = start + dlen
 
     def _file_record(self, pos: int):
-        """(fields, data position, data length) of the record at file position ``pos``; its data is
-        not read (checked to lie inside the file)."""
+        """(fields, data position, data length, bytes of the data missing at the end of the file) of the
+        record at file position ``pos``; its data is not read."""
         self._f.seek(pos)
         head = self._f.read(4)
         if len(head) < 4:
@@ -156,12 +162,9 @@ class Ros1Scan:
         fields = _fields(body[:hlen])
         (dlen,) = struct.unpack_from("<I", body, hlen)
         start = pos + 8 + hlen
-        if start + dlen > self._size:
-            raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, "
-                       f"{self._size - start} left)")
         if "op" not in fields or len(fields["op"]) != 1:
             raise _Cut(f"record at byte {pos} has no op field")
-        return fields, start, dlen
+        return fields, start, dlen, max(0, start + dlen - self._size)
 
     def _index_chunk(self, chunk_pos: int, rows: list) -> None:
         data = self._chunk(chunk_pos)

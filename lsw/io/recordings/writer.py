@@ -9,8 +9,10 @@ layout) with rosbags' writers: to share a sequence with ROS tools, and the recor
 Layouts: ``ros`` (``/camera/color/image_raw`` [+ ``/compressed``], ``/camera/aligned_depth_to_color/image_raw``
 — or with ``registered=False`` ``/camera/depth/image_rect_raw`` and a ``/tf_static`` between the optical
 frames — their ``camera_info``, ground truth ``/ground_truth/pose`` as PoseStamped); ``realsense`` (the
-SDK's ``/device_0/sensor_0/Depth_0/image/data``, ``.../info/camera_info``, ``.../tf/0``,
-``/device_0/sensor_0/option/Depth_Units/value`` and ``/device_0/sensor_1/Color_0/...``). Colour
+SDK's ``/device_0/sensor_0/Depth_0/image/data`` [+ ``/metadata``], ``.../info`` [StreamInfo],
+``.../info/camera_info``, ``.../tf/0``, ``/device_0/sensor_0/option/Depth_Units/value``,
+``/device_0/sensor_1/Color_0/...``, ``/file_version``, ``/device_0/info`` and the sensors' ``info``:
+enough for the RealSense SDK's own player, ``rs.config.enable_device_from_file``). Colour
 ``rgb8`` / ``bgr8`` / ``mono8`` / ``jpeg`` / ``png``; depth ``16UC1`` (units of ``depth_scale`` per
 metre: default millimetres, the ROS convention, or the dataset's own scale for the RealSense layout,
 which records its depth units), ``32FC1`` (metres) or ``compressedDepth`` (16-bit PNG behind the 12-byte header). Message times
@@ -27,13 +29,18 @@ import numpy as np
 from lsw.geometry import rotmat_to_quat
 from lsw.io.recordings.bag import require_rosbags
 
+# what the SDK's player needs to know of the device (librealsense ros_reader: device, sensor and stream info)
+_RS_DEVICE = (("Name", "Intel RealSense D435 (lsw write_bag)"), ("Serial Number", "000000000000"),
+              ("Firmware Version", "05.12.07.100"), ("Physical Port", "none"), ("Debug Op Code", "15"),
+              ("Advanced Mode", "YES"), ("Product Id", "0B07"), ("Camera Locked", "YES"),
+              ("Usb Type Descriptor", "3.2"), ("Product Line", "D400"))
 _T_COLOR_DEPTH = np.array([[1.0, 0, 0, -0.015], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
 
 
 class _Out:
     """One writer (ROS 1 or ROS 2) with its typestore; ``add(topic, type)`` and ``put(topic, t_ns, msg)``."""
 
-    def __init__(self, path: Path, storage: str):
+    def __init__(self, path: Path, storage: str, compression: str = "none", chunk_bytes: int | None = None):
         require_rosbags(path, "rosbags.typesys")
         from rosbags.typesys import Stores, get_typestore
         self.ros1 = storage == "ros1"
@@ -44,6 +51,10 @@ class _Out:
         if self.ros1:
             from rosbags.rosbag1 import Writer
             self.w = Writer(path)
+            if compression != "none":
+                self.w.set_compression(Writer.CompressionFormat[compression.upper()])
+            if chunk_bytes:
+                self.w.chunk_threshold = int(chunk_bytes)
         else:
             from rosbags.rosbag2 import StoragePlugin, Writer
             plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
@@ -154,8 +165,19 @@ def _static(out: _Out, layout: str, registered: bool, scale: float) -> None:
     """Once, before the frames: RealSense file version, depth units and extrinsics; or /tf_static."""
     Tr = out.T
     if layout == "realsense":
+        from rosbags.typesys import get_types_from_msg
+        out.ts.register(get_types_from_msg("uint32 fps\nstring encoding\nbool is_recommended",
+                                           "realsense_msgs/msg/StreamInfo"))
+        KV, SI = Tr["diagnostic_msgs/msg/KeyValue"], Tr["realsense_msgs/msg/StreamInfo"]
         out.put("/file_version", 1, Tr["std_msgs/msg/UInt32"](data=4))
+        for key, value in _RS_DEVICE:
+            out.put("/device_0/info", 1, KV(key=key, value=value))
+        for sensor, name, stream, enc in ((0, "Stereo Module", "Depth_0", "mono16"), (1, "RGB Camera", "Color_0", "rgb8")):
+            out.put(f"/device_0/sensor_{sensor}/info", 1, KV(key="Name", value=name))
+            out.put(f"/device_0/sensor_{sensor}/{stream}/info", 1, SI(fps=30, encoding=enc, is_recommended=True))
         out.put("/device_0/sensor_0/option/Depth_Units/value", 1, Tr["std_msgs/msg/Float32"](data=1.0 / scale))
+        out.put("/device_0/sensor_0/option/Depth_Units/description", 1,
+                Tr["std_msgs/msg/String"](data="Number of meters represented by a single depth unit"))
         out.put("/device_0/sensor_0/Depth_0/tf/0", 1, _transform(out, np.eye(4)))
         out.put("/device_0/sensor_1/Color_0/tf/0", 1, _transform(out, _T_COLOR_DEPTH))
     elif not registered:
@@ -169,17 +191,19 @@ def _static(out: _Out, layout: str, registered: bool, scale: float) -> None:
 
 def write_bag(dataset, out, *, storage: str = "ros1", layout: str = "ros", color: str = "rgb8",
               depth: str = "16UC1", depth_scale: float | None = None, registered: bool = True, gt: bool = True,
-              t0: float = 1.0, distortion=None, max_frames: int | None = None) -> Path:
+              t0: float = 1.0, distortion=None, max_frames: int | None = None, compression: str = "none",
+              chunk_bytes: int | None = None) -> Path:
     """Write ``dataset`` (an RGBDDataset) to ``out`` (a ``.bag`` file for storage "ros1", else a ROS 2 bag
     folder with "sqlite3" or "mcap" storage); see the module doc. ``distortion``: plumb_bob coefficients
-    written into both CameraInfos (the images are written as they are). Returns the path."""
+    written into both CameraInfos (the images are written as they are); ``compression`` ("none", "bz2",
+    "lz4") and ``chunk_bytes`` (default 1 MiB): the ROS 1 chunks. Returns the path."""
     if storage not in ("ros1", "sqlite3", "mcap") or layout not in ("ros", "realsense"):
         raise ValueError(f"write_bag: storage must be ros1 / sqlite3 / mcap and layout ros / realsense, got "
                          f"{storage!r}, {layout!r}")
     out = Path(out)
     scale = float(depth_scale or (dataset.depth_scale if layout == "realsense" else 1000.0))
     names = _topics(layout, registered, color)
-    w = _Out(out, storage)
+    w = _Out(out, storage, compression, chunk_bytes)
     K = dataset.intrinsics
     try:
         _static(w, layout, registered, scale)
@@ -191,6 +215,10 @@ def write_bag(dataset, out, *, storage: str = "ros1", layout: str = "ros", color
                 w.put(names[f"{key}_info"], t_ns, _camera_info(w, t_ns, frame_id, K.K, K.width, K.height, distortion))
             w.put(names["rgb"], t_ns, _color_message(w, t_ns, names["rgb_frame"], frame.rgb, color))
             w.put(names["depth"], t_ns, _depth_message(w, t_ns, names["depth_frame"], frame.depth, depth, scale))
+            if layout == "realsense":          # the SDK's per-frame metadata (its player expects one)
+                for stream in (names["rgb"], names["depth"]):
+                    w.put(stream.replace("/data", "/metadata"), t_ns, w.T["diagnostic_msgs/msg/KeyValue"](
+                        key="frame_timestamp", value=f"{t_ns / 1e6:.3f}"))
             if gt and frame.c2w_gt is not None:
                 w.put(names["gt"], t_ns, _pose_stamped(w, t_ns, frame.c2w_gt))
     finally:
