@@ -99,6 +99,8 @@ def test_iteration_streams_instead_of_random_reads(bags, folder, monkeypatch):
         raise AssertionError("iteration must stream, not read message by message")
     monkeypatch.setattr(ds.source, "read", no_random_access)
     assert len(list(ds)) == len(folder)
+    for f, s in zip(folder, ds.iter_prefetch(workers=2, ahead=3)):    # what lsw run iterates
+        _same_frames(f, s)
 
 
 def test_pairing_tolerance_and_counts(folder, tmp_path):

@@ -1,7 +1,7 @@
-"""``lsw run --camera realsense --out DIR`` (and ``--camera-file REC.bag``: the same path with the SDK
-playing a recording): SLAM on frames as they arrive; frames that arrive while SLAM is busy are dropped
-(counted and reported); Ctrl-C ends the run and writes every output (trajectory, submaps, metrics with
-a ``live`` record, report)."""
+"""SLAM on a live camera for ``lsw run --camera realsense --out DIR`` (and ``--camera-file REC.bag``: the
+same path with the SDK playing a recording): frames as they arrive; frames that arrive while SLAM is busy
+are dropped (counted and reported); Ctrl-C ends the run and writes every output (trajectory, submaps,
+metrics with a ``live`` record, report)."""
 from __future__ import annotations
 
 import sys
@@ -40,40 +40,9 @@ def live_slam(camera, cfg, device, out, progress=True):
     return slam, metrics
 
 
-class _CameraInfo:
+class CameraInput:
     """The camera as the metrics see a dataset: name, kind, root."""
 
     def __init__(self, cam, name, root):
         self.cam, self.name, self.kind, self.root = cam, name, "realsense-live", root
         self.intrinsics, self.realtime, self.read = cam.intrinsics, cam.realtime, cam.read
-
-
-def run_camera(args) -> int:
-    from lsw.cli.run import _prepare_out, format_metrics
-    from lsw.config import load_config
-    from lsw.io.realsense import RealSenseCamera
-    from lsw.io.run_lock import RunLock
-    if args.dataset is not None or args.resume is not None:
-        raise ValueError("--camera: do not pass DATASET or --resume (the camera is the input)")
-    if args.camera_file is not None and args.camera is None:
-        raise ValueError("--camera-file needs --camera realsense")
-    if args.out is None:
-        raise ValueError("--camera needs --out DIR")
-    cfg = load_config(args.config or "tum", overrides=args.overrides)
-    inp = cfg.input
-    with RunLock(args.out):
-        out = _prepare_out(args.out, args.overwrite)
-        cam = RealSenseCamera(inp.camera_width, inp.camera_height, inp.camera_fps, align=inp.camera_align,
-                              playback=args.camera_file)
-        name = Path(args.camera_file).stem if args.camera_file else "realsense"
-        try:
-            _, m = live_slam(_CameraInfo(cam, name, args.camera_file), cfg, args.device or "cpu", out,
-                             progress=not args.no_progress)
-        finally:
-            cam.close()
-    live = m["live"]
-    print(f"lsw run: {name} (camera, preset {cfg.name}) -> {out}; {live['processed']} frames processed, "
-          f"{live['dropped']} dropped while SLAM was busy"
-          + (" (stopped with Ctrl-C)" if live["stopped_by_user"] else ""))
-    print(format_metrics(m))
-    return 0

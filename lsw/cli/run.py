@@ -235,7 +235,6 @@ def run(args) -> int:
     if args.resume is not None:
         return _resume(args)
     if args.camera is not None or args.camera_file is not None:
-        from lsw.cli.live import run_camera
         return run_camera(args)
     if args.dataset is None or args.out is None:
         raise ValueError("lsw run needs DATASET (a folder or recording) and --out DIR (or --resume RUN_DIR)")
@@ -305,6 +304,38 @@ def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:
     if args.rrd is not None:
         print(f"lsw run: rerun recording {args.rrd} (open with: rerun {args.rrd})", file=sys.stderr)
     print(f"lsw run: {ds.name} ({ds.kind}, preset {cfg.name}) -> {out}")
+    print(format_metrics(m))
+    return 0
+
+
+def run_camera(args) -> int:
+    """``lsw run --camera realsense [--camera-file BAG] --out DIR`` (lsw.cli.live)."""
+    from lsw.cli.live import CameraInput, live_slam
+    from lsw.config import load_config
+    from lsw.io.realsense import RealSenseCamera
+    from lsw.io.run_lock import RunLock
+    if args.dataset is not None or args.resume is not None:
+        raise ValueError("--camera: do not pass DATASET or --resume (the camera is the input)")
+    if args.camera_file is not None and args.camera is None:
+        raise ValueError("--camera-file needs --camera realsense")
+    if args.out is None:
+        raise ValueError("--camera needs --out DIR")
+    cfg = load_config(args.config or "tum", overrides=args.overrides)
+    inp = cfg.input
+    with RunLock(args.out):
+        out = _prepare_out(args.out, args.overwrite)
+        cam = RealSenseCamera(inp.camera_width, inp.camera_height, inp.camera_fps, align=inp.camera_align,
+                              playback=args.camera_file)
+        name = Path(args.camera_file).stem if args.camera_file else "realsense"
+        try:
+            _, m = live_slam(CameraInput(cam, name, args.camera_file), cfg, args.device or "cpu", out,
+                             progress=not args.no_progress)
+        finally:
+            cam.close()
+    live = m["live"]
+    print(f"lsw run: {name} (camera, preset {cfg.name}) -> {out}; {live['processed']} frames processed, "
+          f"{live['dropped']} dropped while SLAM was busy"
+          + (" (stopped with Ctrl-C)" if live["stopped_by_user"] else ""))
     print(format_metrics(m))
     return 0
 

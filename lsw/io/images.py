@@ -201,10 +201,8 @@ def pack_color(rgb):
 def unpack_color(img) -> np.ndarray:
     """(H,W,3) float32 in [0,1] of an image ``pack_color`` made (uint8), or the image itself (float32)."""
     a = np.asarray(img)
-    if a.dtype == np.uint8:
-        out = a.astype(np.float32)
-        out *= COLOR_SCALE_8BIT
-        return out
+    if a.dtype == np.uint8:           # float32(v) * float32(1/255) in one pass
+        return np.multiply(a, COLOR_SCALE_8BIT, dtype=np.float32)
     return a
 
 
@@ -267,11 +265,11 @@ def read_depth(path, depth_scale: float, invalid_value: int | None = None) -> np
 def depth_from_raw(raw, depth_scale: float, invalid_value: int | None = None) -> np.ndarray:
     """Stored depth (H,W) uint16 or float32 -> float32 metres = stored / depth_scale, 0 = invalid (NaN,
     inf, negative and ``invalid_value`` of uint16 depth)."""
-    depth = raw.astype(np.float32) / np.float32(depth_scale)
-    bad = ~np.isfinite(depth) | (depth < 0)
+    depth = np.divide(raw, np.float32(depth_scale), dtype=np.float32)     # float32(raw) / float32(scale)
+    if raw.dtype.kind == "f":          # integer depth / a finite positive scale: never NaN or negative
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     if invalid_value is not None and raw.dtype == np.uint16:
-        bad |= raw == invalid_value
-    depth[bad] = 0.0
+        depth[raw == invalid_value] = 0.0
     return depth
 
 

@@ -106,9 +106,12 @@ class RGBDDataset:
             i += n
         if not 0 <= i < n:
             raise IndexError(f"frame index {i} out of range for {n} frames")
-        rec = self._records[i]
+        return self._load_checked(int(i), self._records[i])
+
+    def _load_checked(self, i: int, rec) -> Frame:
+        """``_load`` with the readers' errors as BadFrameError naming the frame."""
         try:
-            return self._load(int(i), rec)
+            return self._load(i, rec)
         except BadFrameError:
             raise
         except Exception as e:  # ValueError/OSError from the readers, cv2.error from resize/remap

@@ -71,6 +71,10 @@ class BagSource:
         try:
             self._reader = hl.AnyReader([self.path])
             self._reader.open()
+            inner = self._reader.readers[0]
+            if self.format == "ros1" and all(hasattr(inner, a) for a in ("indexes", "chunks", "path")):
+                from lsw.io.recordings.ros1_scan import Ros1Scan
+                self._scan = Ros1Scan.from_index(inner)   # the index rosbags read; data sliced, not copied
         except Exception as exc:   # rosbags raises its own error classes (AnyReaderError, ReaderError, ...)
             if isinstance(exc, (FileNotFoundError, PermissionError)):
                 raise
@@ -94,7 +98,7 @@ class BagSource:
     # ---- index -------------------------------------------------------------------------------
     def times(self, topic: str) -> np.ndarray:
         """(N,) int64 sorted log times [ns] of the messages of ``topic`` (cached). From the bag's index
-        where rosbags keeps one (ROS 1), else from one pass over the topic's raw messages (no decoding)."""
+        (ROS 1), else from one pass over the topic's raw messages (no decoding)."""
         if topic not in self._times:
             self.index([topic])
         return self._times[topic]
@@ -104,27 +108,21 @@ class BagSource:
         todo = [t for t in topics if t not in self._times]
         if not todo:
             return
-        pending = []
-        for t in todo:
-            conns = self._conns[t]
-            idx = [getattr(c.owner, "indexes", None) for c in conns]
-            if all(isinstance(i, dict) and c.id in i for i, c in zip(idx, conns)):
-                stamps = [e.time for i, c in zip(idx, conns) for e in i[c.id]]
-                self._times[t] = np.sort(np.array(stamps, dtype=np.int64))
-            else:
-                pending.append(t)
-        if pending:
-            found = {t: [] for t in pending}
-            for topic, stamp, _ in self.messages(pending):
-                found[topic].append(stamp)
-            for t, s in found.items():
-                self._times[t] = np.array(s, dtype=np.int64)
+        if self._scan is not None:
+            for t in todo:
+                self._times[t] = self._scan.times(self._conns[t])
+            return
+        found = {t: [] for t in todo}
+        for topic, stamp, _ in self.messages(todo):
+            found[topic].append(stamp)
+        for t, s in found.items():
+            self._times[t] = np.array(s, dtype=np.int64)
 
     # ---- reading -----------------------------------------------------------------------------
     def messages(self, topics, start=None, stop=None):
         """Yield (topic, log time [ns], raw bytes) of ``topics`` in time order, [start, stop) if given."""
         conns = [c for t in topics for c in self._conns[t]]
-        if self._scan is not None:
+        if self._scan is not None:    # ROS 1: read through the index (lsw.io.recordings.ros1_scan)
             yield from self._scan.messages(conns, start, stop)
             return
         for conn, stamp, raw in self._reader.messages(connections=conns, start=start, stop=stop):
@@ -171,9 +169,9 @@ class BagSource:
     def deserialize(self, raw: bytes, msgtype: str, topic: str = ""):
         """A message object from its raw bytes (ValueError naming the file and topic if it fails)."""
         try:
-            if self._scan is not None:
-                return self._scan.deserialize(raw, msgtype)
-            return self._reader.deserialize(raw, msgtype)
+            if self._reader is not None:
+                return self._reader.deserialize(raw, msgtype)
+            return self._scan.deserialize(raw, msgtype)
         except Exception as exc:   # rosbags' SerdeError / AnyReaderError, struct errors on a cut message
             text = " ".join(str(a) for a in exc.args) or type(exc).__name__
             raise ValueError(f"{self.path}: {topic} message cannot be decoded as {msgtype} ({text})") from None

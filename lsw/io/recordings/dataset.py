@@ -24,7 +24,7 @@ and the ground-truth topic — never the images. Then:
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +74,8 @@ class MessageFrame(FrameRecord):
     """A frame of a recording: the positions of its colour and depth messages in their topics."""
     rgb_k: int = 0
     depth_k: int = 0
+    rgb_raw: object = None       # the messages' bytes when streamed (else read through the index)
+    depth_raw: object = None
 
 
 def pair_by_time(t_color: np.ndarray, t_depth: np.ndarray, max_dt_ns: int) -> list[tuple[int, int]]:
@@ -144,7 +146,6 @@ class RecordingDataset(RGBDDataset):
         self.streams = select_streams(self.source, opts)
         self._cameras(opts)
         records = self._frames(opts)
-        self._buffer: dict = {}
         self._maps: dict = {}
         self._warned: list = []
         super().__init__(root, records, calib.intrinsics_of(self.depth_model), self._scale, stride=stride,
@@ -192,8 +193,7 @@ class RecordingDataset(RGBDDataset):
                              rgb_k=i, depth_k=d) for (i, d), t, c2w in zip(pairs, t_frames, c2ws)]
 
     # ---- reading -----------------------------------------------------------------------------
-    def _message(self, topic: str, k: int, label: str):
-        raw = self._buffer.get((topic, k))
+    def _message(self, topic: str, k: int, label: str, raw=None):
         if raw is None:
             try:
                 raw = self.source.read(topic, k)
@@ -204,10 +204,11 @@ class RecordingDataset(RGBDDataset):
         return self.source.deserialize(raw, self.source.topics[topic].msgtype, label)
 
     def _read_rgb(self, rec: MessageFrame) -> np.ndarray:
-        return decode_color(self._message(self.streams.rgb, rec.rgb_k, rec.rgb_path), rec.rgb_path)
+        return decode_color(self._message(self.streams.rgb, rec.rgb_k, rec.rgb_path, rec.rgb_raw), rec.rgb_path)
 
     def _read_depth(self, rec: MessageFrame) -> np.ndarray:
-        arr, unit = decode_depth(self._message(self.streams.depth, rec.depth_k, rec.depth_path), rec.depth_path)
+        msg = self._message(self.streams.depth, rec.depth_k, rec.depth_path, rec.depth_raw)
+        arr, unit = decode_depth(msg, rec.depth_path)
         m = self.depth_model
         if arr.shape != (m.height, m.width):
             raise BadFrameError(f"{rec.depth_path}: depth is {arr.shape[1]}x{arr.shape[0]}, its CameraInfo "
@@ -243,20 +244,23 @@ class RecordingDataset(RGBDDataset):
         return self._iterate(self._streamed_getter())
 
     def iter_prefetch(self, workers: int = 2, ahead: int = 4):
-        """Streamed from the file in order (decoding raw images costs little next to reading them)."""
-        return self._iterate(self._streamed_getter())
+        """Like ``iter(ds)``; messages are read in this thread in file order and decoded in ``workers``
+        threads up to ``ahead`` frames ahead (JPEG / PNG decoding releases the GIL)."""
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lsw-decode") as pool:
+            yield from self._iterate(self._streamed_getter(pool, ahead))
 
-    def _streamed_getter(self):
+    def _streamed_getter(self, pool=None, ahead: int = 4):
+        """get(i) for ``_iterate``: frame i from one pass over the bag (see the module doc)."""
         st, recs = self.streams, self._records
         last_use = {}
         for n, r in enumerate(recs):
             last_use[(st.rgb, r.rgb_k)] = n
             last_use[(st.depth, r.depth_k)] = n
-        wanted = {st.rgb: {r.rgb_k for r in recs}, st.depth: {r.depth_k for r in recs}}
-        stream = [self.source.stream(wanted)]
-        buf = self._buffer = {}
+        stream = [self.source.stream({st.rgb: {r.rgb_k for r in recs}, st.depth: {r.depth_k for r in recs}})]
+        buf: dict = {}
 
-        def get(i):
+        def with_messages(i):
             r = recs[i]
             keys = ((st.rgb, r.rgb_k), (st.depth, r.depth_k))
             while stream[0] is not None and any(k not in buf for k in keys):
@@ -271,10 +275,21 @@ class RecordingDataset(RGBDDataset):
                     stream[0] = None
                     break
                 buf[(topic, k)] = raw
-            try:
-                return self[i]
-            finally:
-                for k in keys:
-                    if last_use.get(k, -1) <= i:
-                        buf.pop(k, None)
+            out = replace(r, rgb_raw=buf.get(keys[0]), depth_raw=buf.get(keys[1]))
+            for k in keys:
+                if last_use.get(k, -1) <= i:
+                    buf.pop(k, None)
+            return out
+
+        if pool is None:
+            return lambda i: self._load_checked(i, with_messages(i))
+        pending: dict = {}
+        submitted = [0]
+
+        def get(i):
+            while submitted[0] < len(recs) and submitted[0] <= i + ahead:
+                j = submitted[0]
+                pending[j] = pool.submit(self._load_checked, j, with_messages(j))
+                submitted[0] += 1
+            return pending.pop(i).result()
         return get

@@ -124,7 +124,7 @@ def format_description(d: dict) -> str:
         lines.append(f"  colour       a separate camera {_camera_line(cc['intrinsics'])}, baseline "
                      f"{cc['baseline_m'] * 100:.1f} cm ({cc['source']})")
     from lsw.io.recordings.messages import POSE_TYPES
-    poses = [r["topic"] for r in d["topics"] if r["type"].replace("/", "/msg/", 1) in POSE_TYPES]
+    poses = [r["topic"] for r in d["topics"] if r["type"].replace("/", "/msg/", 1) in POSE_TYPES and r["count"] > 1]
     hint = f" (pose topics: {', '.join(poses)}; use one with --set input.gt_topic=TOPIC)" if poses else ""
     lines.append(f"  ground truth {d['ground_truth']} of {d['frames']} frames" + ("" if d["ground_truth"] else hint))
     return "\n".join(lines)

@@ -84,12 +84,18 @@ def decode_color(msg, source) -> np.ndarray:
             img = img[:, :, [2, 1, 0] + ([3] if img.shape[2] == 4 else [])]   # stored RGB, not OpenCV's BGR
         return images.color_from_bgr(img, source)
     enc = str(msg.encoding).lower()
-    arr = _raw_array(msg, source)
-    if enc in ("rgb8", "rgba8", "rgb16"):
-        arr = arr[:, :, [2, 1, 0] + ([3] if arr.shape[2] == 4 else [])]
-    elif enc not in ("bgr8", "bgra8", "bgr16", "8uc3", "mono8", "8uc1"):
-        raise ValueError(f"{source}: encoding {msg.encoding} is not a colour encoding")
-    return images.color_from_bgr(np.ascontiguousarray(arr), source)
+    arr = _raw_array(msg, source)          # an unknown encoding is refused here
+    if enc not in COLOR_ENCODINGS:
+        raise ValueError(f"{source}: encoding {msg.encoding!r} is not a colour encoding "
+                         f"({', '.join(COLOR_ENCODINGS)})")
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    rgb = arr[:, :, :3] if enc.startswith("rgb") else arr[:, :, 2::-1]      # bgr8, bgra8, 8UC3, bgr16
+    if rgb.dtype == np.uint8:
+        return images.unpack_color(rgb)       # the values read_color gives an 8-bit file
+    out = rgb.astype(np.float32)
+    out *= np.float32(1.0 / 65535.0)
+    return out
 
 
 def decode_depth(msg, source) -> tuple[np.ndarray, str]:

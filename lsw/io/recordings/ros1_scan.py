@@ -112,7 +112,7 @@ class Ros1Scan:
         self._f = self.path.open("rb")
         self._size = self.path.stat().st_size
         self._conns: dict[int, ScanConnection] = {}
-        self._chunks: dict[int, tuple] = {}          # chunk data position -> (compression, data_len, size)
+        self._chunks: dict[int, tuple] = {}   # chunk key -> (compression, data_len, size, data position)
         self._cache = (-1, b"")
         rows = []                                    # (time, chunk position, offset in chunk, conn)
         magic = self._f.readline()
@@ -131,12 +131,36 @@ class Ros1Scan:
         self.message_count = len(self._rows)
         self._typestore = None
 
+    @classmethod
+    def from_index(cls, reader) -> "Ros1Scan":
+        """The messages of an indexed bag that rosbags' ROS 1 ``reader`` (open) has read the index of:
+        the same reading path without a scan (the message data are sliced from the chunk, not copied)."""
+        self = cls.__new__(cls)
+        self.path, self.damage = Path(reader.path), None
+        self._f = self.path.open("rb")
+        self._size = self.path.stat().st_size
+        self._cache, self._typestore = (-1, b""), None
+        self._conns = {c.id: ScanConnection(c.id, c.topic, c.msgtype, c.msgdef.data, c.msgcount)
+                       for c in reader.connections}
+        self._chunks = {pos: (ch.decompressor, ch.datasize, None, ch.datapos) for pos, ch in reader.chunks.items()}
+        rows = [(e.time, e.chunk_pos, e.offset, cid) for cid, entries in reader.indexes.items() for e in entries]
+        rows.sort()
+        self._rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
+        self.connections = list(self._conns.values())
+        self.message_count = len(self._rows)
+        return self
+
+    def times(self, conns) -> np.ndarray:
+        """(N,) int64 sorted times [ns] of the messages of the given connections."""
+        ids = np.array([c.id for c in conns], dtype=np.int64)
+        return np.sort(self._rows[np.isin(self._rows[:, 3], ids), 0])
+
     def _walk(self, pos: int, rows: list) -> None:
         while pos < self._size:
             fields, start, dlen, missing = self._file_record(pos)
             op = fields["op"][0]
             if missing and op == OP_CHUNK and fields.get("compression", b"none") == b"none":
-                self._chunks[start] = (b"none", dlen - missing, dlen - missing)   # the part that is there
+                self._chunks[start] = (b"none", dlen - missing, dlen - missing, start)   # the part that is there
                 self._index_chunk(start, rows)
             if missing:
                 raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, {dlen - missing} left)")
@@ -144,7 +168,7 @@ class Ros1Scan:
                 self._f.seek(start)
                 self._add_connection(fields, self._f.read(dlen))
             elif op == OP_CHUNK:
-                self._chunks[start] = (fields.get("compression", b"none"), dlen, _u32(fields, "size"))
+                self._chunks[start] = (fields.get("compression", b"none"), dlen, _u32(fields, "size"), start)
                 self._index_chunk(start, rows)
             pos = start + dlen
 
@@ -191,11 +215,14 @@ class Ros1Scan:
     def _chunk(self, chunk_pos: int) -> bytes:
         if self._cache[0] == chunk_pos:
             return self._cache[1]
-        kind, dlen, size = self._chunks[chunk_pos]
-        if size > 64 * max(dlen, 1) + (1 << 20):
-            raise _Cut(f"chunk at byte {chunk_pos} declares {size} bytes uncompressed from {dlen}")
-        self._f.seek(chunk_pos)
-        data = _decompress(kind, self._f.read(dlen), size)
+        kind, dlen, size, datapos = self._chunks[chunk_pos]
+        self._f.seek(datapos)
+        if callable(kind):                 # an indexed bag: rosbags' decompressor of the chunk
+            data = kind(self._f.read(dlen))
+        else:
+            if size > 64 * max(dlen, 1) + (1 << 20):
+                raise _Cut(f"chunk at byte {chunk_pos} declares {size} bytes uncompressed from {dlen}")
+            data = _decompress(kind, self._f.read(dlen), size)
         self._cache = (chunk_pos, data)
         return data
 
@@ -209,8 +236,10 @@ class Ros1Scan:
             rows = rows[rows[:, 0] < stop]
         for t, chunk_pos, offset, cid in rows.tolist():
             data = self._chunk(chunk_pos)
-            _, s, dlen, _ = _record(data, offset, len(data))
-            yield self._conns[cid].topic, t, data[s:s + dlen]
+            fields, s, dlen, _ = _record(data, offset, len(data))
+            while fields["op"][0] == OP_CONNECTION:     # rosbags' index may point at a connection record
+                fields, s, dlen, _ = _record(data, s + dlen, len(data))
+            yield self._conns[cid].topic, t, memoryview(data)[s:s + dlen]
 
     def deserialize(self, raw: bytes, msgtype: str):
         if self._typestore is None:
