@@ -292,3 +292,61 @@ def test_tum_folder_with_benchmark_intrinsics(scene, folder, tmp_path, name, tex
     ds = open_dataset(d)
     assert ds.intrinsics == folder.intrinsics
     _same_frames(ds[2], folder[2])
+
+
+def test_tf_ground_truth_is_interpolated_to_the_frame_times(folder, tmp_path):
+    """Ground truth on /tf at every other frame time (child frame 'camera'): the frames on a sample take
+    it, the others lie on the geodesic between their neighbours."""
+    from lsw.io.recordings.dataset import interpolate_poses
+    from lsw.io.recordings.writer import _Out, _camera_info, _color_message, _depth_message, _transform
+    path = tmp_path / "tf.bag"
+    w = _Out(path, "ros1")
+    K, T = folder.intrinsics, w.T
+    frames = list(folder)
+    for n, f in enumerate(frames):
+        t = int((f.timestamp + T0) * 1e9)
+        w.put("/cam/color/image_raw", t, _color_message(w, t, "c", f.rgb, "rgb8"))
+        w.put("/cam/color/camera_info", t, _camera_info(w, t, "c", K.K, K.width, K.height))
+        w.put("/cam/aligned_depth_to_color/image_raw", t, _depth_message(w, t, "c", f.depth, "16UC1", SCALE))
+        if n % 2 == 0:
+            tfs = [T["geometry_msgs/msg/TransformStamped"](header=w.header(t, "world"), child_frame_id=child,
+                                                           transform=_transform(w, pose))
+                   for child, pose in (("base", np.eye(4)), ("camera", f.c2w_gt))]
+            w.put("/tf", t, T["tf2_msgs/msg/TFMessage"](transforms=tfs))
+    w.close()
+    with pytest.raises(ValueError, match="no usable pose"):
+        open_dataset(path, input={"gt_topic": "/tf"})          # two children: which one?
+    ds = open_dataset(path, input={"gt_topic": "/tf", "gt_frame": "camera", "depth_scale": SCALE})
+    gt = ds.gt_poses
+    np.testing.assert_allclose(gt[0::2], folder.gt_poses[0::2], atol=1e-12)
+    assert np.all(np.isnan(gt[-1])) and len(frames) % 2 == 0      # after the last sample: none
+    stamps = (folder.timestamps * 1e9).astype(np.int64)
+    mid = interpolate_poses(stamps[1:2], stamps[0::2], folder.gt_poses[0::2], 10**9)[0]
+    np.testing.assert_allclose(gt[1], mid, atol=1e-12)
+    assert np.abs(gt[1][:3, 3] - folder.gt_poses[1][:3, 3]).max() < 0.05
+
+
+def test_colour_of_another_size_is_put_on_the_depth_grid(folder, tmp_path, caplog):
+    """Unregistered streams, colour at twice the depth's size, no extrinsics: a ColorCamera of the colour
+    stream (identity extrinsic, with a warning) and frames on the depth grid (the interim)."""
+    import cv2
+    from lsw.io.recordings.writer import _Out, _camera_info, _color_message, _depth_message
+    path = tmp_path / "big_colour.bag"
+    w = _Out(path, "ros1")
+    K = folder.intrinsics
+    Kc = K.scaled(2.0)
+    for f in list(folder)[:3]:
+        t = int((f.timestamp + T0) * 1e9)
+        big = cv2.resize(f.rgb, (Kc.width, Kc.height), interpolation=cv2.INTER_NEAREST)
+        w.put("/cam/color/image_raw", t, _color_message(w, t, "cam_color", big, "rgb8"))
+        w.put("/cam/color/camera_info", t, _camera_info(w, t, "cam_color", Kc.K, Kc.width, Kc.height))
+        w.put("/cam/depth/image_raw", t, _depth_message(w, t, "cam_depth", f.depth, "16UC1", SCALE))
+        w.put("/cam/depth/camera_info", t, _camera_info(w, t, "cam_depth", K.K, K.width, K.height))
+    w.close()
+    with caplog.at_level(logging.WARNING, logger="lsw.io"):
+        ds = open_dataset(path, input={"depth_scale": SCALE})
+        frame = ds[1]
+    assert ds.color_camera is not None and ds.color_camera.intrinsics == Kc
+    assert np.array_equal(ds.color_camera.T_color_depth, np.eye(4))
+    assert "identity assumed" in caplog.text and "not applied yet" in caplog.text
+    assert frame.rgb.shape == (K.height, K.width, 3) and np.array_equal(frame.depth, folder[1].depth)

@@ -13,6 +13,7 @@ and ``damage`` says where and what. Other unreadable files raise one ValueError 
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 from dataclasses import dataclass
@@ -112,11 +113,38 @@ class BagSource:
             for t in todo:
                 self._times[t] = self._scan.times(self._conns[t])
             return
+        times = self._sqlite_times(todo)
+        if times is not None:
+            self._times.update(times)
+            return
         found = {t: [] for t in todo}
         for topic, stamp, _ in self.messages(todo):
             found[topic].append(stamp)
         for t, s in found.items():
             self._times[t] = np.array(s, dtype=np.int64)
+
+    def _sqlite_times(self, topics):
+        """{topic: sorted times} read from the ``messages`` table of every uncompressed sqlite3 file of a
+        ROS 2 bag (timestamps only, no message data), or None for another storage."""
+        import sqlite3
+        storage = getattr(self._reader.readers[0], "storage", None)
+        parts = getattr(storage, "storages", [storage])
+        paths = [getattr(p, "path", None) for p in parts]
+        if not paths or any(p is None or Path(p).suffix != ".db3" or not Path(p).is_file() for p in paths):
+            return None
+        if getattr(getattr(storage, "metadata", None), "compression_mode", None) == "file":
+            return None
+        found = {t: [] for t in topics}
+        try:
+            for p in paths:
+                with contextlib.closing(sqlite3.connect(f"file:{p}?mode=ro", uri=True)) as db:
+                    for t in topics:
+                        found[t] += [r[0] for r in db.execute(
+                            "SELECT messages.timestamp FROM messages JOIN topics ON topics.id = messages.topic_id "
+                            "WHERE topics.name = ?", (t,))]
+        except sqlite3.Error:
+            return None
+        return {t: np.sort(np.array(v, dtype=np.int64)) for t, v in found.items()}
 
     # ---- reading -----------------------------------------------------------------------------
     def messages(self, topics, start=None, stop=None):

@@ -244,9 +244,14 @@ class RecordingDataset(RGBDDataset):
         return self._iterate(self._streamed_getter())
 
     def iter_prefetch(self, workers: int = 2, ahead: int = 4):
-        """Like ``iter(ds)``; messages are read in this thread in file order and decoded in ``workers``
-        threads up to ``ahead`` frames ahead (JPEG / PNG decoding releases the GIL)."""
+        """Like ``iter(ds)``; messages are read in this thread in file order and, for JPEG / PNG /
+        compressedDepth streams, decoded in ``workers`` threads up to ``ahead`` frames ahead (the codecs
+        release the GIL; raw images are decoded here: threads only add overhead to them, measured)."""
         from concurrent.futures import ThreadPoolExecutor
+        if not any(self.source.topics[t].msgtype.endswith("CompressedImage") for t in (self.streams.rgb,
+                                                                                        self.streams.depth)):
+            yield from iter(self)
+            return
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lsw-decode") as pool:
             yield from self._iterate(self._streamed_getter(pool, ahead))
 
