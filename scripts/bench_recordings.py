@@ -7,7 +7,7 @@ per storage kind — ROS 1 bag, ROS 2 sqlite3, ROS 2 MCAP (raw rgb8 + 16UC1) and
 compressedDepth — then, each in a fresh process: opening time, frames/s (wall and per CPU second: the
 machine is shared) of ``for frame in ds`` and of ``ds.iter_prefetch()`` (what ``lsw run`` iterates:
 messages read in file order, deserialised and decoded to float32 frames in 2 threads), the process's
-peak RSS and the load average. Needs lsw[ros].
+peak RSS and the load average; each the best (and median) of ``--repeats`` passes. Needs lsw[ros].
 """
 from __future__ import annotations
 
@@ -43,19 +43,23 @@ class Repeated:
             yield replace(self.frames[k % len(self.frames)], index=k, timestamp=k / self.rate)
 
 
-def measure(path: str) -> dict:
+def measure(path: str, repeats: int) -> dict:
     """Open and stream one recording in this process (called in a child process)."""
     from lsw.io.datasets import open_dataset
     t0 = time.perf_counter()
     ds = open_dataset(path)
     t_open = time.perf_counter() - t0
-    out = {"open_s": round(t_open, 4)}
+    out = {"open_s": round(t_open, 4), "repeats": repeats}
     for name, frames in (("iter", lambda: iter(ds)), ("prefetch", lambda: ds.iter_prefetch())):
-        t0, c0 = time.perf_counter(), time.process_time()
-        n = sum(1 for _ in frames())
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        out.update({f"{name}_frames": n, f"{name}_frames_per_s": round(n / wall, 1),
-                    f"{name}_frames_per_cpu_s": round(n / cpu, 1)})
+        walls, cpus = [], []
+        for _ in range(repeats):          # best of: the machine is shared
+            t0, c0 = time.perf_counter(), time.process_time()
+            n = sum(1 for _ in frames())
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+        out.update({f"{name}_frames": n, f"{name}_frames_per_s": round(n / min(walls), 1),
+                    f"{name}_frames_per_s_median": round(n / sorted(walls)[len(walls) // 2], 1),
+                    f"{name}_frames_per_cpu_s": round(n / min(cpus), 1)})
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     out["load_avg_1min"] = round(__import__("os").getloadavg()[0], 1)
     return out
@@ -66,10 +70,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(REPO / "bench_results" / "recordings_cpu.json"))
     ap.add_argument("--lengths", type=int, nargs=2, default=[150, 600], metavar=("SHORT", "LONG"))
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    ap.add_argument("--repeats", type=int, default=3, help="passes over each recording (best and median reported)")
     ap.add_argument("--measure", default=None, help=argparse.SUPPRESS)   # child process: one recording
     args = ap.parse_args(argv)
     if args.measure:
-        print(json.dumps(measure(args.measure)))
+        print(json.dumps(measure(args.measure, args.repeats)))
         return 0
     from lsw.io.datasets import open_dataset
     from lsw.io.recordings.writer import write_bag
@@ -87,7 +92,8 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 write_bag(Repeated(ds, frames, n), path, depth_scale=ds.depth_scale, gt=False, **KINDS[kind])
                 size = sum(p.stat().st_size for p in ([path] if path.is_file() else path.iterdir()))
-                proc = subprocess.run([sys.executable, __file__, "--measure", str(path)], capture_output=True,
+                proc = subprocess.run([sys.executable, __file__, "--measure", str(path), "--repeats", str(args.repeats)],
+                                      capture_output=True,
                                       text=True, check=True, cwd=REPO)
                 row = dict(kind=kind, length=n, file_mb=round(size / 2**20, 1),
                            write_s=round(time.perf_counter() - t0, 1), **json.loads(proc.stdout.splitlines()[-1]))
