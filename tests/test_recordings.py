@@ -350,3 +350,22 @@ def test_colour_of_another_size_is_put_on_the_depth_grid(folder, tmp_path, caplo
     assert np.array_equal(ds.color_camera.T_color_depth, np.eye(4))
     assert "identity assumed" in caplog.text and "not applied yet" in caplog.text
     assert frame.rgb.shape == (K.height, K.width, 3) and np.array_equal(frame.depth, folder[1].depth)
+
+
+def test_lsw_batch_runs_a_recording_with_its_configs_input_keys(bags, tmp_path):
+    """A SPEC listing a bag: each job opens it with its config's input.* keys (here the depth scale and
+    the ground-truth topic), so the job's ATE is the one lsw run gives."""
+    import csv
+    from lsw.batch.driver import run_batch
+    from lsw.cli.run import default_preset
+    sets = {"mapping.iterations": 3, "mapping.new_submap_iterations": 4, "run.plot": False,
+            "input.depth_scale": SCALE, "input.gt_topic": "/ground_truth/pose"}
+    spec = tmp_path / "suite.yaml"
+    spec.write_text(json.dumps({"datasets": [{"path": str(bags["ros1-raw"]), "max_frames": 3}],
+                                "configs": {"fast": {"set": sets}},
+                                "eval": {"mesh": False, "report": False, "refine_iterations": 0}}))
+    res = run_batch(spec, tmp_path / "out", workers=1, default_preset=default_preset)
+    assert res.counts["ok"] == 1, res.counts
+    with open(tmp_path / "out" / "results.csv", newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["status"] == "ok" and int(row["frames"]) == 3 and 0 < float(row["ate_rmse_cm"]) < 20

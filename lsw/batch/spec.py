@@ -35,6 +35,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
 
@@ -387,9 +388,12 @@ def plan_jobs(spec: BatchSpec, default_preset=None) -> list:
         ds_error, ds_obj = None, None
         try:
             from lsw.io.datasets import open_dataset
-            ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
-            if len(ds_obj) < 1:
-                ds_error = f"dataset {ds.path}: no frames"
+            if is_recording(ds.path):   # opened by each job with its config's input.* keys (topics, ...)
+                ds_obj = SimpleNamespace(kind="rosbag", root=ds.path)
+            else:
+                ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
+                if len(ds_obj) < 1:
+                    ds_error = f"dataset {ds.path}: no frames"
         except (FileNotFoundError, ValueError, OSError) as exc:
             ds_error = (f"dataset folder {ds.path}: no such folder" if not ds.path.exists()
                         else " ".join(str(exc).split()))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import logging
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,9 +67,10 @@ class BagSource:
         self.path = Path(path)
         self.damage = None
         self._times: dict[str, np.ndarray] = {}
+        self._lock = threading.Lock()          # read() may be called from decoding threads
         self.format = "ros1" if self.path.suffix == ".bag" else "ros2"
         hl = require_rosbags(self.path)
-        self._scan = None
+        self._scan = self._reader = None
         try:
             self._reader = hl.AnyReader([self.path])
             self._reader.open()
@@ -161,9 +163,10 @@ class BagSource:
         times = self.times(topic)
         t = int(times[k])
         rank = k - int(np.searchsorted(times, t, side="left"))
-        for j, (_, _, raw) in enumerate(self.messages([topic], start=t, stop=t + 1)):
-            if j == rank:
-                return raw
+        with self._lock:
+            for j, (_, _, raw) in enumerate(self.messages([topic], start=t, stop=t + 1)):
+                if j == rank:
+                    return raw
         raise ValueError(f"{self.path}: message {k} of {topic} could not be read")
 
     def stream(self, wanted: dict):
@@ -210,3 +213,4 @@ class BagSource:
             self._reader = None
         if self._scan is not None:
             self._scan.close()
+            self._scan = None

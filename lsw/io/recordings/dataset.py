@@ -141,16 +141,21 @@ class RecordingDataset(RGBDDataset):
         opts = input_options(input)
         self.source = BagSource(root)
         self.damage = self.source.damage
-        if is_realsense(self.source.topics):
-            self.kind = "realsense"
-        self.streams = select_streams(self.source, opts)
-        self._cameras(opts)
-        records = self._frames(opts)
         self._maps: dict = {}
         self._warned: list = []
-        super().__init__(root, records, calib.intrinsics_of(self.depth_model), self._scale, stride=stride,
-                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
-                         name=Path(root).name.split(".")[0] or Path(root).name)
+        try:
+            if is_realsense(self.source.topics):
+                self.kind = "realsense"
+            self.streams = select_streams(self.source, opts)
+            self._cameras(opts)
+            records = self._frames(opts)
+            root = Path(root)
+            super().__init__(root, records, calib.intrinsics_of(self.depth_model), self._scale, stride=stride,
+                             max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
+                             name=root.stem if root.is_file() else root.name)
+        except BaseException:
+            self.source.close()
+            raise
 
     # ---- opening -----------------------------------------------------------------------------
     def _cameras(self, opts) -> None:
