@@ -151,6 +151,8 @@ class CameraModel:
 
 
 DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
+# other spellings of the same models (the RealSense SDK names its intrinsics models in CameraInfo)
+_MODEL_ALIASES = {"brown_conrady": "plumb_bob", "brown conrady": "plumb_bob", "radtan": "plumb_bob"}
 
 
 def camera_model(msg, source) -> CameraModel:
@@ -163,6 +165,7 @@ def camera_model(msg, source) -> CameraModel:
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(f"{source}: CameraInfo has no calibration (K = {K.reshape(-1).tolist()})")
     model = str(msg.distortion_model or ("plumb_bob" if D.size else "none"))
+    model = _MODEL_ALIASES.get(model.lower(), model)
     cam = CameraModel(K, D, model, int(msg.width), int(msg.height), str(msg.header.frame_id))
     if cam.distorted and model not in DISTORTION_MODELS:
         raise ValueError(f"{source}: distortion model {model!r} is not supported (lsw undistorts "
