@@ -280,9 +280,37 @@ class RunConfig:
                                   # cost (lsw.kernels.deterministic); no effect on the CPU (deterministic already)
 
 
+# a ROS topic or frame name ('' = found by message type / layout); RealSense option topics hold spaces
+ROS_NAME = Check(lambda v: v == "" or (len(v) <= 255 and all(c.isalnum() or c in "/_~-. " for c in v)),
+                 "a ROS topic / frame name (letters, digits, / _ ~ - . or space; '' = found by type)")
+
+
+@dataclass
+class InputConfig:
+    """How a recording (ROS 1 / ROS 2 bag, RealSense SDK file) or a live camera becomes frames
+    (lsw.io.recordings, lsw.io.realsense). An empty topic name: found by message type and layout."""
+    rgb_topic: str = checked("", ROS_NAME)          # sensor_msgs/Image or CompressedImage of the colour stream
+    depth_topic: str = checked("", ROS_NAME)        # Image (16UC1 / 32FC1) or CompressedImage (compressedDepth)
+    color_info_topic: str = checked("", ROS_NAME)   # sensor_msgs/CameraInfo of the colour stream
+    depth_info_topic: str = checked("", ROS_NAME)   # sensor_msgs/CameraInfo of the depth stream
+    gt_topic: str = checked("", ROS_NAME)           # ground truth: PoseStamped / PoseWithCovarianceStamped /
+                                                    # Odometry / TransformStamped / TFMessage ("" = none)
+    gt_frame: str = checked("", ROS_NAME)           # with a TF gt_topic: the child frame whose pose is the camera's
+    max_dt: float = checked(0.02, POSITIVE)        # colour-depth pairing tolerance [s]
+    gt_max_dt: float = checked(0.1, POSITIVE)      # ground truth: interpolate across gaps up to this [s]
+    depth_scale: float = checked(0.0, NON_NEGATIVE)  # 16-bit depth units per metre (0: the recording's,
+                                                     # RealSense depth units, else 1000 = millimetres)
+    camera_width: int = checked(640, at_least(1))   # live camera (lsw run --camera): stream size and rate
+    camera_height: int = checked(480, at_least(1))  # live camera: stream height [px]
+    camera_fps: int = checked(30, at_least(1))      # live camera: frames per second asked of the SDK
+    camera_align: bool = True          # live camera: depth aligned to colour by the SDK (rs.align); false: the
+                                       # unregistered streams and their ColorCamera
+
+
 @dataclass
 class Config:
     """The whole SLAM configuration (one section per dataclass above)."""
+    input: InputConfig = field(default_factory=InputConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     submaps: SubmapConfig = field(default_factory=SubmapConfig)

@@ -35,8 +35,11 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
+
+from lsw.io.recordings import is_recording
 
 MAX_JOBS = 100000
 _TOP_KEYS = ("datasets", "configs", "repeats", "device", "stride", "max_frames", "eval")
@@ -271,9 +274,9 @@ def _parse_datasets(source, items, base, stride, max_frames) -> list:
         p = Path(pattern).expanduser()
         full = p if p.is_absolute() else base / p
         if glob.has_magic(pattern):
-            paths = sorted(Path(m) for m in glob.glob(str(full)) if Path(m).is_dir())
+            paths = sorted(Path(m) for m in glob.glob(str(full)) if Path(m).is_dir() or is_recording(m))
             if not paths:
-                _fail(source, f"{key}.path", f"glob {pattern!r} matches no folder (from {base})")
+                _fail(source, f"{key}.path", f"glob {pattern!r} matches no folder or recording (from {base})")
             if opts["name"] is not None and len(paths) > 1:
                 _fail(source, f"{key}.name", f"one name for the {len(paths)} folders of a glob")
         else:
@@ -385,9 +388,12 @@ def plan_jobs(spec: BatchSpec, default_preset=None) -> list:
         ds_error, ds_obj = None, None
         try:
             from lsw.io.datasets import open_dataset
-            ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
-            if len(ds_obj) < 1:
-                ds_error = f"dataset {ds.path}: no frames"
+            if is_recording(ds.path):   # opened by each job with its config's input.* keys (topics, ...)
+                ds_obj = SimpleNamespace(kind="rosbag", root=ds.path)
+            else:
+                ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
+                if len(ds_obj) < 1:
+                    ds_error = f"dataset {ds.path}: no frames"
         except (FileNotFoundError, ValueError, OSError) as exc:
             ds_error = (f"dataset folder {ds.path}: no such folder" if not ds.path.exists()
                         else " ".join(str(exc).split()))

@@ -23,6 +23,7 @@ _COMMANDS = {
     "batch": "batch",   # lsw batch SPEC.yaml --out DIR
     "view": "view",     # lsw view RUN_DIR: the map in a browser (lsw[viz])
     "config": "config",  # lsw config show PRESET / keys / presets
+    "inspect": "inspect",  # lsw inspect RECORDING|DIR: topics / kind, and what lsw would use
 }
 
 
