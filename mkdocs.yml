@@ -12,6 +12,7 @@ nav:
   - Getting started: getting-started.md
   - Guides:
       - Datasets: datasets.md
+      - Recordings and live cameras: recordings.md
       - Configuration: configuration.md
       - The pipeline: pipeline.md
       - Evaluation protocol: evaluation.md
