@@ -271,6 +271,27 @@ class RunConfig:
                                   # cost (lsw.kernels.deterministic); no effect on the CPU (deterministic already)
 
 
+_POSITIVE_OR_NULL = Check(lambda v: v is None or v > 0, "> 0 or null")
+_FINITE_OR_NULL = Check(lambda v: v is None or math.isfinite(v), "a finite number or null")
+_VECTOR3_OR_NULL = Check(lambda v: v is None or len(v) == 3, "a list of 3 numbers or null")
+_CAMERA_CHOICE = Check(lambda v: bool(v.strip()), "'auto', 'registered' or a path to a color_camera.yaml")
+
+
+@dataclass
+class InputConfig:
+    """How the dataset's images are read: the colour-camera model of an unregistered RGB-D sensor
+    (lsw.io.color_camera.ColorCameraChoice, docs/camera-model.md)."""
+    color_camera: str = checked("auto", _CAMERA_CHOICE)   # "auto": the folder's color_camera.yaml, else the
+                                       # loader's default (7-Scenes: the published estimate; others: registered);
+                                       # "registered": colour and depth are one camera (the depth K); or a FILE
+    color_fx: typing.Optional[float] = checked(None, _POSITIVE_OR_NULL)   # override the colour focal lengths [px]
+    color_fy: typing.Optional[float] = checked(None, _POSITIVE_OR_NULL)
+    color_cx: typing.Optional[float] = checked(None, _FINITE_OR_NULL)     # ... and principal point [px]
+    color_cy: typing.Optional[float] = checked(None, _FINITE_OR_NULL)
+    color_translation: typing.Optional[typing.List[float]] = checked(None, _VECTOR3_OR_NULL)  # ... and the
+                                       # translation of T_color_depth [m] (depth -> colour coordinates)
+
+
 @dataclass
 class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -278,6 +299,7 @@ class Config:
     submaps: SubmapConfig = field(default_factory=SubmapConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    input: InputConfig = field(default_factory=InputConfig)
     name: str = "base"
 
     def to_dict(self) -> dict:

@@ -108,11 +108,12 @@ def run_like_lsw_run(dataset_path, preset, overrides, device, out, max_frames=No
     Returns (slam, metrics, dataset, config, seconds spent opening the dataset and loading the config)."""
     from lsw.cli.run import run_slam
     from lsw.config import load_config
+    from lsw.io.color_camera import color_camera_choice
     from lsw.io.datasets import open_dataset
 
     t0 = time.perf_counter()
-    ds = open_dataset(dataset_path, max_frames=max_frames)
     cfg = load_config(preset, overrides=list(overrides))
+    ds = open_dataset(dataset_path, max_frames=max_frames, color_camera=color_camera_choice(cfg.input))
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"{out}: output folder is not empty")

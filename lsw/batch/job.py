@@ -145,15 +145,18 @@ def _slam_stage(job: dict, job_dir: Path, device: str, checkpoint_every: int, re
     """SLAM into ``job_dir`` (resuming a checkpoint of this job); returns False if interrupted."""
     from lsw.config import config_from_dict
     from lsw.eval.run_outputs import collect_metrics, write_outputs
+    from lsw.io.color_camera import camera_record, color_camera_choice
     from lsw.io.datasets import open_dataset
     from lsw.slam.checkpoint import CHECKPOINT_NAME, RunCheckpointer, read_checkpoint
     from lsw.slam.runner import resume_point, run_sequence
     from lsw.slam.system import SLAM
 
-    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"])
     cfg = config_from_dict(job["config"], f"job {job['id']}")
+    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"],
+                      color_camera=color_camera_choice(cfg.input))
     info = {"dataset": job["dataset"], "stride": job["stride"], "max_frames": job["max_frames"],
-            "dataset_len": len(ds), "checkpoint_every": checkpoint_every, "batch_job": job["fingerprint"]}
+            "dataset_len": len(ds), "checkpoint_every": checkpoint_every, "batch_job": job["fingerprint"],
+            "color_camera": camera_record(ds.color_camera)}
     slam, where = None, {}
     ck_path = job_dir / CHECKPOINT_NAME
     if ck_path.is_file():

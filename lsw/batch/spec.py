@@ -385,7 +385,8 @@ def plan_jobs(spec: BatchSpec, default_preset=None) -> list:
         ds_error, ds_obj = None, None
         try:
             from lsw.io.datasets import open_dataset
-            ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
+            # kind and length only: each job opens it again with its config's colour camera (lsw.batch.job)
+            ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames, color_camera="registered")
             if len(ds_obj) < 1:
                 ds_error = f"dataset {ds.path}: no frames"
         except (FileNotFoundError, ValueError, OSError) as exc:

@@ -65,10 +65,14 @@ _PRESET_FOR_KIND = {"tum": "tum", "replica": "replica", "scannet": "scannet", "s
 def default_preset(ds) -> str:
     """Preset for a dataset: by kind, and 'synthetic' for folders written by ``lsw synth``
     (TUM layout with the generator's scene.yaml and intrinsics.yaml)."""
-    root = Path(getattr(ds, "root", "."))
-    if ds.kind == "tum" and (root / "scene.yaml").is_file() and (root / "intrinsics.yaml").is_file():
+    return preset_for(ds.kind, Path(getattr(ds, "root", ".")))
+
+
+def preset_for(kind: str, root: Path) -> str:
+    """:func:`default_preset` of a dataset folder ``root`` of ``kind`` (before it is opened)."""
+    if kind == "tum" and (root / "scene.yaml").is_file() and (root / "intrinsics.yaml").is_file():
         return "synthetic"
-    return _PRESET_FOR_KIND.get(ds.kind, "base")
+    return _PRESET_FOR_KIND.get(kind, "base")
 
 
 def _prepare_out(out, overwrite: bool) -> Path:
@@ -223,7 +227,8 @@ def _quiet_warp():
 def run(args) -> int:
     _quiet_warp()
     from lsw.config import load_config
-    from lsw.io.datasets import open_dataset
+    from lsw.io.color_camera import camera_record, color_camera_choice
+    from lsw.io.datasets import detect_kind, open_dataset
     check_viz_arguments(args)
     if args.resume is not None:
         return _resume(args)
@@ -237,14 +242,17 @@ def run(args) -> int:
         raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
     if not Path(args.dataset).is_dir():
         raise FileNotFoundError(f"DATASET_DIR {args.dataset}: no such folder")
-    ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames)
-    cfg = load_config(args.config or default_preset(ds), overrides=args.overrides)
+    cfg = load_config(args.config or preset_for(detect_kind(args.dataset), Path(args.dataset)),
+                      overrides=args.overrides)
+    ds = open_dataset(args.dataset, stride=args.stride, max_frames=args.max_frames,
+                      color_camera=color_camera_choice(cfg.input))
     from lsw.io.run_lock import RunLock
     with RunLock(args.out):        # one writer per --out (refused while another run writes it)
         out = _prepare_out(args.out, args.overwrite)
         device = args.device or "cpu"
         info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
-                "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
+                "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0,
+                "color_camera": camera_record(ds.color_camera)}
         return _run_and_report(ds, cfg, device, args, out, info, resume=None)
 
 

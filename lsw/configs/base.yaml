@@ -89,3 +89,12 @@ run:
   save_ply: true
   plot: true
   deterministic: false     # CUDA: repeatable runs (ordered / fixed-point reductions, no float atomics); CPU: always
+input:                     # how the dataset's images are read (docs/camera-model.md)
+  color_camera: auto       # auto: the folder's color_camera.yaml, else the loader's default (7-Scenes: the
+                           # published Kinect v1 colour camera; TUM, Replica, ScanNet(++): registered) |
+                           # registered: colour and depth are one camera (the depth K) | a color_camera.yaml
+  color_fx: null           # override the colour camera's focal lengths [px] (null: keep) ...
+  color_fy: null
+  color_cx: null           # ... its principal point [px] ...
+  color_cy: null
+  color_translation: null  # ... and the translation of T_color_depth [m], 3 numbers (depth -> colour coordinates)

@@ -114,7 +114,10 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
         raise FileNotFoundError(f"--gt-mesh {gt_mesh}: no such file")
 
 
-def _open_dataset(dataset, metrics):
+def _open_dataset(dataset, metrics, cfg):
+    """The run's dataset, with the colour camera the run used (metrics.json "color_camera"; a run folder
+    older than that key: the config's ``input`` section), so renders are scored against the same colour."""
+    from lsw.io.color_camera import choice_from_record, color_camera_choice
     from lsw.io.datasets import open_dataset
     what = "--dataset"
     if dataset is None and metrics.get("dataset_path"):
@@ -123,7 +126,11 @@ def _open_dataset(dataset, metrics):
         return None
     if not Path(dataset).is_dir():
         raise FileNotFoundError(f"{what} {dataset}: no such folder (pass --dataset DIR)")
-    return open_dataset(dataset)
+    if "color_camera" in metrics:
+        camera = choice_from_record(metrics["color_camera"], "metrics.json")
+    else:
+        camera = color_camera_choice(cfg.input)
+    return open_dataset(dataset, color_camera=camera)
 
 
 def _trajectory(ev, ds, ts, est, staged_dir):
@@ -275,7 +282,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
     submaps = read_submap_plys(run_dir)
     if not submaps:
         raise FileNotFoundError(f"{run_dir / 'submaps'}: no submap_NNN.ply files (the run folder holds no map)")
-    ds = _open_dataset(dataset, metrics)
+    ds = _open_dataset(dataset, metrics, cfg)
     ref_mesh = Path(gt_mesh) if gt_mesh is not None else (Path(ds.root) / "mesh.ply" if ds is not None else None)
     if mesh and ref_mesh is not None and ref_mesh.is_file():
         from lsw.io.mesh import read_mesh

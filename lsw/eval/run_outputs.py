@@ -18,6 +18,7 @@ import numpy as np
 from lsw.eval.keyframes import evaluate_keyframes
 from lsw.eval.metrics import mapping_s_per_keyframe
 from lsw.eval.report import jsonable
+from lsw.io.color_camera import camera_record
 
 
 def ate_summary(est, gt) -> dict:
@@ -43,6 +44,7 @@ def collect_metrics(slam, gts, wall_s, dataset, cfg) -> dict:
     root = getattr(dataset, "root", None)
     if root is not None:
         m["dataset_path"] = str(Path(root).resolve())
+    m["color_camera"] = camera_record(getattr(dataset, "color_camera", None))   # what eval / resume reopen with
     it = slam.intrinsics
     m["intrinsics"] = {"fx": it.fx, "fy": it.fy, "cx": it.cx, "cy": it.cy, "width": it.width, "height": it.height}
     gt_ok = [g is not None for g in gts]

@@ -118,7 +118,10 @@ class Frame:
     timestamp: seconds (TUM) or the source frame number for datasets without timestamps;
     rgb: (H,W,3) float32 in [0,1]; depth: (H,W) float32 metres, 0 = invalid;
     c2w_gt: (4,4) float64 camera-to-world ground truth or None;
-    source: the file the colour came from (for messages), "" if none.
+    source: the file the colour came from (for messages), "" if none;
+    color_valid: (H,W) bool or None — for colour registered from another camera
+        (:mod:`lsw.io.color_registration`), where the colour is a real observation of the pixel (it has a
+        depth measurement, lies inside the colour image and is not occluded there); None: all of it.
     """
 
     index: int
@@ -127,6 +130,7 @@ class Frame:
     depth: np.ndarray
     c2w_gt: np.ndarray | None = None
     source: str = field(default="", compare=False)
+    color_valid: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         self.rgb = np.asarray(self.rgb, dtype=np.float32)
@@ -139,6 +143,11 @@ class Frame:
             self.c2w_gt = np.asarray(self.c2w_gt, dtype=np.float64)
             if self.c2w_gt.shape != (4, 4):
                 raise ValueError(f"Frame {self.index}: c2w_gt must be (4,4), got {self.c2w_gt.shape}")
+        if self.color_valid is not None:
+            self.color_valid = np.asarray(self.color_valid, dtype=bool)
+            if self.color_valid.shape != self.depth.shape:
+                raise ValueError(f"Frame {self.index}: color_valid shape {self.color_valid.shape} != depth shape "
+                                 f"{self.depth.shape}")
 
     @property
     def height(self) -> int:

@@ -346,6 +346,7 @@ def open_resume(run_dir, device=None):
     """(Checkpoint, dataset) to continue the run in ``run_dir``: reads ``run_dir/checkpoint.pkl`` (arrays on
     ``device``, default the saved one) and reopens its dataset with the saved options, checking that the
     dataset still has the same frames. Raises FileNotFoundError / ValueError naming the file."""
+    from lsw.io.color_camera import AUTO, ColorCameraChoice, choice_from_record
     from lsw.io.datasets import open_dataset
 
     run_dir = Path(run_dir)
@@ -363,8 +364,11 @@ def open_resume(run_dir, device=None):
     if not isinstance(info, dict) or not isinstance(info.get("dataset"), str) or "next_index" not in ck.extra:
         raise ValueError(f"{path}: not a checkpoint of 'lsw run' (no dataset information)")
     _check_run_extra(path, ck.extra)
-    try:
-        ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"))
+    try:    # the colour camera the run used (a checkpoint older than the key: the loader's default)
+        camera = (choice_from_record(info["color_camera"], str(path)) if "color_camera" in info
+                  else ColorCameraChoice(AUTO))
+        ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"),
+                          color_camera=camera)
     except (ValueError, OSError) as exc:
         raise type(exc)(f"--resume {run_dir}: {exc}") from None
     if "dataset_len" in info and len(ds) != info["dataset_len"]:
@@ -390,6 +394,7 @@ def _check_run_extra(path, extra: dict) -> None:
                                 ("run.max_frames", count(info.get("max_frames"), 1, none=True)),
                                 ("run.dataset_len", count(info.get("dataset_len", 0), 0)),
                                 ("run.checkpoint_every", count(info.get("checkpoint_every", 0), 0)),
+                                ("run.color_camera", isinstance(info.get("color_camera"), (dict, type(None)))),
                                 ("next_index", count(extra.get("next_index"), 0)),
                                 ("gts", _poses_ok(extra.get("gts", []))),
                                 ("wall_s", isinstance(extra.get("wall_s", 0.0), (int, float)))) if not ok]

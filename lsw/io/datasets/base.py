@@ -3,7 +3,14 @@
 A loader parses its index files when opened (cheap) into a list of :class:`FrameRecord` and
 decodes images only in ``ds[i]`` (lazy). Every loaded frame is checked:
 
-- colour and depth must have the same size, and that size must match the intrinsics;
+- colour and depth must have the same size, and that size must match the intrinsics — unless the
+  dataset has a colour camera of its own (``color_camera``, a :class:`ColorCamera`: an unregistered
+  sensor): then the colour must have the colour camera's size and the depth the depth intrinsics' size,
+  and the colour is registered onto the depth camera (:func:`lsw.io.color_registration.register_color`),
+  so frames come at the depth size with the depth intrinsics, ``Frame.color_valid`` saying where the
+  colour is a real observation. ``color_camera`` comes from the loader option (``"auto"``: the folder's
+  ``color_camera.yaml``, else the loader's ``default_color_camera``; ``"registered"``; a file; a
+  ColorCamera; see :class:`lsw.io.color_camera.ColorCameraChoice`);
 - depth becomes float32 metres, 0 = invalid (NaN / inf / negative and the invalid code of 16-bit
   depth, 65535 — the sensor's saturation / "no reading" value, never a real measurement at the
   datasets' scales, e.g. 13.1 m in TUM — become 0);
@@ -27,7 +34,8 @@ import numpy as np
 
 from lsw.geometry import rigid_error
 from lsw.io import images
-from lsw.io.types import Frame, Intrinsics
+from lsw.io.color_camera import as_choice
+from lsw.io.types import ColorCamera, Frame, Intrinsics
 
 log = logging.getLogger("lsw.io")
 
@@ -60,15 +68,17 @@ class RGBDDataset:
 
     Attributes: ``kind`` (str), ``name`` (folder name), ``root`` (Path), ``intrinsics``
     (:class:`Intrinsics` of the frames as returned, after resizing/cropping), ``depth_scale``
-    (stored units per metre), ``empty_depth_indices`` (set of indices seen with all-zero depth).
+    (stored units per metre), ``empty_depth_indices`` (set of indices seen with all-zero depth),
+    ``color_camera`` (:class:`ColorCamera` of an unregistered sensor, or None: colour registered to depth).
     """
 
     kind = "base"
     depth_invalid_value: int | None = 65535   # uint16 saturation code (None: keep it as a depth)
     pose_tol = 1e-3
+    default_color_camera: ColorCamera | None = None   # the colour camera of the format, None: registered
 
     def __init__(self, root, records, intrinsics: Intrinsics, depth_scale: float, *, stride=1,
-                 max_frames=None, crop=0, max_consecutive_bad=10, name=None):
+                 max_frames=None, crop=0, max_consecutive_bad=10, name=None, color_camera=None):
         self.root = Path(root)
         stride = _check_count("stride", stride, 1)
         max_frames = _check_count("max_frames", max_frames, 1, allow_none=True)
@@ -93,6 +103,16 @@ class RGBDDataset:
         self.intrinsics = intrinsics.cropped(crop) if crop else intrinsics
         self.name = name or self.root.resolve().name
         self.empty_depth_indices: set[int] = set()
+        self.color_camera = as_choice(color_camera).resolve(self.root, self._default_color_camera(intrinsics),
+                                                            intrinsics)
+        if self.color_camera is not None:
+            transform = self._image_transform()
+            if transform is not None:
+                raise ValueError(f"{self.root}: this {self.kind} dataset {transform}, which a separate colour camera "
+                                 f"({self.color_camera.source}) does not support; use input.color_camera=registered")
+            log.info("%s: colour camera %s (fx=%g fy=%g, %.1f mm from the depth camera) registered onto depth",
+                     self.root, self.color_camera.source, self.color_camera.intrinsics.fx,
+                     self.color_camera.intrinsics.fy, 1000 * self.color_camera.baseline)
 
     # ---- sequence protocol -------------------------------------------------------------------
     def __len__(self) -> int:
@@ -185,6 +205,12 @@ class RGBDDataset:
         return out
 
     # ---- loading ------------------------------------------------------------------------------
+    def read_stored(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i``'s colour (H,W,3) float32 and depth (H,W) float32 metres as stored: no registration,
+        resizing, undistortion or crop (what ``lsw calibrate`` fits the colour camera on)."""
+        rec = self._records[int(i)]
+        return self._read_rgb(rec), self._read_depth(rec)
+
     def _read_rgb(self, rec: FrameRecord) -> np.ndarray:
         return images.read_color(rec.rgb_path)
 
@@ -192,25 +218,51 @@ class RGBDDataset:
         return images.read_depth(rec.depth_path, self.depth_scale, self.depth_invalid_value)
 
     def _adjust(self, rgb, depth, rec):
-        """Hook for per-dataset resizing / undistortion; returns (rgb, depth)."""
+        """Hook for per-dataset resizing / undistortion of registered frames; returns (rgb, depth)."""
         return rgb, depth
 
-    def _load(self, i: int, rec: FrameRecord) -> Frame:
+    def _default_color_camera(self, intrinsics: Intrinsics) -> ColorCamera | None:
+        """The format's colour camera for depth images of ``intrinsics`` (``default_color_camera``)."""
+        return self.default_color_camera
+
+    def _image_transform(self) -> str | None:
+        """What ``_adjust`` does to the images that a colour camera model cannot follow (e.g.
+        "undistorts its images"), or None."""
+        return None
+
+    def _registered_images(self, i: int, rec: FrameRecord):
+        """(rgb, depth, color_valid) of a frame at the depth size, before cropping."""
         rgb = self._read_rgb(rec)
         depth = self._read_depth(rec)
-        rgb, depth = self._adjust(rgb, depth, rec)
-        if rgb.shape[:2] != depth.shape:
-            raise BadFrameError(
-                f"{self.kind} frame {i}: colour {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but depth "
-                f"{rec.depth_path} is {depth.shape[1]}x{depth.shape[0]}")
         k = self.source_intrinsics
-        if rgb.shape[:2] != (k.height, k.width):
-            raise BadFrameError(
-                f"{self.kind} frame {i}: {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
-                f"the intrinsics expect {k.width}x{k.height}")
+        if self.color_camera is None:
+            rgb, depth = self._adjust(rgb, depth, rec)
+            if rgb.shape[:2] != depth.shape:
+                raise BadFrameError(
+                    f"{self.kind} frame {i}: colour {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but depth "
+                    f"{rec.depth_path} is {depth.shape[1]}x{depth.shape[0]}")
+            if rgb.shape[:2] != (k.height, k.width):
+                raise BadFrameError(
+                    f"{self.kind} frame {i}: {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
+                    f"the intrinsics expect {k.width}x{k.height}")
+            return rgb, depth, None
+        kc = self.color_camera.intrinsics
+        if rgb.shape[:2] != (kc.height, kc.width):
+            raise BadFrameError(f"{self.kind} frame {i}: colour {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
+                                f"the colour camera ({self.color_camera.source}) expects {kc.width}x{kc.height}")
+        if depth.shape != (k.height, k.width):
+            raise BadFrameError(f"{self.kind} frame {i}: depth {rec.depth_path} is {depth.shape[1]}x{depth.shape[0]}, "
+                                f"the depth intrinsics expect {k.width}x{k.height}")
+        from lsw.io.color_registration import register_color   # Warp: ~2 s to import, only with a colour camera
+        rgb, valid = register_color(rgb, depth, k, self.color_camera)
+        return rgb, depth, valid
+
+    def _load(self, i: int, rec: FrameRecord) -> Frame:
+        rgb, depth, color_valid = self._registered_images(i, rec)
         if self.crop:
             c = self.crop
             rgb, depth = rgb[c:-c, c:-c], depth[c:-c, c:-c]
+            color_valid = None if color_valid is None else color_valid[c:-c, c:-c]
         c2w = None
         if rec.pose_error is not None:
             raise BadFrameError(f"{self.kind} frame {i}: {rec.pose_error}")
@@ -227,7 +279,8 @@ class RGBDDataset:
                 log.warning("%s frame %d: depth %s has no valid pixel", self.kind, i, rec.depth_path)
             self.empty_depth_indices.add(i)
         return Frame(index=i, timestamp=float(rec.timestamp), rgb=np.ascontiguousarray(rgb),
-                     depth=np.ascontiguousarray(depth), c2w_gt=c2w, source=str(rec.rgb_path))
+                     depth=np.ascontiguousarray(depth), c2w_gt=c2w, source=str(rec.rgb_path),
+                     color_valid=None if color_valid is None else np.ascontiguousarray(color_valid))
 
 
 # ---- helpers shared by the loaders ----------------------------------------------------------------

@@ -31,7 +31,7 @@ class GenericDataset(RGBDDataset):
     kind = "generic"
 
     def __init__(self, root, *, fx=None, fy=None, cx=None, cy=None, depth_scale=None, poses=None, stride=1,
-                 max_frames=None, crop=0, max_consecutive_bad=10):
+                 max_frames=None, crop=0, max_consecutive_bad=10, color_camera=None):
         root = Path(root)
         rgbs = sorted_files(root / "rgb", _RGB)
         depths = sorted_files(root / "depth", _DEPTH)
@@ -83,4 +83,5 @@ class GenericDataset(RGBDDataset):
                 c2w, err = try_read_pose(pose_dir / f"{rp.stem}.txt") if pose_dir.is_dir() else (None, None)
                 records.append(FrameRecord(rp, dp, float(k), c2w, err))
         super().__init__(root, records, K, scale, stride=stride, max_frames=max_frames, crop=crop,
-                         max_consecutive_bad=max_consecutive_bad)
+                         max_consecutive_bad=max_consecutive_bad,
+                         color_camera=color_camera)

@@ -42,7 +42,7 @@ class ReplicaDataset(RGBDDataset):
     kind = "replica"
 
     def __init__(self, root, *, stride=1, max_frames=None, crop=0, intrinsics=None, depth_scale=None,
-                 max_consecutive_bad=10):
+                 max_consecutive_bad=10, color_camera=None):
         root = Path(root)
         res = root / "results"
         colors = sorted_files(res, ["frame*.jpg", "frame*.png"])
@@ -66,4 +66,5 @@ class ReplicaDataset(RGBDDataset):
         else:
             K = intrinsics if isinstance(intrinsics, Intrinsics) else Intrinsics(**intrinsics)
         super().__init__(root, records, K, depth_scale or REPLICA_DEPTH_SCALE, stride=stride,
-                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad)
+                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
+                         color_camera=color_camera)

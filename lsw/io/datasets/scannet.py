@@ -25,7 +25,8 @@ SCANNET_DEPTH_SCALE = 1000.0
 class ScanNetDataset(RGBDDataset):
     kind = "scannet"
 
-    def __init__(self, root, *, stride=1, max_frames=None, crop=0, depth_scale=None, max_consecutive_bad=10):
+    def __init__(self, root, *, stride=1, max_frames=None, crop=0, depth_scale=None, max_consecutive_bad=10,
+                 color_camera=None):
         root = Path(root)
         colors = sorted_files(root / "color", ["*.jpg", "*.png"])
         if not colors:
@@ -56,7 +57,8 @@ class ScanNetDataset(RGBDDataset):
         else:
             raise FileNotFoundError(f"{root / 'intrinsic'}: neither intrinsic_depth.txt nor intrinsic_color.txt found")
         super().__init__(root, records, K, depth_scale or SCANNET_DEPTH_SCALE, stride=stride,
-                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad)
+                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
+                         color_camera=color_camera)
 
     def _adjust(self, rgb, depth, rec):
         if rgb.shape[:2] != depth.shape:

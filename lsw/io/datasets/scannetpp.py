@@ -50,7 +50,7 @@ class ScanNetPPDataset(RGBDDataset):
     kind = "scannetpp"
 
     def __init__(self, root, *, stride=1, max_frames=None, crop=0, split="train", image_scale=1.0,
-                 depth_scale=None, max_consecutive_bad=10):
+                 depth_scale=None, max_consecutive_bad=10, color_camera=None):
         root = Path(root)
         dslr = root / "dslr"
         tpath = dslr / "nerfstudio" / "transforms_undistorted.json"
@@ -104,7 +104,11 @@ class ScanNetPPDataset(RGBDDataset):
         if self.image_scale != 1.0:
             K = K.scaled(self.image_scale)
         super().__init__(root, records, K, depth_scale or SCANNETPP_DEPTH_SCALE, stride=stride,
-                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad)
+                         max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
+                         color_camera=color_camera)
+
+    def _image_transform(self):
+        return f"resizes its images (image_scale {self.image_scale:g})" if self.image_scale != 1.0 else None
 
     def _adjust(self, rgb, depth, rec):
         k = self.source_intrinsics

@@ -120,7 +120,7 @@ class TUMDataset(RGBDDataset):
 
     def __init__(self, root, *, stride=1, max_frames=None, crop=0, camera=None, intrinsics=None,
                  depth_scale=None, undistort=True, max_dt_depth=0.02, max_dt_pose=0.08,
-                 require_pose=True, max_consecutive_bad=10):
+                 require_pose=True, max_consecutive_bad=10, color_camera=None):
         root = Path(root)
         self._maps = None
         self.distortion = None
@@ -178,7 +178,11 @@ class TUMDataset(RGBDDataset):
             log.info("%s: dropped %d colour frames without depth within %.3f s and %d without a pose within %.3f s",
                      root, no_depth, max_dt_depth, no_pose, max_dt_pose)
         super().__init__(root, records, K, scale, stride=stride, max_frames=max_frames, crop=crop,
-                         max_consecutive_bad=max_consecutive_bad)
+                         max_consecutive_bad=max_consecutive_bad,
+                         color_camera=color_camera)
+
+    def _image_transform(self):
+        return "undistorts its images (Freiburg 1/2 camera)" if self.distortion is not None else None
 
     def _adjust(self, rgb, depth, rec):
         if self.distortion is None:
