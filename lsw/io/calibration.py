@@ -99,13 +99,16 @@ def _gradient_images(rgb: np.ndarray, sigma: float):
     return gx, gy, float(0.5 * (gx.mean() + gy.mean())) + 1e-6
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    h, w = img.shape
+def _bilinear(img: np.ndarray, k: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of the (F,H,W) image stack at frame k, pixel (u, v) (clamped to the image)."""
+    _, h, w = img.shape
     x0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
     y0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
     ax, ay = u - x0, v - y0
-    top = img[y0, x0] * (1 - ax) + img[y0, x0 + 1] * ax
-    bottom = img[y0 + 1, x0] * (1 - ax) + img[y0 + 1, x0 + 1] * ax
+    flat = img.reshape(-1)
+    i00 = (k * h + y0) * w + x0
+    top = flat[i00] * (1 - ax) + flat[i00 + 1] * ax
+    bottom = flat[i00 + w] * (1 - ax) + flat[i00 + w + 1] * ax
     return top * (1 - ay) + bottom * ay
 
 
@@ -115,7 +118,7 @@ class _Problem:
     def __init__(self, frames, depth_intrinsics: Intrinsics, rng):
         kd = depth_intrinsics
         self.frames = frames
-        self.points, self.normals, self.frame_of = [], [], []
+        points, normals, frame_of = [], [], []
         margin = max(2, int(round(EDGE_MARGIN * kd.width)))
         for i, fr in enumerate(frames):
             ys, xs, n = depth_edges(fr.depth, margin)
@@ -124,33 +127,38 @@ class _Problem:
                 ys, xs, n = ys[keep], xs[keep], n[keep]
             z = fr.depth[ys, xs].astype(np.float64)
             u, v = xs + 0.5 * n[:, 0], ys + 0.5 * n[:, 1]     # the silhouette: half a pixel to the far side
-            self.points.append(np.stack([(u - kd.cx) / kd.fx * z, (v - kd.cy) / kd.fy * z, z], 1))
-            self.normals.append(np.abs(n).astype(np.float64))
-        self.n_points = int(sum(len(p) for p in self.points))
-        self.levels = {}
+            points.append(np.stack([(u - kd.cx) / kd.fx * z, (v - kd.cy) / kd.fy * z, z], 1))
+            normals.append(np.abs(n).astype(np.float64))
+            frame_of.append(np.full(len(ys), i, np.int64))
+        self.points = np.concatenate(points) if points else np.zeros((0, 3))
+        self.normals = np.concatenate(normals) if normals else np.zeros((0, 2))
+        self.frame_of = np.concatenate(frame_of) if frame_of else np.zeros(0, np.int64)
+        self.n_points = len(self.points)
+        self.sigma = None
         self.evaluations = 0
 
     def set_blur(self, sigma: float):
-        if sigma not in self.levels:
-            self.levels = {sigma: [_gradient_images(fr.rgb, sigma) for fr in self.frames]}
-        self.grads = self.levels[sigma]
+        if sigma != self.sigma:
+            grads = [_gradient_images(fr.rgb, sigma) for fr in self.frames]
+            self.gx = np.stack([g[0] for g in grads])
+            self.gy = np.stack([g[1] for g in grads])
+            self.mean = np.array([g[2] for g in grads])[self.frame_of]
+            self.sigma = sigma
 
     def score(self, fx, fy, cx, cy, t) -> float:
         """Mean saturated edge response of all points for colour camera (fx, fy, cx, cy, t)."""
         self.evaluations += 1
-        total = 0.0
-        for P, n, (gx, gy, mean) in zip(self.points, self.normals, self.grads):
-            if len(P) == 0:
-                continue
-            q = P + np.asarray(t, np.float64)
-            z = np.maximum(q[:, 2], 1e-6)
-            u = fx * q[:, 0] / z + cx
-            v = fy * q[:, 1] / z + cy
-            h, w = gx.shape
-            inside = (q[:, 2] > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-            s = _bilinear(gx, u, v) * n[:, 0] + _bilinear(gy, u, v) * n[:, 1]
-            total += float(np.sum(np.where(inside, s / (s + mean), 0.0)))
-        return total / max(self.n_points, 1)
+        if self.n_points == 0:
+            return 0.0
+        q = self.points + np.asarray(t, np.float64)
+        z = np.maximum(q[:, 2], 1e-6)
+        u = fx * q[:, 0] / z + cx
+        v = fy * q[:, 1] / z + cy
+        _, h, w = self.gx.shape
+        inside = (q[:, 2] > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        k = self.frame_of
+        s = _bilinear(self.gx, k, u, v) * self.normals[:, 0] + _bilinear(self.gy, k, u, v) * self.normals[:, 1]
+        return float(np.sum(np.where(inside, s / (s + self.mean), 0.0))) / self.n_points
 
 
 # ------------------------------------------------------------------------------------------ search
@@ -167,8 +175,8 @@ def _unpack(x, separate_focal: bool):
 def _grid_start(prob: _Problem, f0, cx0, cy0, scale):
     prob.set_blur(GRID_BLUR * scale)
     best = (-1.0, f0, 0.0)
-    for f in f0 * np.arange(0.84, 1.0801, 0.02):
-        for tx in np.arange(-4.0, 4.01, 0.5):
+    for f in f0 * np.arange(0.84, 1.0801, 0.03):
+        for tx in np.arange(-4.0, 4.01, 1.0):
             s = prob.score(f, f, cx0, cy0, (tx / 100.0, 0.0, 0.0))
             if s > best[0]:
                 best = (s, f, tx)
@@ -207,7 +215,7 @@ def calibrate_color_camera(frames, depth_intrinsics: Intrinsics, *, separate_foc
         prob.set_blur(sigma * scale)
         simplex = np.vstack([x] + [x + np.eye(len(x))[k] * steps[k] / (2 ** level) for k in range(len(x))])
         res = minimize(lambda v: -prob.score(*_unpack(v, separate_focal)), x, method="Nelder-Mead",
-                       options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxfev": 600})
+                       options={"initial_simplex": simplex, "xatol": 0.01, "fatol": 1e-6, "maxfev": 400})
         x = res.x
         log.info("calibrate: blur %.1f px: score %.4f at %s", sigma * scale, -res.fun, np.round(x, 3).tolist())
     fx, fy, cx, cy, t = _unpack(x, separate_focal)
@@ -225,8 +233,7 @@ def edge_score(frames, depth_intrinsics: Intrinsics, camera: ColorCamera, blur: 
     (times width / 640)."""
     frames = list(frames)
     prob = _Problem(frames, depth_intrinsics, np.random.default_rng(seed))
-    R = camera.T_color_depth[:3, :3]
-    prob.points = [P @ R.T for P in prob.points]
+    prob.points = prob.points @ camera.T_color_depth[:3, :3].T
     k = camera.intrinsics
     prob.set_blur(blur * frames[0].rgb.shape[1] / 640.0)
     return prob.score(k.fx, k.fy, k.cx, k.cy, camera.T_color_depth[:3, 3])
