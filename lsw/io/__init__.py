@@ -10,6 +10,10 @@ import importlib
 _LAZY = {
     "Intrinsics": "lsw.io.types",
     "Frame": "lsw.io.types",
+    "ColorCamera": "lsw.io.types",
+    "read_color_camera": "lsw.io.color_camera",
+    "write_color_camera": "lsw.io.color_camera",
+    "register_color": "lsw.io.color_registration",
     "open_dataset": "lsw.io.datasets",
     "detect_kind": "lsw.io.datasets",
     "write_tum_trajectory": "lsw.io.trajectory",
