@@ -124,6 +124,10 @@ def build_seeds(root: Path, targets) -> dict:
     seeds["config"] = root / "cfg.yaml"
     _write(root / "intrinsics.yaml", _intrinsics_yaml())
     seeds["intrinsics_yaml"] = root / "intrinsics.yaml"
+    _write(root / "color_camera.yaml", "".join(f"{k}: {v}\n" for k, v in K.items()) +
+           "T_color_depth:\n  - [1, 0, 0, -0.025]\n  - [0, 1, 0, 0]\n  - [0, 0, 1, 0]\n  - [0, 0, 0, 1]\n"
+           "source: fuzz seed\n")
+    seeds["color_camera_yaml"] = root / "color_camera.yaml"
     img = seeds["_images"]
     for name, key in (("image_png", "png8_16x12"), ("image_depth_png", "png16_16x12"), ("image_jpeg", "jpeg_16x12"),
                       ("image_depth_tiff", "tiff_f32"), ("image_depth_exr", "exr_z")):
@@ -256,6 +260,9 @@ def _lsw(name):
         if name == "intrinsics_yaml":
             from lsw.io.datasets.tum import load_intrinsics_yaml
             return load_intrinsics_yaml(path)
+        if name == "color_camera_yaml":
+            from lsw.io.color_camera import read_color_camera
+            return read_color_camera(path)
         from lsw.io import images
         if name == "color":
             return images.read_color(path)
@@ -268,6 +275,7 @@ TARGETS = {
     "g2o": {"kind": "g2o", "read": _lsw("g2o")},
     "config": {"kind": "yaml", "read": _lsw("config")},
     "intrinsics_yaml": {"kind": "yaml", "read": _lsw("intrinsics_yaml")},
+    "color_camera_yaml": {"kind": "yaml", "read": _lsw("color_camera_yaml")},
     "image_png": {"kind": "image", "read": _lsw("color")},
     "image_jpeg": {"kind": "image", "read": _lsw("color")},
     "image_depth_png": {"kind": "image", "read": _lsw("depth")},
