@@ -283,3 +283,25 @@ def test_eval_and_resume_reopen_the_runs_camera(tiny, tmp_path):
         assert np.array_equal(reopened[1].rgb, ds[1].rgb)
     finally:
         path.unlink()
+
+
+def test_colour_of_another_size_comes_out_at_the_depth_size(tmp_path):
+    """A generic folder whose colour camera has its own size: frames at the depth size and K."""
+    import cv2
+
+    from lsw.io.datasets import open_dataset
+    root = tmp_path / "g"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        cv2.imwrite(str(root / "rgb" / f"{k}.png"), rng.integers(0, 256, (72, 96, 3), dtype=np.uint8))
+        cv2.imwrite(str(root / "depth" / f"{k}.png"), np.full((48, 64), 1500, np.uint16))
+    write_color_camera(root / FILE_NAME, ColorCamera(Intrinsics(75.0, 75.0, 47.5, 35.5, 96, 72), _T([-0.02, 0, 0])))
+    ds = open_dataset(root, fx=50.0, fy=50.0, cx=31.5, cy=23.5, depth_scale=1000.0)
+    assert (ds.intrinsics.width, ds.intrinsics.height) == (64, 48)
+    fr = ds[1]
+    assert fr.rgb.shape == (48, 64, 3) and fr.color_valid[:, 2:].all()
+    assert not fr.color_valid[:, 0].any()      # 2 cm to the right: the depth image's left column is out of view
+    with pytest.raises(ValueError, match="colour .* is 96x72 but depth .* is 64x48"):
+        open_dataset(root, fx=50.0, fy=50.0, cx=31.5, cy=23.5, depth_scale=1000.0, color_camera="registered")[0]

@@ -6,7 +6,8 @@
 - Intrinsics: options ``fx, fy, cx, cy, depth_scale`` (stored depth units per metre) — all
   required (a float32 TIFF/EXR depth is divided by depth_scale too: pass 1 for metres) —
   or an ``intrinsics.yaml`` in the folder (same keys as the TUM loader, with
-  depth_scale). Width and height come from the first colour image.
+  depth_scale). Width and height come from the first depth image (the intrinsics are the depth
+  camera's; a ``color_camera.yaml`` describes a colour camera of another size).
 - Poses (optional): ``poses=PATH`` or, if present, ``groundtruth.txt`` — a TUM trajectory
   ("t tx ty tz qx qy qz qw") with exactly one line per frame, in order (its timestamps are
   used) — or a ``pose/`` folder of per-frame 4x4 camera-to-world text files named like the
@@ -59,7 +60,7 @@ class GenericDataset(RGBDDataset):
             if missing:
                 raise ValueError(f"{root}: a generic RGB-D folder needs the intrinsics option(s) {', '.join(missing)} "
                                  f"(fx, fy, cx, cy in pixels, depth_scale in stored units per metre)")
-            w, h = first_image_size([p[0] for p in pairs], "colour image")
+            w, h = first_image_size([p[1] for p in pairs], "depth image")   # the depth camera's (= colour if registered)
             K = Intrinsics(fx, fy, cx, cy, w, h)
             scale = depth_scale
 

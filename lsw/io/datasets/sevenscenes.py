@@ -78,7 +78,7 @@ class SevenScenesDataset(RGBDDataset):
             K = intrinsics if isinstance(intrinsics, Intrinsics) else Intrinsics(**intrinsics)
         elif (root / "camera-intrinsics.txt").is_file():
             kp = root / "camera-intrinsics.txt"
-            w, h = first_image_size([r.rgb_path for r in records], "colour image")
+            w, h = first_image_size([r.rgb_path for r in records], "colour image")   # 7-Scenes: the same size
             K = intrinsics_from_K(read_matrix(kp, (3, 3), "intrinsics"), w, h, str(kp))
         else:
             K = SEVENSCENES_INTRINSICS
