@@ -284,6 +284,9 @@ def test_eval_and_resume_reopen_the_runs_camera(tiny, tmp_path):
         _, reopened = open_resume(ck_dir)
         assert reopened.color_camera.intrinsics.fx == 50.0
         assert np.array_equal(reopened[1].rgb, ds[1].rgb)
+        del info["color_camera"]           # a checkpoint from before the camera model: its run was registered
+        RunCheckpointer(ck_dir, 1, info).after_frame(slam, 0, [ds[0].c2w_gt], 0.0, stop=True)
+        assert open_resume(ck_dir)[1].color_camera is None
     finally:
         path.unlink()
 

@@ -114,10 +114,11 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
         raise FileNotFoundError(f"--gt-mesh {gt_mesh}: no such file")
 
 
-def _open_dataset(dataset, metrics, cfg):
+def _open_dataset(dataset, metrics):
     """The run's dataset, with the colour camera the run used (metrics.json "color_camera"; a run folder
-    older than that key: the config's ``input`` section), so renders are scored against the same colour."""
-    from lsw.io.color_camera import choice_from_record, color_camera_choice
+    older than that key was registered: lsw had no colour camera model), so renders are scored against the
+    same colour."""
+    from lsw.io.color_camera import REGISTERED, ColorCameraChoice, choice_from_record
     from lsw.io.datasets import open_dataset
     what = "--dataset"
     if dataset is None and metrics.get("dataset_path"):
@@ -129,7 +130,7 @@ def _open_dataset(dataset, metrics, cfg):
     if "color_camera" in metrics:
         camera = choice_from_record(metrics["color_camera"], "metrics.json")
     else:
-        camera = color_camera_choice(cfg.input)
+        camera = ColorCameraChoice(REGISTERED)
     return open_dataset(dataset, color_camera=camera)
 
 
@@ -282,7 +283,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
     submaps = read_submap_plys(run_dir)
     if not submaps:
         raise FileNotFoundError(f"{run_dir / 'submaps'}: no submap_NNN.ply files (the run folder holds no map)")
-    ds = _open_dataset(dataset, metrics, cfg)
+    ds = _open_dataset(dataset, metrics)
     ref_mesh = Path(gt_mesh) if gt_mesh is not None else (Path(ds.root) / "mesh.ply" if ds is not None else None)
     if mesh and ref_mesh is not None and ref_mesh.is_file():
         from lsw.io.mesh import read_mesh

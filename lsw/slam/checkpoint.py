@@ -346,7 +346,7 @@ def open_resume(run_dir, device=None):
     """(Checkpoint, dataset) to continue the run in ``run_dir``: reads ``run_dir/checkpoint.pkl`` (arrays on
     ``device``, default the saved one) and reopens its dataset with the saved options, checking that the
     dataset still has the same frames. Raises FileNotFoundError / ValueError naming the file."""
-    from lsw.io.color_camera import AUTO, ColorCameraChoice, choice_from_record
+    from lsw.io.color_camera import REGISTERED, ColorCameraChoice, choice_from_record
     from lsw.io.datasets import open_dataset
 
     run_dir = Path(run_dir)
@@ -364,9 +364,9 @@ def open_resume(run_dir, device=None):
     if not isinstance(info, dict) or not isinstance(info.get("dataset"), str) or "next_index" not in ck.extra:
         raise ValueError(f"{path}: not a checkpoint of 'lsw run' (no dataset information)")
     _check_run_extra(path, ck.extra)
-    try:    # the colour camera the run used (a checkpoint older than the key: the loader's default)
+    try:    # the colour camera the run used (a checkpoint older than the key: registered, lsw had no model)
         camera = (choice_from_record(info["color_camera"], str(path)) if "color_camera" in info
-                  else ColorCameraChoice(AUTO))
+                  else ColorCameraChoice(REGISTERED))
         ds = open_dataset(info["dataset"], stride=info.get("stride", 1), max_frames=info.get("max_frames"),
                           color_camera=camera)
     except (ValueError, OSError) as exc:
