@@ -283,12 +283,26 @@ class RunConfig:
 # a ROS topic or frame name ('' = found by message type / layout); RealSense option topics hold spaces
 ROS_NAME = Check(lambda v: v == "" or (len(v) <= 255 and all(c.isalnum() or c in "/_~-. " for c in v)),
                  "a ROS topic / frame name (letters, digits, / _ ~ - . or space; '' = found by type)")
+_POSITIVE_OR_NULL = Check(lambda v: v is None or v > 0, "> 0 or null")
+_FINITE_OR_NULL = Check(lambda v: v is None or math.isfinite(v), "a finite number or null")
+_VECTOR3_OR_NULL = Check(lambda v: v is None or len(v) == 3, "a list of 3 numbers or null")
+_CAMERA_CHOICE = Check(lambda v: bool(v.strip()), "'auto', 'registered' or a path to a color_camera.yaml")
 
 
 @dataclass
 class InputConfig:
-    """How a recording (ROS 1 / ROS 2 bag, RealSense SDK file) or a live camera becomes frames
-    (lsw.io.recordings, lsw.io.realsense). An empty topic name: found by message type and layout."""
+    """How frames enter lsw: the colour-camera model of an unregistered RGB-D sensor (lsw.io.color_camera,
+    docs/camera-model.md) and how a recording (ROS 1 / ROS 2 bag, RealSense SDK file) or a live camera
+    becomes frames (lsw.io.recordings, lsw.io.realsense). An empty topic name: found by message type and layout."""
+    color_camera: str = checked("auto", _CAMERA_CHOICE)   # "auto": the folder's color_camera.yaml, else the
+                                       # loader's default (7-Scenes: the published estimate; others: registered);
+                                       # "registered": colour and depth are one camera (the depth K); or a FILE
+    color_fx: typing.Optional[float] = checked(None, _POSITIVE_OR_NULL)   # override the colour focal lengths [px]
+    color_fy: typing.Optional[float] = checked(None, _POSITIVE_OR_NULL)   # ... fy (null: the loader's value)
+    color_cx: typing.Optional[float] = checked(None, _FINITE_OR_NULL)     # ... and principal point [px]
+    color_cy: typing.Optional[float] = checked(None, _FINITE_OR_NULL)     # ... cy (null: the loader's value)
+    color_translation: typing.Optional[typing.List[float]] = checked(None, _VECTOR3_OR_NULL)  # ... and the
+                                       # translation of T_color_depth [m] (depth -> colour coordinates)
     rgb_topic: str = checked("", ROS_NAME)          # sensor_msgs/Image or CompressedImage of the colour stream
     depth_topic: str = checked("", ROS_NAME)        # Image (16UC1 / 32FC1) or CompressedImage (compressedDepth)
     color_info_topic: str = checked("", ROS_NAME)   # sensor_msgs/CameraInfo of the colour stream

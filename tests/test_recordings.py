@@ -328,7 +328,7 @@ def test_tf_ground_truth_is_interpolated_to_the_frame_times(folder, tmp_path):
 
 def test_colour_of_another_size_is_put_on_the_depth_grid(folder, tmp_path, caplog):
     """Unregistered streams, colour at twice the depth's size, no extrinsics: a ColorCamera of the colour
-    stream (identity extrinsic, with a warning) and frames on the depth grid (the interim)."""
+    stream (identity extrinsic, with a warning) and frames registered onto the depth grid."""
     import cv2
     from lsw.io.recordings.writer import _Out, _camera_info, _color_message, _depth_message
     path = tmp_path / "big_colour.bag"
@@ -348,8 +348,12 @@ def test_colour_of_another_size_is_put_on_the_depth_grid(folder, tmp_path, caplo
         frame = ds[1]
     assert ds.color_camera is not None and ds.color_camera.intrinsics == Kc
     assert np.array_equal(ds.color_camera.T_color_depth, np.eye(4))
-    assert "identity assumed" in caplog.text and "not applied yet" in caplog.text
+    assert "identity assumed" in caplog.text
     assert frame.rgb.shape == (K.height, K.width, 3) and np.array_equal(frame.depth, folder[1].depth)
+    # the same camera centre and direction: registration samples the colour image where the depth pixel looks
+    ok = frame.color_valid
+    assert ok is not None and ok.mean() > 0.8
+    assert np.abs(frame.rgb[ok] - folder[1].rgb[ok]).mean() < 0.02
 
 
 def test_lsw_batch_runs_a_recording_with_its_configs_input_keys(bags, tmp_path):

@@ -390,8 +390,8 @@ def plan_jobs(spec: BatchSpec, default_preset=None) -> list:
             from lsw.io.datasets import open_dataset
             if is_recording(ds.path):   # opened by each job with its config's input.* keys (topics, ...)
                 ds_obj = SimpleNamespace(kind="rosbag", root=ds.path)
-            else:
-                ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames)
+            else:   # kind and length only: each job opens it again with its config's colour camera (lsw.batch.job)
+                ds_obj = open_dataset(ds.path, stride=ds.stride, max_frames=ds.max_frames, color_camera="registered")
                 if len(ds_obj) < 1:
                     ds_error = f"dataset {ds.path}: no frames"
         except (FileNotFoundError, ValueError, OSError) as exc:

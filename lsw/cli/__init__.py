@@ -24,6 +24,7 @@ _COMMANDS = {
     "view": "view",     # lsw view RUN_DIR: the map in a browser (lsw[viz])
     "config": "config",  # lsw config show PRESET / keys / presets
     "inspect": "inspect",  # lsw inspect RECORDING|DIR: topics / kind, and what lsw would use
+    "calibrate": "calibrate",   # lsw calibrate DATASET: fit the colour camera, write color_camera.yaml
 }
 
 

@@ -74,10 +74,14 @@ _PRESET_FOR_KIND = {"tum": "tum", "replica": "replica", "scannet": "scannet", "s
 def default_preset(ds) -> str:
     """Preset for a dataset: by kind, and 'synthetic' for folders written by ``lsw synth``
     (TUM layout with the generator's scene.yaml and intrinsics.yaml)."""
-    root = Path(getattr(ds, "root", "."))
-    if ds.kind == "tum" and (root / "scene.yaml").is_file() and (root / "intrinsics.yaml").is_file():
+    return preset_for(ds.kind, Path(getattr(ds, "root", ".")))
+
+
+def preset_for(kind: str, root: Path) -> str:
+    """:func:`default_preset` of a dataset folder ``root`` of ``kind`` (before it is opened)."""
+    if kind == "tum" and (root / "scene.yaml").is_file() and (root / "intrinsics.yaml").is_file():
         return "synthetic"
-    return _PRESET_FOR_KIND.get(ds.kind, "base")
+    return _PRESET_FOR_KIND.get(kind, "base")
 
 
 def _prepare_out(out, overwrite: bool) -> Path:
@@ -218,8 +222,7 @@ def format_metrics(m: dict) -> str:
 
 
 def run(args) -> int:
-    from lsw.config import load_config
-    from lsw.io.datasets import open_dataset
+    from lsw.io.color_camera import camera_record
     check_viz_arguments(args)
     if args.resume is not None:
         return _resume(args)
@@ -234,7 +237,8 @@ def run(args) -> int:
         out = _prepare_out(args.out, args.overwrite)
         device = args.device or "cpu"
         info = {"dataset": str(Path(args.dataset).resolve()), "stride": args.stride, "max_frames": args.max_frames,
-                "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0}
+                "dataset_len": len(ds), "checkpoint_every": args.checkpoint_every or 0,
+                "color_camera": camera_record(ds.color_camera)}
         return _run_and_report(ds, cfg, device, args, out, info, resume=None)
 
 
@@ -252,15 +256,18 @@ def open_with_config(dataset, config, overrides, stride=1, max_frames=None):
     """(dataset, Config) for ``lsw run``: a folder is opened first and picks its preset; a recording needs
     the config first (its ``input`` section names topics and tolerances; default preset tum)."""
     from lsw.config import load_config
-    from lsw.io.datasets import open_dataset
+    from lsw.io.color_camera import color_camera_choice
+    from lsw.io.datasets import detect_kind, open_dataset
     from lsw.io.recordings import is_recording
     if not Path(dataset).exists():
         raise FileNotFoundError(f"DATASET {dataset}: no such folder or recording")
     if is_recording(dataset):
         cfg = load_config(config or "tum", overrides=overrides)
         return open_dataset(dataset, stride=stride, max_frames=max_frames, input=cfg.input), cfg
-    ds = open_dataset(dataset, stride=stride, max_frames=max_frames)
-    return ds, load_config(config or default_preset(ds), overrides=overrides)
+    # a folder: its kind picks the preset, whose input section (the colour camera) opens it
+    cfg = load_config(config or preset_for(detect_kind(dataset), Path(dataset)), overrides=overrides)
+    ds = open_dataset(dataset, stride=stride, max_frames=max_frames, color_camera=color_camera_choice(cfg.input))
+    return ds, cfg
 
 
 def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:

@@ -1,6 +1,15 @@
 # Base preset: every key of lsw.config.Config with the TUM-RGBD values of the LoopSplat
 # supplementary ("Per-dataset Hyperparameters", "Implementation Details"); other presets inherit it.
-input:                     # recordings and live cameras (docs/recordings.md); "" = found by type / layout
+input:                     # how frames enter lsw: the colour camera (docs/camera-model.md), recordings and
+                           # live cameras (docs/recordings.md; a topic "" = found by type / layout)
+  color_camera: auto       # auto: the folder's color_camera.yaml, else the loader's default (7-Scenes: the
+                           # published Kinect v1 colour camera; TUM, Replica, ScanNet(++): registered) |
+                           # registered: colour and depth are one camera (the depth K) | a color_camera.yaml
+  color_fx: null           # override the colour camera's focal lengths [px] (null: keep) ...
+  color_fy: null
+  color_cx: null           # ... its principal point [px] ...
+  color_cy: null
+  color_translation: null  # ... and the translation of T_color_depth [m], 3 numbers (depth -> colour coordinates)
   rgb_topic: ""            # colour: sensor_msgs/Image (rgb8, bgr8, mono8, ...) or CompressedImage (JPEG / PNG)
   depth_topic: ""          # depth: Image 16UC1 / 32FC1, or CompressedImage "compressedDepth"
   color_info_topic: ""     # sensor_msgs/CameraInfo of the colour camera

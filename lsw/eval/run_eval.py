@@ -115,6 +115,10 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
 
 
 def _open_dataset(dataset, metrics, cfg):
+    """The run's dataset, with the colour camera the run used (metrics.json "color_camera"; a run folder
+    older than that key was registered: lsw had no colour camera model), so renders are scored against the
+    same colour; a recording with the run's ``input`` keys (topics, tolerances)."""
+    from lsw.io.color_camera import REGISTERED, ColorCameraChoice, choice_from_record
     from lsw.io.datasets import open_dataset
     what = "--dataset"
     if dataset is None and metrics.get("dataset_path"):
@@ -123,7 +127,11 @@ def _open_dataset(dataset, metrics, cfg):
         return None
     if not Path(dataset).exists():
         raise FileNotFoundError(f"{what} {dataset}: no such folder or recording (pass --dataset DIR)")
-    return open_dataset(dataset, input=getattr(cfg, "input", None))     # a recording: the run's input keys
+    if "color_camera" in metrics:
+        camera = choice_from_record(metrics["color_camera"], "metrics.json")
+    else:
+        camera = ColorCameraChoice(REGISTERED)
+    return open_dataset(dataset, input=getattr(cfg, "input", None), color_camera=camera)
 
 
 def _trajectory(ev, ds, ts, est, staged_dir):

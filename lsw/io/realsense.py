@@ -79,7 +79,6 @@ class RealSenseCamera:
             T[:3, 3] = e.translation
             self.color_camera = ColorCamera(K_c, T, "RealSense SDK (stream extrinsics)")
         self.source = str(playback) if playback is not None else "realsense"
-        self._warned: list = []
 
     def read(self) -> Frame | None:
         """The next colour + depth frame (blocking), or None when a played file has ended."""
@@ -95,11 +94,12 @@ class RealSenseCamera:
             return None if not self.realtime else self.read()
         rgb = np.asanyarray(color.get_data()).astype(np.float32) * np.float32(1.0 / 255.0)
         d = np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(self.depth_scale)
-        if self.color_camera is not None and rgb.shape[:2] != d.shape:
-            from lsw.io.recordings.dataset import color_on_depth_grid
-            rgb = color_on_depth_grid(rgb, d.shape, self.color_camera, self._warned)
+        valid = None
+        if self.color_camera is not None:     # unregistered streams: colour registered onto the depth camera
+            from lsw.io.color_registration import register_color
+            rgb, valid = register_color(rgb, d, self.intrinsics, self.color_camera)
         t = float(frames.get_timestamp()) * 1e-3
-        return Frame(index=0, timestamp=t, rgb=rgb, depth=d, source=self.source)
+        return Frame(index=0, timestamp=t, rgb=rgb, depth=d, source=self.source, color_valid=valid)
 
     def close(self) -> None:
         try:

@@ -105,6 +105,8 @@ def open_dataset(path, kind=None, stride=1, max_frames=None, input=None, **optio
         kind = "7scenes"
     if kind in RECORDING_KINDS:
         options["input"] = input
+        # a recording's colour camera is its own (CameraInfo, /tf_static or the RealSense extrinsics)
+        options.pop("color_camera", None)
     elif not root.is_dir():
         raise ValueError(f"{root}: is not a folder")
     cls = dataset_class("rosbag" if kind in RECORDING_KINDS else kind)

@@ -17,9 +17,8 @@ and the ground-truth topic — never the images. Then:
   32FC1 in metres; CameraInfo distortion (plumb_bob, rational_polynomial) undistorted with OpenCV to the
   same K (colour bilinear, depth nearest);
 - unregistered streams: ``color_camera`` is the :class:`lsw.io.types.ColorCamera` of the colour stream
-  (None when registered). Until colour registration is merged, :func:`color_on_depth_grid` is the
-  interim: the colour image resized to the depth grid with a warning that the colour camera is not
-  applied yet.
+  (None when registered); the base loader registers the (undistorted) colour onto the depth camera
+  (:func:`lsw.io.color_registration.register_color`), as for any folder with a colour camera.
 """
 from __future__ import annotations
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from lsw.geometry import make_pose, so3_exp, so3_log
 from lsw.io import images
+from lsw.io.color_camera import REGISTERED
 from lsw.io.datasets.base import BadFrameError, FrameRecord, RGBDDataset
 from lsw.io.recordings import calibration as calib
 from lsw.io.recordings.bag import BagSource
@@ -115,21 +115,6 @@ def interpolate_poses(t_query: np.ndarray, t_pose: np.ndarray, poses: np.ndarray
     return out
 
 
-def color_on_depth_grid(rgb: np.ndarray, depth_shape, color_camera, warned: list) -> np.ndarray:
-    """INTERIM colour-to-depth step for unregistered streams (``color_camera`` not None): the colour
-    image resized (bilinear) to the depth grid, the colour camera's intrinsics and extrinsic NOT applied
-    (one warning per dataset says so). To be replaced by ``lsw.io.color_registration.register_color``."""
-    if not warned:
-        log.warning("colour and depth are separate cameras (%s); the colour camera model is not applied yet: "
-                    "colour is resized to the depth grid", color_camera.source)
-        warned.append(True)
-    h, w = depth_shape
-    if rgb.shape[:2] == (h, w):
-        return rgb
-    import cv2
-    return np.clip(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
-
-
 class RecordingDataset(RGBDDataset):
     """A ROS 1 / ROS 2 bag or RealSense SDK file (module doc). Extra attributes: ``source`` (BagSource),
     ``streams`` (the topics used and why), ``color_camera`` (ColorCamera or None), ``pairing`` (counts),
@@ -142,7 +127,6 @@ class RecordingDataset(RGBDDataset):
         self.source = BagSource(root)
         self.damage = self.source.damage
         self._maps: dict = {}
-        self._warned: list = []
         try:
             if is_realsense(self.source.topics):
                 self.kind = "realsense"
@@ -152,7 +136,8 @@ class RecordingDataset(RGBDDataset):
             root = Path(root)
             super().__init__(root, records, calib.intrinsics_of(self.depth_model), self._scale, stride=stride,
                              max_frames=max_frames, crop=crop, max_consecutive_bad=max_consecutive_bad,
-                             name=root.stem if root.is_file() else root.name)
+                             name=root.stem if root.is_file() else root.name,
+                             color_camera=self.color_camera if self.color_camera is not None else REGISTERED)
         except BaseException:
             self.source.close()
             raise
@@ -209,7 +194,11 @@ class RecordingDataset(RGBDDataset):
         return self.source.deserialize(raw, self.source.topics[topic].msgtype, label)
 
     def _read_rgb(self, rec: MessageFrame) -> np.ndarray:
-        return decode_color(self._message(self.streams.rgb, rec.rgb_k, rec.rgb_path, rec.rgb_raw), rec.rgb_path)
+        """The colour image, undistorted when its CameraInfo has distortion (before any registration)."""
+        rgb = decode_color(self._message(self.streams.rgb, rec.rgb_k, rec.rgb_path, rec.rgb_raw), rec.rgb_path)
+        if not self.color_model.distorted:
+            return rgb
+        return np.clip(self._undistort(rgb, self.color_model, nearest=False), 0.0, 1.0)
 
     def _read_depth(self, rec: MessageFrame) -> np.ndarray:
         msg = self._message(self.streams.depth, rec.depth_k, rec.depth_path, rec.depth_raw)
@@ -219,8 +208,10 @@ class RecordingDataset(RGBDDataset):
             raise BadFrameError(f"{rec.depth_path}: depth is {arr.shape[1]}x{arr.shape[0]}, its CameraInfo "
                                 f"({self.streams.depth_info}) says {m.width}x{m.height}")
         if unit == "metres":
-            return images.depth_from_raw(arr, 1.0)
-        return images.depth_from_raw(arr, self.depth_scale, self.depth_invalid_value)
+            depth = images.depth_from_raw(arr, 1.0)
+        else:
+            depth = images.depth_from_raw(arr, self.depth_scale, self.depth_invalid_value)
+        return self._undistort(depth, self.depth_model, nearest=True)
 
     def _undistort(self, img, model, nearest: bool):
         if not model.distorted:
@@ -236,13 +227,6 @@ class RecordingDataset(RGBDDataset):
         return cv2.remap(img, mx, my, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT)
 
-    def _adjust(self, rgb, depth, rec):
-        depth = self._undistort(depth, self.depth_model, nearest=True)
-        rgb = np.clip(self._undistort(rgb, self.color_model, nearest=False), 0.0, 1.0) \
-            if self.color_model.distorted else rgb
-        if self.color_camera is not None:
-            rgb = color_on_depth_grid(rgb, depth.shape, self.color_camera, self._warned)
-        return rgb, depth
 
     # ---- streaming ---------------------------------------------------------------------------
     def __iter__(self):
