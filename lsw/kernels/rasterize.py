@@ -6,8 +6,11 @@ hand-written adjoint recorded on the active ``wp.Tape``.
 
 ``Renderer`` keeps its buffers between calls (they grow to the largest N / intersection count seen, never
 shrink) and overwrites its outputs (and zeroes their .grad) on every call: record at most one render per
-Renderer on a tape before ``tape.backward()``. ``render()`` builds a fresh Renderer per call, so several
-renders can share one tape.
+Renderer on a tape before ``tape.backward()``.
+``render()`` takes a cached Renderer (``lsw.kernels.render_pool``: per thread, device, stream, image size) that
+no live tape still needs, and returns **new output arrays on every call**: outputs of earlier calls stay
+valid, several renders can share one tape, and the call costs what a reused Renderer costs. The explicit
+``Renderer`` stays the way to capture CUDA graphs (stable output buffers, fixed capacity).
 Host synchronisation: one small copy per call (intersection count + non-finite flags); none at all in the
 fixed-capacity mode (``Renderer(capacity=...)``), which makes a whole iteration capturable as a CUDA graph:
 
@@ -28,8 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lsw.kernels import binning, composite, composite_pixel, composite_staged, deterministic, project
+from lsw.kernels import binning, composite, composite_pixel, composite_staged, deterministic, project, render_pool
 from lsw.kernels.launch import MAX_CPU_PARTS, Launcher, active_tape, capturing, part_dim, run_parts
+from lsw.kernels.render_inputs import check_types, checked_capacity, checked_render_inputs
 from lsw.kernels.types import Camera, Gaussians
 
 _TILE = project.TILE
@@ -47,25 +51,6 @@ class RenderOutput:
     depth: wp.array
     alpha: wp.array
     n_intersections: int = 0
-
-
-def _check_pose_delta(pose_delta, device):
-    if pose_delta is None:
-        return
-    if not isinstance(pose_delta, wp.array):
-        raise ValueError(f"pose_delta: expected a wp.array of 6 float32, got {type(pose_delta).__name__}")
-    if pose_delta.dtype != wp.float32 or pose_delta.shape != (6,):
-        raise ValueError(f"pose_delta: expected shape (6,) float32, got shape {pose_delta.shape} "
-                         f"dtype {getattr(pose_delta.dtype, '__name__', pose_delta.dtype)}")
-    if pose_delta.device != device:
-        raise ValueError(f"pose_delta: on device {pose_delta.device}, Gaussians are on {device}")
-
-
-def _checked_capacity(capacity) -> int | None:
-    """``capacity`` as an int (None stays None); ValueError unless it is a positive integer."""
-    if capacity is not None and (int(capacity) != capacity or capacity <= 0):
-        raise ValueError(f"capacity: must be a positive integer number of intersections, got {capacity!r}")
-    return int(capacity) if capacity is not None else None
 
 
 class Renderer:
@@ -88,11 +73,19 @@ class Renderer:
     is -1. Call ``read_status()`` every few iterations: it raises on non-finite inputs and returns the true
     count; if that exceeded ``capacity`` the renders since were missing intersections (use a larger capacity,
     e.g. 1.5× a count measured in the default mode). Warm up (one call) before capturing, and keep N fixed
-    inside a captured graph (buffers only grow outside capture)."""
+    inside a captured graph (buffers only grow outside capture).
+
+    ``reuse_outputs``: True (default) writes every call into this Renderer's own color/depth/alpha arrays
+    (stable pointers, as graph capture needs); False returns newly allocated ones per call (what ``render()``
+    uses), so a caller may keep the outputs of earlier calls. A Renderer is not thread-safe: one call at a
+    time; ``render()`` keeps one pool per thread."""
 
     def __init__(self, device=None, check_inputs: bool = True, tile_major: bool | None = None,
-                 capacity: int | None = None, staged: bool = True, rank_keys: bool | None = None):
-        self.capacity = _checked_capacity(capacity)
+                 capacity: int | None = None, staged: bool = True, rank_keys: bool | None = None,
+                 reuse_outputs: bool = True):
+        self.capacity = checked_capacity(capacity)
+        self.reuse_outputs = bool(reuse_outputs)
+        self.lease = None   # render_pool.TapeLease of the tape holding this Renderer's last backward
         self.rank_keys = rank_keys
         self.device = wp.get_device(device)
         self.check_inputs = check_inputs
@@ -175,9 +168,10 @@ class Renderer:
         d = self.device
         self._tiles_x = (w + _TILE - 1) // _TILE
         self._tiles_y = (h + _TILE - 1) // _TILE
-        self._color = wp.zeros((h, w), dtype=wp.vec3, device=d, requires_grad=True)
-        self._depth = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
-        self._alpha = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
+        if self.reuse_outputs:
+            self._color = wp.zeros((h, w), dtype=wp.vec3, device=d, requires_grad=True)
+            self._depth = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
+            self._alpha = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
         self._T_final = wp.zeros((h, w), dtype=float, device=d)
         self._last = wp.zeros((h, w), dtype=int, device=d)
         self._ranges = wp.zeros((self._tiles_x * self._tiles_y, 2), dtype=int, device=d)
@@ -186,23 +180,24 @@ class Renderer:
             self._grad_in = wp.zeros((h, w), dtype=wp.vec4, device=d)
         self._hw = (h, w)
 
+    def _outputs(self, h: int, w: int):
+        """(color, depth, alpha) of this call: this Renderer's own, or new ones (``reuse_outputs=False``; left
+        uninitialised, values and .grad included: the composite kernels write every pixel of all six)."""
+        if self.reuse_outputs:
+            return self._color, self._depth, self._alpha
+        d = self.device
+        outs = []
+        for dtype in (wp.vec3, float, float):
+            a = wp.empty((h, w), dtype=dtype, device=d)
+            a.grad = wp.empty((h, w), dtype=dtype, device=d)
+            outs.append(a)
+        return outs
+
     # ------------------------------------------------------------------------------------ forward
     def __call__(self, gaussians: Gaussians, camera: Camera, background=(0.0, 0.0, 0.0),
                  pose_delta: wp.array | None = None) -> RenderOutput:
-        if not isinstance(gaussians, Gaussians):
-            raise ValueError(f"gaussians: expected lsw.kernels.Gaussians, got {type(gaussians).__name__}")
-        if not isinstance(camera, Camera):
-            raise ValueError(f"camera: expected lsw.kernels.Camera, got {type(camera).__name__}")
+        bg = checked_render_inputs(gaussians, camera, background, pose_delta, self.device)
         n = len(gaussians)
-        for name, a in zip(("means", "log_scales", "quats", "opacity_logits", "colors"), gaussians.params()):
-            if a.shape[0] != n:
-                raise ValueError(f"gaussians.{name}: length {a.shape[0]} does not match means length {n}")
-            if a.device != self.device:
-                raise ValueError(f"gaussians.{name}: on device {a.device}, renderer is on {self.device}")
-        bg = np.asarray(background, dtype=np.float64).reshape(-1)
-        if bg.shape != (3,) or not np.all(np.isfinite(bg)):
-            raise ValueError(f"background: expected 3 finite floats, got {background!r}")
-        _check_pose_delta(pose_delta, self.device)
 
         h, w = camera.height, camera.width
         d = self.device
@@ -241,8 +236,8 @@ class Renderer:
                 self._grow_m(count)
             self._bin(n, n_tiles, count, _NO_CAPACITY, fill=False)
         # the composite kernels also zero the outputs' .grad (stale from the previous call)
-        outs = [self._color, self._depth, self._alpha, self._T_final, self._last, self._color.grad,
-                self._depth.grad, self._alpha.grad]
+        color, depth, alpha = self._outputs(h, w)
+        outs = [color, depth, alpha, self._T_final, self._last, color.grad, depth.grad, alpha.grad]
         args = [self._ranges, self._values, self._pix, self._conic_o, gaussians.colors, w, h, self._tiles_x,
                 background] + outs
         if self.tile_major:
@@ -252,7 +247,7 @@ class Renderer:
                              for k in range(parts)])
         else:
             self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
-        out = RenderOutput(self._color, self._depth, self._alpha, -1 if self.capacity else count)
+        out = RenderOutput(color, depth, alpha, -1 if self.capacity else count)
 
         tape = active_tape()
         if tape is not None:
@@ -260,9 +255,11 @@ class Renderer:
             pose_grad = pose_delta is not None and pose_delta.requires_grad
             if wants or pose_grad:
                 ctx = dict(g=gaussians, camera=camera, n=n, count=count, background=background,
-                           delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y), R0=R0, t0=t0)
-                arrays = [self._color, self._depth, self._alpha] + wants + ([pose_delta] if pose_grad else [])
-                tape.record_func(backward=lambda: self._backward(ctx), arrays=arrays)
+                           delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y), R0=R0, t0=t0, out=out)
+                arrays = [color, depth, alpha] + wants + ([pose_delta] if pose_grad else [])
+                backward = lambda: self._backward(ctx)   # noqa: E731
+                tape.record_func(backward=backward, arrays=arrays)
+                self.lease = render_pool.TapeLease(tape, backward)
         return out
 
     def _bin(self, n: int, n_tiles: int, count: int, capacity: int, fill: bool):
@@ -317,7 +314,7 @@ class Renderer:
     def set_capacity(self, capacity: int | None) -> None:
         """Switch to the fixed-capacity mode with ``capacity`` intersections (see the class docstring), or
         back to the default exact-count mode (None). Buffers only grow."""
-        self.capacity = _checked_capacity(capacity)
+        self.capacity = checked_capacity(capacity)
         if self.capacity:
             self._grow_m(self.capacity)
 
@@ -357,8 +354,9 @@ class Renderer:
         if n > 0 and ctx["count"] > 0:
             # g_pix / g_conic_o / g_color are zero here: the projection adjoint consumes (and clears) them
             n_tiles = self._tiles_x * self._tiles_y
-            common = [w, h, self._tiles_x, ctx["background"], self._T_final, self._last, self._color.grad,
-                      self._depth.grad, self._alpha.grad]
+            out = ctx["out"]
+            common = [w, h, self._tiles_x, ctx["background"], self._T_final, self._last, out.color.grad,
+                      out.depth.grad, out.alpha.grad]
             outs = [self._g_pix, self._g_conic_o, self._g_color]
             lists = [self._ranges, self._values, self._pix, self._conic_o, g.colors]
             if self.tile_major and not det:
@@ -431,8 +429,11 @@ class Renderer:
 
 def render(gaussians: Gaussians, camera: Camera, background=(0.0, 0.0, 0.0), pose_delta: wp.array | None = None,
            check_inputs: bool = True, tile_major: bool | None = None) -> RenderOutput:
-    """Render ``gaussians`` seen by ``camera`` (see module doc). Fresh output arrays per call; recorded on the
-    active wp.Tape if any parameter array or ``pose_delta`` has requires_grad."""
-    if not isinstance(gaussians, Gaussians):
-        raise ValueError(f"gaussians: expected lsw.kernels.Gaussians, got {type(gaussians).__name__}")
-    return Renderer(gaussians.device, check_inputs, tile_major)(gaussians, camera, background, pose_delta)
+    """Render ``gaussians`` seen by ``camera`` (see module doc). New output arrays per call (earlier outputs stay
+    valid); recorded on the active wp.Tape if any parameter array or ``pose_delta`` has requires_grad. Runs on
+    a cached Renderer of this thread (``lsw.kernels.render_pool``): as fast as a reused one."""
+    check_types(gaussians, camera)
+    device = gaussians.device
+    key = render_pool.pool_key(device, camera.height, camera.width, check_inputs, tile_major)
+    renderer = render_pool.acquire(key, lambda: Renderer(device, check_inputs, tile_major, reuse_outputs=False))
+    return renderer(gaussians, camera, background, pose_delta)
