@@ -6,7 +6,13 @@ frustum at depth 1–5 m, log_scales U(ln 0.005, ln 0.03), random unit rotations
 its logit), colours U(0, 1); camera at the origin looking down +z, fx = fy = 0.8·W, principal point at the
 image centre. Backward is seeded with unit gradients on colour, depth and alpha.
 
-    python scripts/bench_kernels.py --device cpu --sizes 320x240 --n 20000 --out bench_cpu.json
+Two ways of calling the rasterizer are timed on each scene (``--api``): a reused ``Renderer`` (keys
+forward_ms, backward_ms, forward_backward_ms) and ``lsw.kernels.render()`` as the README's library example
+calls it, a new tape per iteration (keys render_forward_ms, ...). ``scripts/bench_gsplat.py`` times gsplat's
+``rasterization()`` on the same scenes (``make_scene``, same seed).
+
+    python scripts/bench_kernels.py --device cpu --cases 64x48:2000,160x120:20000 --out bench_cpu.json
+    python scripts/bench_kernels.py --device cuda:0 --cases 640x480:100000,1200x680:1000000 --out k.json
     python scripts/bench_kernels.py --device cuda:0 --sizes 640x480,1200x680 --n 20000,100000,300000,1000000 --graph
 """
 from __future__ import annotations
@@ -58,8 +64,76 @@ def _peak_read(device, base):
     return None
 
 
-def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, staged=True, rank_keys=None):
-    from lsw.kernels import Camera, Gaussians, Renderer
+def _taped(render_fn, g, cam, ones3, ones1):
+    """A forward of ``render_fn`` on a new tape, its outputs' gradients set to ones: (tape, output)."""
+    tape = wp.Tape()
+    with tape:
+        out = render_fn(g, cam)
+    wp.copy(out.color.grad, ones3)
+    wp.copy(out.depth.grad, ones1)
+    wp.copy(out.alpha.grad, ones1)
+    return tape, out
+
+
+def _fwd_bwd(render_fn, g, cam, ones3, ones1):
+    tape, out = _taped(render_fn, g, cam, ones3, ones1)
+    tape.backward()
+    return tape, out
+
+
+def _one_round(device, render_fn, g, cam, ones3, ones1, times, keep):
+    """One forward, one backward (of a taped forward) and one forward+backward, appended to ``times``."""
+    wp.synchronize_device(device)
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = render_fn(g, cam)
+    wp.synchronize_device(device)
+    times["forward_ms"].append((time.perf_counter() - t0) * 1e3)
+    times["forward_process_cpu_ms"].append((time.process_time() - c0) * 1e3)
+
+    tape, out = _taped(render_fn, g, cam, ones3, ones1)
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    tape.backward()
+    wp.synchronize_device(device)
+    times["backward_ms"].append((time.perf_counter() - t0) * 1e3)
+    tape.zero()
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    keep[0], keep[1] = _fwd_bwd(render_fn, g, cam, ones3, ones1)   # the tape lives on until the next round
+    wp.synchronize_device(device)
+    times["forward_backward_ms"].append((time.perf_counter() - t0) * 1e3)
+    times["forward_backward_process_cpu_ms"].append((time.process_time() - c0) * 1e3)
+    keep[0].zero()
+
+
+def time_eager(device, render_fns: dict, g, cam, ones3, ones1, repeat):
+    """Median ms of forward, backward and forward+backward through each ``render_fns[label](g, cam)``, the
+    labels taking turns within every repeat (so a shared machine's load drift hits all alike), and the first
+    forward+backward's ms. Returns ({label: {key: ms}}, the last output)."""
+    keys = ("forward_ms", "forward_process_cpu_ms", "backward_ms", "forward_backward_ms",
+            "forward_backward_process_cpu_ms")
+    times = {label: {k: [] for k in keys} for label in render_fns}
+    first, keep = {}, {label: [None, None] for label in render_fns}
+    for label, fn in render_fns.items():   # warm-up (first use compiles the module if it is not cached)
+        t0 = time.perf_counter()
+        keep[label][:] = _fwd_bwd(fn, g, cam, ones3, ones1)
+        wp.synchronize_device(device)
+        first[label] = (time.perf_counter() - t0) * 1e3
+        g.zero_grad()
+    for _ in range(repeat):
+        for label, fn in render_fns.items():
+            _one_round(device, fn, g, cam, ones3, ones1, times[label], keep[label])
+    g.zero_grad()
+    stats = {label: dict({k: float(np.median(v)) for k, v in times[label].items()}, first_use_ms=first[label])
+             for label in render_fns}
+    return stats, keep[next(iter(render_fns))][1]
+
+
+def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, staged=True, rank_keys=None,
+               apis=("renderer", "render")):
+    """One scene: the reused ``Renderer`` (keys forward_ms, ...; ``apis`` has "renderer") and ``render()`` as
+    the README's library example calls it (keys render_forward_ms, ...; "render")."""
+    from lsw.kernels import Camera, Gaussians, Renderer, render
 
     host, (fx, fy, cx, cy) = make_scene(n, width, height, seed)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -69,59 +143,17 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, s
     renderer = Renderer(device, staged=staged, rank_keys=rank_keys)
     ones3 = wp.array(np.ones((height, width, 3), np.float32), dtype=wp.vec3, device=device)
     ones1 = wp.array(np.ones((height, width), np.float32), dtype=float, device=device)
-
-    def fwd_bwd():
-        tape = wp.Tape()
-        with tape:
-            out = renderer(g, cam)
-        wp.copy(out.color.grad, ones3)
-        wp.copy(out.depth.grad, ones1)
-        wp.copy(out.alpha.grad, ones1)
-        tape.backward()
-        return tape, out
-
-    # warm-up (first use compiles the module if it is not cached)
-    t0 = time.perf_counter()
-    tape, out = fwd_bwd()
-    wp.synchronize_device(device)
-    first_ms = (time.perf_counter() - t0) * 1e3
-    g.zero_grad()
-
-    fwd, bwd, both, both_cpu = [], [], [], []
-    for _ in range(repeat):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        out = renderer(g, cam)
-        wp.synchronize_device(device)
-        fwd.append((time.perf_counter() - t0) * 1e3)
-
-        tape = wp.Tape()
-        with tape:
-            out = renderer(g, cam)
-        wp.copy(out.color.grad, ones3)
-        wp.copy(out.depth.grad, ones1)
-        wp.copy(out.alpha.grad, ones1)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        tape.backward()
-        wp.synchronize_device(device)
-        bwd.append((time.perf_counter() - t0) * 1e3)
-        tape.zero()
-
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        tape, out = fwd_bwd()
-        wp.synchronize_device(device)
-        both.append((time.perf_counter() - t0) * 1e3)
-        both_cpu.append((time.process_time() - c0) * 1e3)
-        tape.zero()
-
+    fns = {label: fn for label, fn in (("renderer", renderer), ("render", render)) if label in apis}
+    stats, out = time_eager(device, fns, g, cam, ones3, ones1, repeat)
+    res = {}
+    for label, values in stats.items():
+        res.update({("render_" if label == "render" else "") + k: v for k, v in values.items()})
     profile_ms = None
     if profile and device.is_cuda:
         # per-kernel device time of one eager forward+backward (CUDA events around every launch)
         wp.synchronize_device(device)
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-        tape, out = fwd_bwd()
+        tape, out = _fwd_bwd(renderer, g, cam, ones3, ones1)
         results = wp.timing_end()
         profile_ms = {}
         for r in results:
@@ -138,12 +170,7 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, s
     if graph and device.is_cuda:
         # the forward reads the intersection count on the host, so only the backward launch sequence is
         # captured (replayed on the buffers of the last forward)
-        tape = wp.Tape()
-        with tape:
-            out = renderer(g, cam)
-        wp.copy(out.color.grad, ones3)
-        wp.copy(out.depth.grad, ones1)
-        wp.copy(out.alpha.grad, ones1)
+        tape, out = _taped(renderer, g, cam, ones3, ones1)
         with wp.ScopedCapture(device) as cap:
             tape.backward()
         times = []
@@ -157,14 +184,9 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, s
 
     peak = _peak_read(device, mem_base)
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    res = dict(width=width, height=height, n=n, intersections=int(out.n_intersections),
-                forward_ms=float(np.median(fwd)), backward_ms=float(np.median(bwd)),
-                forward_backward_ms=float(np.median(both)), backward_graph_ms=graph_bwd,
-                forward_backward_process_cpu_ms=float(np.median(both_cpu)),
-                first_use_ms=first_ms,
-                peak_device_mem_bytes=peak, device_mem_before_case_bytes=mem_base if device.is_cuda else None,
-                peak_rss_delta_bytes=None if device.is_cuda else int((rss1 - rss0) * 1024),
-                repeat=repeat)
+    res.update(width=width, height=height, n=n, intersections=int(out.n_intersections), backward_graph_ms=graph_bwd,
+               peak_device_mem_bytes=peak, device_mem_before_case_bytes=mem_base if device.is_cuda else None,
+               peak_rss_delta_bytes=None if device.is_cuda else int((rss1 - rss0) * 1024), repeat=repeat)
     if graph_full is not None:
         res.update(graph_full)
     if profile_ms is not None:
@@ -180,13 +202,7 @@ def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat, staged=T
 
     g.zero_grad()
     ref_r = Renderer(device, staged=staged, rank_keys=False)
-    tape = wp.Tape()
-    with tape:
-        o = ref_r(g, cam)
-    wp.copy(o.color.grad, ones3)
-    wp.copy(o.depth.grad, ones1)
-    wp.copy(o.alpha.grad, ones1)
-    tape.backward()
+    tape, o = _fwd_bwd(ref_r, g, cam, ones3, ones1)
     eager = [o.color.numpy(), o.depth.numpy(), o.alpha.numpy()]
     eager_diff = max(float(np.abs(a - b).max()) for a, b in
                      zip(eager, [eager_out.color.numpy(), eager_out.depth.numpy(), eager_out.alpha.numpy()]))
@@ -197,14 +213,7 @@ def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat, staged=T
                  rank_keys=rank_keys)
 
     def fwd_bwd():
-        tp = wp.Tape()
-        with tp:
-            out = r(g, cam)
-        wp.copy(out.color.grad, ones3)
-        wp.copy(out.depth.grad, ones1)
-        wp.copy(out.alpha.grad, ones1)
-        tp.backward()
-        return out
+        return _fwd_bwd(r, g, cam, ones3, ones1)[1]
 
     fwd_bwd()   # warm-up outside capture (allocations, sort scratch)
     wp.synchronize_device(device)
@@ -238,11 +247,26 @@ def bench_graph(device, g, cam, ones3, ones1, eager_out, count, repeat, staged=T
                 graph_grad_max_rel_diff=grad_rel, eager_vs_64bit_keys_max_abs_diff=eager_diff)
 
 
+def parse_cases(cases: str, sizes: str, ns: str) -> list[tuple[int, int, int]]:
+    """(width, height, n) of each case: the WxH:N pairs of ``cases``, else every size of ``sizes`` with every
+    N of ``ns``."""
+    def size(text):
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    if cases:
+        return [size(c.split(":")[0]) + (int(c.split(":")[1]),) for c in cases.split(",") if c]
+    return [size(s) + (int(n),) for s in sizes.split(",") if s for n in ns.split(",") if n]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", default="640x480,1200x680")
     ap.add_argument("--n", default="20000,100000,300000,1000000")
+    ap.add_argument("--cases", default="",
+                    help="WxH:N pairs, e.g. 640x480:100000,1200x680:1000000 (instead of --sizes x --n)")
+    ap.add_argument("--api", default="renderer,render",
+                    help="comma list: renderer (a reused Renderer), render (lsw.kernels.render per call)")
     ap.add_argument("--repeat", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--graph", action="store_true",
@@ -266,33 +290,36 @@ def main(argv=None) -> int:
     t1 = time.perf_counter()
     wp.load_module(project.project_kernel.module, device=device)
     compile_ms = (time.perf_counter() - t1) * 1e3
-    sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",") if s]
-    ns = [int(x) for x in args.n.split(",") if x]
+    apis = tuple(a for a in args.api.split(",") if a)
     results = []
-    for (w, h) in sizes:
-        for n in ns:
-            r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile, not args.no_staged,
-                           {"auto": None, "on": True, "off": False}[args.rank_keys])
-            results.append(r)
-            print(f"{w}x{h} N={n:>8}: fwd {r['forward_ms']:8.2f} ms  bwd {r['backward_ms']:8.2f} ms  "
-                  f"fwd+bwd {r['forward_backward_ms']:8.2f} ms  isect {r['intersections']}", flush=True)
-            if "graph_forward_ms" in r:
-                print(f"    graph (capacity {r['graph_capacity']}): fwd {r['graph_forward_ms']:8.2f} ms  "
-                      f"fwd+bwd {r['graph_forward_backward_ms']:8.2f} ms  bwd-only graph "
-                      f"{r['backward_graph_ms']:8.2f} ms  out diff {r['graph_output_max_abs_diff']:.2e}  "
-                      f"grad rel diff {r['graph_grad_max_rel_diff']:.2e}  eager vs 64-bit keys "
-                      f"{r['eager_vs_64bit_keys_max_abs_diff']:.2e}", flush=True)
-            if "profile_kernel_ms" in r:
-                print("    kernels (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in
-                                                     sorted(r["profile_kernel_ms"].items(), key=lambda kv: -kv[1])),
-                      flush=True)
-    doc = dict(staged=not args.no_staged, rank_keys=args.rank_keys, device=str(device),
+    for (w, h, n) in parse_cases(args.cases, args.sizes, args.n):
+        r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile, not args.no_staged,
+                       {"auto": None, "on": True, "off": False}[args.rank_keys], apis)
+        results.append(r)
+        for label, prefix in (("Renderer", ""), ("render()", "render_")):
+            if prefix + "forward_ms" in r:
+                print(f"{w}x{h} N={n:>8} {label:9s}: fwd {r[prefix + 'forward_ms']:8.2f} ms  "
+                      f"bwd {r[prefix + 'backward_ms']:8.2f} ms  fwd+bwd {r[prefix + 'forward_backward_ms']:8.2f} ms"
+                      f"  isect {r['intersections']}", flush=True)
+        if "graph_forward_ms" in r:
+            print(f"    graph (capacity {r['graph_capacity']}): fwd {r['graph_forward_ms']:8.2f} ms  "
+                  f"fwd+bwd {r['graph_forward_backward_ms']:8.2f} ms  bwd-only graph "
+                  f"{r['backward_graph_ms']:8.2f} ms  out diff {r['graph_output_max_abs_diff']:.2e}  "
+                  f"grad rel diff {r['graph_grad_max_rel_diff']:.2e}  eager vs 64-bit keys "
+                  f"{r['eager_vs_64bit_keys_max_abs_diff']:.2e}", flush=True)
+        if "profile_kernel_ms" in r:
+            print("    kernels (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in
+                                                 sorted(r["profile_kernel_ms"].items(), key=lambda kv: -kv[1])),
+                  flush=True)
+    doc = dict(apis=list(apis), seed=args.seed, staged=not args.no_staged, rank_keys=args.rank_keys,
+               device=str(device),
                device_name=getattr(device, "name", str(device)),
                warp=wp.__version__,
                python=sys.version.split()[0], platform=platform.platform(), cpu_count=os.cpu_count(),
                module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,
                load_average=os.getloadavg(),
-               note="median ms over --repeat (wall clock, wp.synchronize before stopping it); "
+               note="median ms over --repeat (wall clock, wp.synchronize before stopping it); render_* = the same "
+                    "through lsw.kernels.render() (new tape per iteration), the rest through a reused Renderer; "
                     "forward_backward_process_cpu_ms = CPU time of this process (meaningful on a shared CPU); "
                     "first_use_ms = first forward+backward of a case; module_load_ms "
                     "= compile (or cache load) of the rasterizer module; CUDA memory = mempool high-water mark "

@@ -37,11 +37,13 @@ def forward_backward(render_fn, params, cam, device, seed=0):
     tape = wp.Tape()
     with tape:
         out = render_fn(g, cam)
+    if not n:
+        return images(out), []
     wp.copy(out.color.grad, wp.array(rng.normal(size=(h, w, 3)).astype(np.float32), dtype=wp.vec3, device=device))
     wp.copy(out.depth.grad, wp.array(rng.normal(size=(h, w)).astype(np.float32), dtype=float, device=device))
     wp.copy(out.alpha.grad, wp.array(rng.normal(size=(h, w)).astype(np.float32), dtype=float, device=device))
     tape.backward()
-    return images(out), [a.grad.numpy().copy() for a in g.params()] if n else []
+    return images(out), [a.grad.numpy().copy() for a in g.params()]
 
 
 def assert_same(a, b, device):
@@ -73,7 +75,8 @@ def test_changing_sizes_and_counts_match_a_fresh_renderer(device):
 
 
 def test_held_outputs_are_not_overwritten(device):
-    """Outputs (and their .grad) kept from earlier calls keep their values through later calls."""
+    """Outputs kept from earlier calls keep their values through later calls; an untaped call's outputs have no
+    .grad, a taped one's have their own."""
     kept = []
     for seed, n, w, h in CASES[:3] + CASES[:3]:
         params, cam = scene(seed, n, w, h)
@@ -83,8 +86,14 @@ def test_held_outputs_are_not_overwritten(device):
         assert_same(images(out), values, device)
     a = render(Gaussians.from_numpy(**scene(7, 200, 40, 32)[0], device=device), scene(7, 200, 40, 32)[1])
     b = render(Gaussians.from_numpy(**scene(8, 200, 40, 32)[0], device=device), scene(8, 200, 40, 32)[1])
-    assert a.color.ptr != b.color.ptr and a.color.grad.ptr != b.color.grad.ptr
+    assert a.color.ptr != b.color.ptr and a.color.grad is None and b.alpha.grad is None
     assert not np.array_equal(a.color.numpy(), b.color.numpy())
+    params, cam = scene(9, 200, 40, 32)
+    g = Gaussians.from_numpy(**params, device=device, requires_grad=True)
+    with wp.Tape() as tape:
+        taped = [render(g, cam) for _ in range(2)]
+    grads = [(o.color.grad.ptr, o.depth.grad.ptr, o.alpha.grad.ptr) for o in taped]
+    assert len({p for t in grads for p in t}) == 6 and tape.launches
 
 
 def test_renders_sharing_a_tape_and_kept_tapes(device):

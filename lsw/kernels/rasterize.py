@@ -168,10 +168,10 @@ class Renderer:
         d = self.device
         self._tiles_x = (w + _TILE - 1) // _TILE
         self._tiles_y = (h + _TILE - 1) // _TILE
-        if self.reuse_outputs:
-            self._color = wp.zeros((h, w), dtype=wp.vec3, device=d, requires_grad=True)
-            self._depth = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
-            self._alpha = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
+        # own outputs (reuse_outputs=False: only their .grad is used, as the sink of an untaped call's zeroing)
+        self._color = wp.zeros((h, w), dtype=wp.vec3, device=d, requires_grad=True)
+        self._depth = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
+        self._alpha = wp.zeros((h, w), dtype=float, device=d, requires_grad=True)
         self._T_final = wp.zeros((h, w), dtype=float, device=d)
         self._last = wp.zeros((h, w), dtype=int, device=d)
         self._ranges = wp.zeros((self._tiles_x * self._tiles_y, 2), dtype=int, device=d)
@@ -180,18 +180,21 @@ class Renderer:
             self._grad_in = wp.zeros((h, w), dtype=wp.vec4, device=d)
         self._hw = (h, w)
 
-    def _outputs(self, h: int, w: int):
-        """(color, depth, alpha) of this call: this Renderer's own, or new ones (``reuse_outputs=False``; left
-        uninitialised, values and .grad included: the composite kernels write every pixel of all six)."""
+    def _outputs(self, h: int, w: int, taped: bool):
+        """[color, depth, alpha] of this call and the three arrays their gradients go to: this Renderer's own,
+        or new ones (``reuse_outputs=False``; left uninitialised: the composite kernels write every pixel).
+        New outputs get new .grad arrays only when the call is recorded on a tape (``taped``); otherwise the
+        kernels' gradient zeroing goes to this Renderer's own .grad arrays and the outputs have no .grad."""
+        own = [self._color, self._depth, self._alpha]
         if self.reuse_outputs:
-            return self._color, self._depth, self._alpha
+            return own, [a.grad for a in own]
         d = self.device
-        outs = []
-        for dtype in (wp.vec3, float, float):
-            a = wp.empty((h, w), dtype=dtype, device=d)
-            a.grad = wp.empty((h, w), dtype=dtype, device=d)
-            outs.append(a)
-        return outs
+        outs = [wp.empty((h, w), dtype=dtype, device=d) for dtype in (wp.vec3, float, float)]
+        if not taped:
+            return outs, [a.grad for a in own]
+        for a in outs:
+            a.grad = wp.empty((h, w), dtype=a.dtype, device=d)
+        return outs, [a.grad for a in outs]
 
     # ------------------------------------------------------------------------------------ forward
     def __call__(self, gaussians: Gaussians, camera: Camera, background=(0.0, 0.0, 0.0),
@@ -236,8 +239,11 @@ class Renderer:
                 self._grow_m(count)
             self._bin(n, n_tiles, count, _NO_CAPACITY, fill=False)
         # the composite kernels also zero the outputs' .grad (stale from the previous call)
-        color, depth, alpha = self._outputs(h, w)
-        outs = [color, depth, alpha, self._T_final, self._last, color.grad, depth.grad, alpha.grad]
+        tape = active_tape()
+        wants = [a for a in gaussians.params() if a.requires_grad] if tape is not None else []
+        pose_grad = tape is not None and pose_delta is not None and pose_delta.requires_grad
+        (color, depth, alpha), grads = self._outputs(h, w, bool(wants) or pose_grad)
+        outs = [color, depth, alpha, self._T_final, self._last] + grads
         args = [self._ranges, self._values, self._pix, self._conic_o, gaussians.colors, w, h, self._tiles_x,
                 background] + outs
         if self.tile_major:
@@ -249,17 +255,13 @@ class Renderer:
             self._launch_composite(n_tiles * composite.TILE_PIXELS, args)
         out = RenderOutput(color, depth, alpha, -1 if self.capacity else count)
 
-        tape = active_tape()
-        if tape is not None:
-            wants = [a for a in gaussians.params() if a.requires_grad]
-            pose_grad = pose_delta is not None and pose_delta.requires_grad
-            if wants or pose_grad:
-                ctx = dict(g=gaussians, camera=camera, n=n, count=count, background=background,
-                           delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y), R0=R0, t0=t0, out=out)
-                arrays = [color, depth, alpha] + wants + ([pose_delta] if pose_grad else [])
-                backward = lambda: self._backward(ctx)   # noqa: E731
-                tape.record_func(backward=backward, arrays=arrays)
-                self.lease = render_pool.TapeLease(tape, backward)
+        if wants or pose_grad:
+            ctx = dict(g=gaussians, camera=camera, n=n, count=count, background=background,
+                       delta=delta, pose_grad=pose_grad, lims=(lim_x, lim_y), R0=R0, t0=t0, out=out)
+            arrays = [color, depth, alpha] + wants + ([pose_delta] if pose_grad else [])
+            backward = lambda: self._backward(ctx)   # noqa: E731
+            tape.record_func(backward=backward, arrays=arrays)
+            self.lease = render_pool.TapeLease(tape, backward)
         return out
 
     def _bin(self, n: int, n_tiles: int, count: int, capacity: int, fill: bool):
