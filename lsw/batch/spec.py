@@ -20,7 +20,8 @@ are errors)::
     max_frames: null
     eval: {refine_iterations: 0, mesh: false, report: false}
                                   # options of lsw eval (lsw.eval.run_eval.evaluate_run keywords, same
-                                  # defaults: refine_iterations 30000, lpips, mesh, ...) and report
+                                  # defaults: refine_iterations / mesh_views / mesh_points null = the
+                                  # paper's on CUDA, scaled down on the CPU; lpips, mesh, ...) and report
 
 Preset of a job: the config's ``preset`` if it names one, else the dataset's, else the one ``lsw run``
 picks for the dataset kind (``default_preset``). A glob matching no folder is an error; a listed folder
@@ -52,15 +53,19 @@ _EVAL_CHECKS = {
 }
 
 
+# evaluate_run options whose default None means "chosen per device" (lsw.eval.eval_defaults): integers or null
+_EVAL_DEVICE_DEFAULTS = ("refine_iterations", "mesh_views", "mesh_points")
+
+
 def eval_options() -> dict:
     """{option: default} of the evaluation a job runs: the keyword options of
-    lsw.eval.run_eval.evaluate_run (what ``lsw eval`` passes, same defaults) and ``report``
-    (write report.html, as ``lsw eval`` without --no-report)."""
+    lsw.eval.run_eval.evaluate_run (what ``lsw eval`` passes, same defaults; None = chosen per device)
+    and ``report`` (write report.html, as ``lsw eval`` without --no-report)."""
     import inspect
     from lsw.eval.run_eval import evaluate_run
     opts = {name: p.default for name, p in inspect.signature(evaluate_run).parameters.items()
             if name not in _EVAL_FIXED and p.default is not inspect.Parameter.empty
-            and isinstance(p.default, (bool, int, float))}
+            and (isinstance(p.default, (bool, int, float)) or name in _EVAL_DEVICE_DEFAULTS)}
     opts["report"] = True
     return opts
 
@@ -73,7 +78,10 @@ def _parse_eval(source, ev) -> dict:
     _unknown(source, "eval.", ev, tuple(defaults))
     out = dict(defaults)
     for k, v in ev.items():
-        d = defaults[k]
+        d = 0 if k in _EVAL_DEVICE_DEFAULTS else defaults[k]
+        if v is None and k in _EVAL_DEVICE_DEFAULTS:
+            out[k] = None
+            continue
         if isinstance(d, bool):
             ok, text = isinstance(v, bool), "true or false"
         elif isinstance(d, int):

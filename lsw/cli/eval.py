@@ -4,6 +4,11 @@ global-map refinement, PSNR/SSIM/LPIPS on every training view and on held-out vi
 print the results and write RUN_DIR/eval.md + eval.json (paper-style table), metrics.json (key "eval"),
 global_map.ply, mesh.ply and report.html. With several run folders the runs are set side by side in one
 table at the end (``--table PATH`` also writes it as markdown).
+
+Defaults (lsw.eval.eval_defaults): the device the run used (metrics.json), else CUDA when present, else the
+CPU; on CUDA the paper's amounts (30000 refinement iterations, 1000 mesh views, 200000 mesh points), on the
+CPU scaled-down ones (refinement iterations scaled to the image size); explicit options override both. The
+choice is printed and recorded in eval.json ("device_source", "defaults").
 """
 from __future__ import annotations
 
@@ -21,9 +26,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--dataset", default=None, help="the dataset folder the run used (default: the one recorded in "
                                                    "metrics.json)")
     p.add_argument("--gt-mesh", default=None, help="reference mesh (default: mesh.ply inside the dataset folder)")
-    p.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default cpu)")
-    p.add_argument("--refine-iterations", type=int, default=30000, metavar="N",
-                   help="global-map refinement iterations, 3DGS recipe (default 30000 as the paper; 0: no "
+    p.add_argument("--device", default=None,
+                   help="Warp device, e.g. cpu or cuda:0 (default: the device the run used, recorded in its "
+                        "metrics.json; else cuda:0 when present, else cpu)")
+    p.add_argument("--refine-iterations", type=int, default=None, metavar="N",
+                   help="global-map refinement iterations, 3DGS recipe (default: 30000 as the paper on CUDA; on "
+                        "the CPU 1.2e6 / refinement pixels in [100, 2000], the recipe's first iterations; 0: no "
                         "refinement, the merged submaps are evaluated)")
     p.add_argument("--refine-downscale", type=int, default=1, metavar="F",
                    help="integer factor by which the refinement images are box-downscaled (default 1: full)")
@@ -34,11 +42,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--voxel-size", type=float, default=0.01, metavar="M",
                    help="TSDF voxel size in metres (default 0.01, the paper's marching cubes)")
     p.add_argument("--no-mesh", action="store_true", help="skip writing the mesh and the reconstruction metrics")
-    p.add_argument("--mesh-views", type=int, default=1000, metavar="N",
-                   help="novel views of the mesh depth L1 (NICE-SLAM protocol; default 1000, 0: skip)")
+    p.add_argument("--mesh-views", type=int, default=None, metavar="N",
+                   help="novel views of the mesh depth L1 (NICE-SLAM protocol; default 1000 on CUDA, 50 on the "
+                        "CPU; 0: skip)")
     p.add_argument("--f1-threshold", type=float, default=0.05,
                    help="distance threshold [m] of the view-culled F1 (the paper's vertex F1 uses 1 cm)")
-    p.add_argument("--mesh-points", type=int, default=200000, help="points sampled on each mesh (default 200000)")
+    p.add_argument("--mesh-points", type=int, default=None,
+                   help="points sampled on each mesh (default 200000 on CUDA, 20000 on the CPU)")
     p.add_argument("--table", default=None, metavar="PATH", help="also write the side-by-side table (markdown)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-report", action="store_true", help="do not (re)write report.html")
@@ -49,6 +59,7 @@ def format_eval(ev: dict) -> str:
     """Readable table of the "eval" results."""
     from lsw.eval.report import metrics_rows
     rows = [(k, v) for s, k, v in metrics_rows({"eval": ev}) if s == "eval"]
+    rows += [(f"{k} (default)", f"{d['value']}: {d['rule']}") for k, d in (ev.get("defaults") or {}).items()]
     rows += [(f"time: {k}", f"{v:.2f} s") for k, v in (ev.get("timing") or {}).items()]
     if not rows:
         return "  (nothing to evaluate: pass --dataset DIR for ground truth and images)"
@@ -59,10 +70,15 @@ def format_eval(ev: dict) -> str:
 def run(args) -> int:
     from pathlib import Path
 
+    from lsw.eval.eval_defaults import eval_device
     from lsw.eval.eval_table import markdown_table, table_row
+    from lsw.eval.report import read_metrics
     from lsw.eval.run_eval import evaluate_run
     named = []
     for run_dir in args.run_dirs:
+        metrics = read_metrics(run_dir) if Path(run_dir).is_dir() else {}
+        device, source = eval_device(args.device, metrics)   # (evaluate_run makes the same choice)
+        print(f"lsw eval: {run_dir} on {device} ({source})", flush=True)
         ev, views = evaluate_run(run_dir, dataset=args.dataset, gt_mesh=args.gt_mesh, device=args.device,
                                  voxel_size=args.voxel_size, mesh=not args.no_mesh,
                                  refine_iterations=args.refine_iterations, refine_downscale=args.refine_downscale,

@@ -109,6 +109,10 @@ def notes(ev: dict) -> str:
                    f"{_cell(_cm(rec.get('f1_threshold')), '.0f')} cm after ICP, depth L1 at "
                    f"{rec.get('depth_l1_views', 0)} novel views; F1 culled: points sampled on both meshes, the "
                    f"reference culled to the keyframe views, at {_cell(_cm(cv.get('threshold')), '.0f')} cm")
+    if ev.get("device"):
+        out.append(f"- evaluated on {ev['device']} ({ev.get('device_source', 'as given')})")
+    for k, d in (ev.get("defaults") or {}).items():
+        out.append(f"- {k} = {d['value']}: {d['rule']}")
     if ev.get("render_submaps"):
         out.append(f"- per-submap keyframe PSNR (the run's own setting): "
                    f"{_cell(ev['render_submaps'].get('psnr'), '.2f')} dB")
@@ -116,12 +120,14 @@ def notes(ev: dict) -> str:
 
 
 def write_tables(folder, ev: dict, name: str) -> tuple[Path, Path]:
-    """folder/eval.md (table + protocol notes) and folder/eval.json ({"run": name, **table_row})."""
+    """folder/eval.md (table + protocol notes) and folder/eval.json ({"run": name, **table_row, device,
+    device_source, defaults: the amounts chosen per device, lsw.eval.eval_defaults})."""
     from lsw.io.atomic import atomic_write_text
     folder = Path(folder)
     row = table_row(ev)
     md = atomic_write_text(folder / "eval.md", f"# lsw eval: {name}\n\n" + markdown_table([(name, row)])
                            + "\n" + notes(ev))
     from lsw.eval.report import jsonable
-    js = atomic_write_text(folder / "eval.json", json.dumps(jsonable({"run": name, **row}), indent=1) + "\n")
+    how = {k: ev[k] for k in ("device", "device_source", "defaults") if k in ev}
+    js = atomic_write_text(folder / "eval.json", json.dumps(jsonable({"run": name, **row, **how}), indent=1) + "\n")
     return md, js

@@ -296,8 +296,8 @@ def reconstruction_metrics(pred_points, gt_points, threshold: float = 0.05) -> d
         raise ValueError(f"reconstruction_metrics: empty point set (pred {len(P)}, gt {len(G)})")
     if not (threshold > 0):
         raise ValueError(f"reconstruction_metrics: threshold must be > 0, got {threshold}")
-    d_pg, _ = cKDTree(G).query(P)
-    d_gp, _ = cKDTree(P).query(G)
+    d_pg, _ = cKDTree(G).query(P, workers=-1)     # (the queries split over every core)
+    d_gp, _ = cKDTree(P).query(G, workers=-1)
     precision = float(np.mean(d_pg < threshold))
     recall = float(np.mean(d_gp < threshold))
     f1 = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)

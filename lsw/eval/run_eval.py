@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.eval.eval_defaults import eval_device, eval_plan
 from lsw.eval.reconstruction import cull_points_to_views, reconstruction
 from lsw.eval.views import FrameImages, PosedViews, preprocess, render_metrics, stride_split, summarise
 
@@ -103,11 +104,12 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
     if not (run_dir / "trajectory.txt").is_file():
         raise FileNotFoundError(f"{run_dir / 'trajectory.txt'}: not found (is {run_dir} an `lsw run` output folder?)")
     for name, ok in (("--voxel-size must be > 0", voxel_size > 0), ("--refine-iterations must be >= 0",
-                     refine_iterations >= 0), ("--refine-downscale must be an integer >= 1",
+                     refine_iterations is None or refine_iterations >= 0), ("--refine-downscale must be an integer >= 1",
                      int(refine_downscale) == refine_downscale and refine_downscale >= 1),
                      ("--holdout-every must be 0 or >= 2", holdout_every == 0 or holdout_every >= 2),
-                     ("--f1-threshold must be > 0", f1_threshold > 0), ("--mesh-points must be >= 1", mesh_points >= 1),
-                     ("--mesh-views must be >= 0", mesh_views >= 0)):
+                     ("--f1-threshold must be > 0", f1_threshold > 0),
+                     ("--mesh-points must be >= 1", mesh_points is None or mesh_points >= 1),
+                     ("--mesh-views must be >= 0", mesh_views is None or mesh_views >= 0)):
         if not ok:
             raise ValueError(name)
     if gt_mesh is not None and not Path(gt_mesh).is_file():
@@ -237,12 +239,16 @@ def _novel_views(ds, cfg, est, assoc, held_rows, holdout_every, T_align):
 
 
 # ------------------------------------------------------------------------------------- evaluate
-def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: float = 0.01,
-                 mesh: bool = True, refine_iterations: int = 30000, refine_downscale: int = 1,
+def evaluate_run(run_dir, dataset=None, gt_mesh=None, device=None, voxel_size: float = 0.01,
+                 mesh: bool = True, refine_iterations: int | None = None, refine_downscale: int = 1,
                  holdout_every: int = 0, refine_config=None, lpips: bool = True, f1_threshold: float = 0.05,
-                 mesh_points: int = 200000, mesh_views: int = 1000, max_views: int = 4, progress: bool = False,
-                 refine_callback=None) -> tuple[dict, list]:
+                 mesh_points: int | None = None, mesh_views: int | None = None, max_views: int = 4,
+                 progress: bool = False, refine_callback=None) -> tuple[dict, list]:
     """Evaluate a run folder (module doc); returns (the "eval" dict merged into metrics.json, report views).
+
+    device None: the run's device, else CUDA when present, else the CPU; refine_iterations / mesh_views /
+    mesh_points None: the paper's 30000 / 1000 / 200000 on CUDA, scaled-down CPU defaults on the CPU
+    (lsw.eval.eval_defaults; eval.json "device_source" and "defaults" say what was chosen and why).
 
     refine_config: an lsw.eval.refine.RefineConfig (its ``iterations`` is replaced by
     ``refine_iterations``); refine_downscale: integer factor of the refinement images; holdout_every:
@@ -265,12 +271,12 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
 
     wp.config.quiet = True
     wp.init()
-    device = str(wp.get_device(device))
     run_dir = Path(run_dir)
     _check_args(run_dir, voxel_size, refine_iterations, refine_downscale, holdout_every, f1_threshold, mesh_points,
                 mesh_views, gt_mesh)
     ts, est = read_tum_trajectory(run_dir / "trajectory.txt")
     metrics = read_metrics(run_dir)
+    device, device_source = eval_device(device, metrics)
     cfg = load_config(run_dir / "config.yaml") if (run_dir / "config.yaml").is_file() else Config()
     submaps = read_submap_plys(run_dir)
     if not submaps:
@@ -281,7 +287,7 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
         from lsw.io.mesh import read_mesh
         read_mesh(ref_mesh)       # a reference mesh that does not load fails now, not after the refinement
     timing: dict = {}
-    ev: dict = {"run_dir": str(run_dir.resolve()), "device": device}
+    ev: dict = {"run_dir": str(run_dir.resolve()), "device": device, "device_source": device_source}
     views: list = []
     with Staging(run_dir) as stage:
         assoc, T_align, intr = {}, None, None
@@ -294,6 +300,13 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
             intr = ds.intrinsics if f == 1 else ds.intrinsics.scaled(1.0 / f)
         else:
             log.warning("no dataset: rendering metrics, refinement and the reference mesh are skipped")
+        plan = eval_plan(device, None if intr is None else (intr.width // int(refine_downscale),
+                                                            intr.height // int(refine_downscale)),
+                         refine_iterations, mesh_views, mesh_points)
+        refine_iterations, mesh_views, mesh_points = plan.refine_iterations, plan.mesh_views, plan.mesh_points
+        ev["defaults"] = {k: {"value": getattr(plan, k), "rule": r} for k, r in plan.defaults.items()}
+        log.info("evaluating on %s (%s); %s", device, device_source,
+                 ", ".join(f"{k} {getattr(plan, k)} ({r})" for k, r in plan.defaults.items()) or "options as given")
         kf_table = keyframe_table(metrics, len(est), cfg)
         images = FrameImages(ds, assoc, cfg) if ds is not None else {}
         merged = gm.merge_submaps([Submap(id=sid, gaussians=g) for sid, g in submaps])
@@ -336,7 +349,9 @@ def evaluate_run(run_dir, dataset=None, gt_mesh=None, device="cpu", voxel_size: 
             global_map, info = refine_map(init, train, intr, rc, device=device, progress=progress,
                                           callback=refine_callback)
             ev["refine"] = {**info, "downscale": int(refine_downscale), "train_views": len(train),
-                            "init": f"{len(init['means'])} TSDF mesh vertices (2 cm voxels)"}
+                            "init": f"{len(init['means'])} TSDF mesh vertices (2 cm voxels)",
+                            "schedule": {k: getattr(rc, k) for k in ("densify_from", "densify_until",
+                                         "densification_interval", "opacity_reset_interval")}}
             ev["refine_iterations"] = int(refine_iterations)      # (top-level, as earlier readers expect it)
             timing["refine"] = info["seconds"]
         elif refine_iterations > 0:
