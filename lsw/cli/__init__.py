@@ -18,6 +18,7 @@ _COMMANDS = {
     "eval": "eval",     # lsw eval RUN_DIR
     "batch": "batch",   # lsw batch SPEC.yaml --out DIR
     "view": "view",     # lsw view RUN_DIR: the map in a browser (lsw[viz])
+    "warmup": "warmup",  # lsw warmup: compile the Warp kernels ahead of the first run
 }
 
 
