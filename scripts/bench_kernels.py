@@ -6,9 +6,10 @@ frustum at depth 1–5 m, log_scales U(ln 0.005, ln 0.03), random unit rotations
 its logit), colours U(0, 1); camera at the origin looking down +z, fx = fy = 0.8·W, principal point at the
 image centre. Backward is seeded with unit gradients on colour, depth and alpha.
 
-Two ways of calling the rasterizer are timed on each scene (``--api``): a reused ``Renderer`` (keys
-forward_ms, backward_ms, forward_backward_ms) and ``lsw.kernels.render()`` as the README's library example
-calls it, a new tape per iteration (keys render_forward_ms, ...). ``scripts/bench_gsplat.py`` times gsplat's
+Ways of calling the rasterizer timed on each scene (``--api``), taking turns every repeat: a reused
+``Renderer`` (keys forward_ms, backward_ms, forward_backward_ms), ``lsw.kernels.render()`` as the README's
+library example calls it, a new tape per iteration (keys render_forward_ms, ...), and optionally ``fresh``, a
+new Renderer per call (what render() did before its renderer cache; keys fresh_*). ``scripts/bench_gsplat.py`` times gsplat's
 ``rasterization()`` on the same scenes (``make_scene``, same seed).
 
     python scripts/bench_kernels.py --device cpu --cases 64x48:2000,160x120:20000 --out bench_cpu.json
@@ -25,8 +26,12 @@ import resource
 import sys
 import time
 
+from pathlib import Path
+
 import numpy as np
 import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's lsw, not an installed one
 
 
 def make_scene(n: int, width: int, height: int, seed: int = 0):
@@ -143,11 +148,15 @@ def bench_case(device, width, height, n, repeat, graph, seed=0, profile=False, s
     renderer = Renderer(device, staged=staged, rank_keys=rank_keys)
     ones3 = wp.array(np.ones((height, width, 3), np.float32), dtype=wp.vec3, device=device)
     ones1 = wp.array(np.ones((height, width), np.float32), dtype=float, device=device)
-    fns = {label: fn for label, fn in (("renderer", renderer), ("render", render)) if label in apis}
+    def fresh(gs, c):
+        return Renderer(gs.device, staged=staged, rank_keys=rank_keys)(gs, c)
+
+    fns = {label: fn for label, fn in (("renderer", renderer), ("render", render), ("fresh", fresh))
+           if label in apis}
     stats, out = time_eager(device, fns, g, cam, ones3, ones1, repeat)
     res = {}
     for label, values in stats.items():
-        res.update({("render_" if label == "render" else "") + k: v for k, v in values.items()})
+        res.update({("" if label == "renderer" else label + "_") + k: v for k, v in values.items()})
     profile_ms = None
     if profile and device.is_cuda:
         # per-kernel device time of one eager forward+backward (CUDA events around every launch)
@@ -266,7 +275,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default="",
                     help="WxH:N pairs, e.g. 640x480:100000,1200x680:1000000 (instead of --sizes x --n)")
     ap.add_argument("--api", default="renderer,render",
-                    help="comma list: renderer (a reused Renderer), render (lsw.kernels.render per call)")
+                    help="comma list: renderer (a reused Renderer), render (lsw.kernels.render per call), fresh "
+                         "(a new Renderer per call: what render() did before its renderer cache)")
     ap.add_argument("--repeat", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--graph", action="store_true",
@@ -296,7 +306,7 @@ def main(argv=None) -> int:
         r = bench_case(device, w, h, n, args.repeat, args.graph, args.seed, args.profile, not args.no_staged,
                        {"auto": None, "on": True, "off": False}[args.rank_keys], apis)
         results.append(r)
-        for label, prefix in (("Renderer", ""), ("render()", "render_")):
+        for label, prefix in (("Renderer", ""), ("render()", "render_"), ("fresh", "fresh_")):
             if prefix + "forward_ms" in r:
                 print(f"{w}x{h} N={n:>8} {label:9s}: fwd {r[prefix + 'forward_ms']:8.2f} ms  "
                       f"bwd {r[prefix + 'backward_ms']:8.2f} ms  fwd+bwd {r[prefix + 'forward_backward_ms']:8.2f} ms"
@@ -319,7 +329,8 @@ def main(argv=None) -> int:
                module_load_ms=compile_ms, init_ms=(t1 - t0) * 1e3, results=results,
                load_average=os.getloadavg(),
                note="median ms over --repeat (wall clock, wp.synchronize before stopping it); render_* = the same "
-                    "through lsw.kernels.render() (new tape per iteration), the rest through a reused Renderer; "
+                    "through lsw.kernels.render() (new tape per iteration), fresh_* through a new Renderer per "
+                    "call (render() before its cache), the rest through a reused Renderer; "
                     "forward_backward_process_cpu_ms = CPU time of this process (meaningful on a shared CPU); "
                     "first_use_ms = first forward+backward of a case; module_load_ms "
                     "= compile (or cache load) of the rasterizer module; CUDA memory = mempool high-water mark "
