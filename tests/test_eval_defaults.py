@@ -66,3 +66,15 @@ def test_lsw_eval_prints_and_records_the_choice(tiny_run, tmp_path, capsys):
     ev = json.loads((d / "metrics.json").read_text())["eval"]
     assert ev["refine"]["iterations"] == 391 and "the first iterations" in ev["defaults"]["refine_iterations"]["rule"]
     assert "refine_iterations = 391" in (d / "eval.md").read_text()
+
+
+def test_a_batch_spec_leaves_the_amounts_to_the_device_or_sets_them(tmp_path):
+    from lsw.batch.spec import parse_spec
+    (tmp_path / "seq").mkdir()
+    spec = parse_spec({"datasets": ["seq"]}, base=tmp_path)
+    assert {k: spec.eval[k] for k in ("refine_iterations", "mesh_views", "mesh_points")} == dict.fromkeys(
+        ("refine_iterations", "mesh_views", "mesh_points"))
+    spec = parse_spec({"datasets": ["seq"], "eval": {"refine_iterations": 30000, "mesh_views": None}}, base=tmp_path)
+    assert spec.eval["refine_iterations"] == 30000 and spec.eval["mesh_views"] is None
+    with pytest.raises(ValueError, match="eval.refine_iterations: must be an integer >= 0"):
+        parse_spec({"datasets": ["seq"], "eval": {"refine_iterations": -1}}, base=tmp_path)

@@ -162,3 +162,20 @@ def test_threads_render_concurrently(device):
     for k in range(len(jobs)):
         for imgs in got[k]:
             assert_same(imgs, want[k], device)
+
+
+def test_a_second_backward_after_other_renders_uses_its_own_forward(device):
+    """tape.backward() run again after other renders of the same size: the same gradients again."""
+    params, cam = scene(14, 300, 40, 32)
+    g = Gaussians.from_numpy(**params, device=device, requires_grad=True)
+    with wp.Tape() as tape:
+        out = render(g, cam)
+    out.color.grad.fill_(1.0)
+    out.alpha.grad.fill_(0.5)
+    tape.backward()
+    first = [a.grad.numpy().copy() for a in g.params()]
+    for seed in (15, 16):
+        forward_backward(render, scene(seed, 300, 40, 32)[0], cam, device, seed)
+    g.zero_grad()
+    tape.backward()
+    assert_same([a.grad.numpy() for a in g.params()], first, device)

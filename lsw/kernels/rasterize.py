@@ -261,7 +261,7 @@ class Renderer:
             arrays = [color, depth, alpha] + wants + ([pose_delta] if pose_grad else [])
             backward = lambda: self._backward(ctx)   # noqa: E731
             tape.record_func(backward=backward, arrays=arrays)
-            self.lease = render_pool.TapeLease(tape, backward)
+            self.lease = render_pool.TapeLease(backward)
         return out
 
     def _bin(self, n: int, n_tiles: int, count: int, capacity: int, fill: bool):

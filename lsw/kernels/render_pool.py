@@ -45,17 +45,16 @@ def pool_key(device, height: int, width: int, check_inputs: bool, tile_major) ->
 
 
 class TapeLease:
-    """Where a renderer's backward was recorded: a weak reference to the tape and the recorded function."""
+    """A renderer's backward recorded on a tape, held weakly: the tape is its only strong holder, so it is
+    alive exactly while a tape can still run it (gone with the tape or with ``tape.reset()``)."""
 
-    __slots__ = ("tape", "fn")
+    __slots__ = ("fn",)
 
-    def __init__(self, tape, fn):
-        self.tape = weakref.ref(tape)
-        self.fn = fn
+    def __init__(self, fn):
+        self.fn = weakref.ref(fn)
 
     def active(self) -> bool:
-        tape = self.tape()
-        return tape is not None and any(f is self.fn for f in tape.launches)
+        return self.fn() is not None
 
 
 def acquire(key: tuple, make):
