@@ -9,8 +9,8 @@ image centre. Backward is seeded with unit gradients on colour, depth and alpha.
 Ways of calling the rasterizer timed on each scene (``--api``), taking turns every repeat: a reused
 ``Renderer`` (keys forward_ms, backward_ms, forward_backward_ms), ``lsw.kernels.render()`` as the README's
 library example calls it, a new tape per iteration (keys render_forward_ms, ...), and optionally ``fresh``, a
-new Renderer per call (what render() did before its renderer cache; keys fresh_*). ``scripts/bench_gsplat.py`` times gsplat's
-``rasterization()`` on the same scenes (``make_scene``, same seed).
+new Renderer per call (what render() did before its renderer cache; keys fresh_*).
+``scripts/bench_gsplat.py`` times gsplat's ``rasterization()`` on the same scenes (``make_scene``, same seed).
 
     python scripts/bench_kernels.py --device cpu --cases 64x48:2000,160x120:20000 --out bench_cpu.json
     python scripts/bench_kernels.py --device cuda:0 --cases 640x480:100000,1200x680:1000000 --out k.json

@@ -103,9 +103,10 @@ def _check_args(run_dir: Path, voxel_size, refine_iterations, refine_downscale, 
         raise FileNotFoundError(f"RUN_DIR {run_dir}: no such folder")
     if not (run_dir / "trajectory.txt").is_file():
         raise FileNotFoundError(f"{run_dir / 'trajectory.txt'}: not found (is {run_dir} an `lsw run` output folder?)")
-    for name, ok in (("--voxel-size must be > 0", voxel_size > 0), ("--refine-iterations must be >= 0",
-                     refine_iterations is None or refine_iterations >= 0), ("--refine-downscale must be an integer >= 1",
-                     int(refine_downscale) == refine_downscale and refine_downscale >= 1),
+    for name, ok in (("--voxel-size must be > 0", voxel_size > 0),
+                     ("--refine-iterations must be >= 0", refine_iterations is None or refine_iterations >= 0),
+                     ("--refine-downscale must be an integer >= 1",
+                      int(refine_downscale) == refine_downscale and refine_downscale >= 1),
                      ("--holdout-every must be 0 or >= 2", holdout_every == 0 or holdout_every >= 2),
                      ("--f1-threshold must be > 0", f1_threshold > 0),
                      ("--mesh-points must be >= 1", mesh_points is None or mesh_points >= 1),
