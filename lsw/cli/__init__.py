@@ -25,6 +25,7 @@ _COMMANDS = {
     "config": "config",  # lsw config show PRESET / keys / presets
     "inspect": "inspect",  # lsw inspect RECORDING|DIR: topics / kind, and what lsw would use
     "calibrate": "calibrate",   # lsw calibrate DATASET: fit the colour camera, write color_camera.yaml
+    "warmup": "warmup",  # lsw warmup: compile the Warp kernels ahead of the first run
 }
 
 
