@@ -13,6 +13,7 @@ nav:
   - Guides:
       - Datasets: datasets.md
       - Recordings and live cameras: recordings.md
+      - The depth–colour camera model: camera-model.md
       - Configuration: configuration.md
       - The pipeline: pipeline.md
       - Evaluation protocol: evaluation.md
@@ -20,6 +21,7 @@ nav:
       - Visualisation: visualisation.md
   - Library API: api.md
   - Benchmarks: benchmarks.md
+  - Performance: performance.md
   - Reliability: reliability.md
 markdown_extensions:
   - admonition
