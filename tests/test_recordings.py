@@ -55,8 +55,14 @@ def bags(folder, tmp_path_factory):
     return out
 
 
-def _same_frames(a, b):
-    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth)
+def _same_frames(a, b, color_camera=None, intrinsics=None):
+    """``b`` (read from a bag) is the folder frame ``a``: depth bit for bit; colour bit for bit, or, for
+    separate cameras, the folder colour registered onto the depth camera by the same function."""
+    expect = a.rgb
+    if color_camera is not None:
+        from lsw.io.color_registration import register_color
+        expect = register_color(a.rgb, a.depth, intrinsics, color_camera)[0]
+    assert np.array_equal(expect, b.rgb) and np.array_equal(a.depth, b.depth)
 
 
 @pytest.mark.parametrize("key", list(LOSSLESS))
@@ -66,9 +72,9 @@ def test_lossless_recording_is_the_folder_frame_for_frame(key, bags, folder):
     assert ds.pairing["unpaired_color"] == 0 and ds.pairing["unpaired_depth"] == 0
     streamed = list(ds)                                       # one pass in file order
     for f, s in zip(folder, streamed):
-        _same_frames(f, s)
+        _same_frames(f, s, ds.color_camera, ds.intrinsics)
         assert s.timestamp == pytest.approx(f.timestamp + T0, abs=1e-6)
-    _same_frames(ds[7], folder[7])                            # random access through the bag's index
+    _same_frames(folder[7], ds[7], ds.color_camera, ds.intrinsics)           # random access through the bag's index
     np.testing.assert_allclose(ds.gt_poses, folder.gt_poses, atol=1e-12)
     expect_kind = "realsense" if key == "realsense" else "rosbag"
     assert ds.kind == expect_kind
@@ -82,7 +88,7 @@ def test_lossless_recording_is_the_folder_frame_for_frame(key, bags, folder):
 def test_realsense_depth_units_come_from_the_file(bags, folder):
     ds = open_dataset(bags["realsense"])                      # no input.depth_scale: Depth Units option
     assert ds.depth_scale == pytest.approx(SCALE, rel=1e-6)
-    _same_frames(ds[3], folder[3])
+    _same_frames(folder[3], ds[3], ds.color_camera, ds.intrinsics)
 
 
 def test_jpeg_colour_is_close_and_depth_exact(folder, tmp_path):
@@ -352,7 +358,7 @@ def test_colour_of_another_size_is_put_on_the_depth_grid(folder, tmp_path, caplo
     assert frame.rgb.shape == (K.height, K.width, 3) and np.array_equal(frame.depth, folder[1].depth)
     # the same camera centre and direction: registration samples the colour image where the depth pixel looks
     ok = frame.color_valid
-    assert ok is not None and ok.mean() > 0.8
+    assert ok is not None and ok.mean() > 0.9 * (frame.depth > 0).mean()
     assert np.abs(frame.rgb[ok] - folder[1].rgb[ok]).mean() < 0.02
 
 
