@@ -178,5 +178,6 @@ def test_every_writer_in_lsw_goes_through_atomic():
     allowed = {LSW / "io" / "atomic.py", LSW / "io" / "run_lock.py"}   # run_lock: O_CREAT|O_EXCL by design
     found = [f"{p.relative_to(LSW.parent)}:{i}: {line.strip()}" for p in sorted(LSW.rglob("*.py")) if p not in allowed
              for i, line in enumerate(p.read_text().splitlines(), 1)
-             if _WRITE.search(line) and "/proc/" not in line and not line.lstrip().startswith(("#", '"""', "``"))]
+             if _WRITE.search(line) and "/proc/" not in line and "os.devnull" not in line   # the null device: no file
+                 and not line.lstrip().startswith(("#", '"""', "``"))]
     assert found == [], "non-atomic writes (use lsw.io.atomic):\n" + "\n".join(found)
