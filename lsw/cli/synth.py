@@ -1,4 +1,6 @@
-"""``lsw synth OUT``: write a synthetic RGB-D loop sequence (TUM layout) with exact ground truth."""
+"""``lsw synth OUT``: write a synthetic RGB-D loop sequence (TUM layout) with exact ground truth; with
+``--sensor kinect1 --from-frames DIR`` the sensor-like benchmark (a mesh fused from real frames, rendered
+along their path as a Kinect v1 with a separate colour camera; lsw.eval.sensor_mesh)."""
 from __future__ import annotations
 
 import time
@@ -25,6 +27,22 @@ def add_parser(subparsers):
                         "periodically, e.g. --size small --frames 2000 for a long run)")
     p.add_argument("--device", default=None, help="Warp device for ray casting, e.g. cpu or cuda:0 (default: Warp's)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sequence in OUT")
+    g = p.add_argument_group("sensor-like benchmark (--sensor kinect1)")
+    g.add_argument("--sensor", choices=("kinect1",), default=None,
+                   help="render a mesh fused from real frames (--from-frames) as a Kinect v1: disparity noise and "
+                        "1/8-px quantisation, IR shadows, edge/grazing/range dropouts, a separate colour camera "
+                        "with exposure drift; writes color_camera.yaml (exact) beside the TUM layout")
+    g.add_argument("--from-frames", metavar="DIR", default=None,
+                   help="real RGB-D frames with reference poses (e.g. a 7-Scenes folder): the mesh and the path")
+    g.add_argument("--source-frames", type=int, default=None, metavar="N", help="use only the first N of them")
+    g.add_argument("--voxel", type=float, default=0.012, help="TSDF voxel of the fused mesh [m] (default 0.012)")
+    g.add_argument("--fuse-stride", type=int, default=1, help="fuse every k-th source frame (default 1)")
+    g.add_argument("--color-stride", type=int, default=5, help="texture from every k-th source frame (default 5)")
+    g.add_argument("--subdivide", type=int, default=1, metavar="K",
+                   help="midpoint-subdivide the fused mesh K times before texturing (default 1)")
+    g.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian smoothing of the path [frames] (default 0: the reference poses as they are)")
+    g.add_argument("--jpeg-quality", type=int, default=None, metavar="Q", help="write colour as JPEG of quality Q")
     p.set_defaults(func=run)
     return p
 
@@ -39,6 +57,8 @@ def run(args) -> int:
 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.sensor is not None or args.from_frames is not None:
+        return run_sensor(args)
     if args.frames is not None and args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     cfg = SIZES[args.size]
@@ -65,4 +85,30 @@ def run(args) -> int:
     print(f"wrote {frames} frames {cfg['width']}x{cfg['height']} ({args.size}, seed {args.seed}, "
           f"{'noisy' if args.noise else 'exact'} depth{' with holes' if args.holes else ''}) to {out} in "
           f"{time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def run_sensor(args) -> int:
+    """``lsw synth OUT --sensor kinect1 --from-frames DIR``."""
+    from lsw.eval.sensor_mesh import make_sensor_benchmark
+
+    if args.sensor is None or args.from_frames is None:
+        raise ValueError("--sensor kinect1 and --from-frames DIR go together")
+    for name in ("fuse_stride", "color_stride"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.voxel > 0 or args.smooth < 0 or not 0 <= args.subdivide <= 3:
+        raise ValueError(f"--voxel must be > 0, --smooth >= 0 and --subdivide in 0..3, got {args.voxel}, "
+                         f"{args.smooth} and {args.subdivide}")
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    t0 = time.perf_counter()
+    out, info = make_sensor_benchmark(
+        args.from_frames, args.out, frames=args.frames, voxel_size=args.voxel, fuse_stride=args.fuse_stride,
+        color_stride=args.color_stride, smooth_sigma=args.smooth, seed=args.seed, jpeg_quality=args.jpeg_quality,
+        device=args.device or "cpu", overwrite=args.overwrite, max_source_frames=args.source_frames,
+        subdivide=args.subdivide)
+    print(f"wrote {info['path']['frames']} frames 640x480 (kinect1 sensor model, seed {args.seed}; mesh of "
+          f"{info['vertices']} vertices fused from {info['fused_frames']} frames at {info['voxel_size_m']} m) to "
+          f"{out} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -2,7 +2,8 @@
 
 - Trajectories: ``associate`` (timestamps), ``umeyama_alignment``, ``ate`` (RMSE of positions
   after rigid or Sim(3) alignment, metres), ``ate_tum_files``, ``rpe`` (relative pose error per frame
-  delta), ``pose_alignment`` (rigid alignment of whole poses, for maps).
+  delta), ``pose_alignment`` (rigid alignment of whole poses, for maps), ``trajectory_errors`` (the
+  accuracy benchmark's report: rigid and Sim(3) ATE, windowed drift, per-segment errors and scale).
 - Images: ``psnr`` (dB, images in [0,1]), ``ssim`` (11x11 Gaussian window, sigma 1.5, C1=0.01²,
   C2=0.03², equal to scikit-image's ``structural_similarity(gaussian_weights=True, sigma=1.5,
   use_sample_covariance=False, data_range=1, channel_axis=-1)``), ``ms_ssim`` (pytorch_msssim's
@@ -160,6 +161,45 @@ def rpe(est_c2w, gt_c2w, delta: int = 1) -> dict:
         re[i] = np.degrees(np.linalg.norm(so3_log(E[:3, :3])))
     return {"trans_rmse": float(np.sqrt(np.mean(te ** 2))), "trans_mean": float(te.mean()),
             "rot_rmse": float(np.sqrt(np.mean(re ** 2))), "rot_mean": float(re.mean()), "n": int(n)}
+
+
+def trajectory_errors(est_c2w, gt_c2w, window: int = 30, segment: int = 100) -> dict:
+    """The accuracy report of one trajectory against one reference, associated poses (N,4,4), metres/degrees:
+
+    - ``ate_rigid`` / ``ate_sim3``: :func:`ate` after an SE(3) / Sim(3) alignment of the whole trajectory
+      (rmse, mean, median, max, n; ``scale`` of the Sim(3) fit = reference metres per estimate metre);
+    - ``drift``: :func:`rpe` over ``window``-frame pairs (trans_rmse [m], rot_rmse [deg], ...), plus
+      ``trans_per_m`` = trans_rmse / RMS reference path length over a window (relative drift);
+    - ``segments``: per ``segment``-frame chunk [start, end): ``global_rmse`` (error of the rigidly aligned
+      whole trajectory inside the chunk) and ``local_sim3_rmse`` / ``local_scale`` (the chunk aligned alone).
+    """
+    est = np.asarray(est_c2w, np.float64)
+    gt = np.asarray(gt_c2w, np.float64)
+    if est.shape != gt.shape or est.ndim != 3 or est.shape[1:] != (4, 4) or len(est) < 3:
+        raise ValueError(f"trajectory_errors: need two (N,4,4) arrays of equal shape, N >= 3, got {est.shape} "
+                         f"and {gt.shape}")
+    rigid = ate(est, gt)
+    sim = ate(est, gt, sim3=True)
+    out = {"frames": int(len(est)), "ate_rigid": {k: v for k, v in rigid.items() if k != "T_align"},
+           "ate_sim3": {k: v for k, v in sim.items() if k != "T_align"}}
+    w = min(int(window), len(est) - 1)
+    drift = rpe(est, gt, delta=w)
+    steps = np.linalg.norm(gt[w:, :3, 3] - gt[:-w, :3, 3], axis=1)
+    rms_len = float(np.sqrt(np.mean(steps ** 2)))
+    drift.update({"window": w, "trans_per_m": drift["trans_rmse"] / rms_len if rms_len > 0 else None})
+    out["drift"] = drift
+    T = rigid["T_align"]
+    err = np.linalg.norm(est[:, :3, 3] @ T[:3, :3].T + T[:3, 3] - gt[:, :3, 3], axis=1)
+    segs = []
+    for s in range(0, len(est), int(segment)):
+        e = slice(s, min(len(est), s + int(segment)))
+        seg = {"start": s, "end": e.stop, "global_rmse": float(np.sqrt(np.mean(err[e] ** 2)))}
+        if e.stop - s >= 3:
+            loc = ate(est[e], gt[e], sim3=True)
+            seg.update({"local_sim3_rmse": loc["rmse"], "local_scale": loc["scale"]})
+        segs.append(seg)
+    out["segments"] = segs
+    return out
 
 
 # ---- images --------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ from lsw.geometry import rotmat_to_quat
 from lsw.io.synthetic_scene import (DEPTH_SCALE, FPS, PATTERN_CHECKER, PATTERN_TILES, PATTERN_WOOD, ROOM,
                                     SIZES, SyntheticScene, make_scene)
 
-__all__ = ["generate_sequence", "make_scene", "render_frames", "kinect_noise", "kinect_hole_mask",
+__all__ = ["generate_sequence", "make_scene", "render_frames", "write_tum_lists", "kinect_noise", "kinect_hole_mask",
            "ir_shadow_mask", "SyntheticScene", "SIZES"]
 
 log = logging.getLogger("lsw.io")
@@ -307,7 +307,9 @@ _OWN_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt", "intrinsics.yaml", "mes
 _FRAME_RE = re.compile(r"^\d{6}\.png$")
 
 
-def _prepare_folder(out: Path, overwrite: bool):
+def _prepare_folder(out: Path, overwrite: bool, own_files=_OWN_FILES, frame_re=_FRAME_RE):
+    """Make ``out`` (rgb/, depth/) ready for a new sequence: absent or empty, or with ``overwrite`` only the
+    files a generator writes removed (``own_files`` at the top, frames matching ``frame_re`` in rgb/, depth/)."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
@@ -318,9 +320,9 @@ def _prepare_folder(out: Path, overwrite: bool):
             d = out / sub
             if d.is_dir():
                 for p in d.iterdir():
-                    if _FRAME_RE.match(p.name) and p.is_file():
+                    if frame_re.match(p.name) and p.is_file():
                         p.unlink()
-        for name in _OWN_FILES:
+        for name in own_files:
             if (out / name).is_file():
                 (out / name).unlink()
     (out / "rgb").mkdir(parents=True, exist_ok=True)
@@ -399,16 +401,23 @@ def generate_sequence(out_dir, size: str = "small", seed: int = 0, noise: bool =
 
 
 def _write_lists(out: Path, scene: SyntheticScene):
+    write_tum_lists(out, scene.timestamps, scene.c2w, f"lsw synthetic, size {scene.size}, seed {scene.seed}")
+
+
+def write_tum_lists(out: Path, timestamps, c2w, what: str, rgb_ext: str = "png"):
+    """rgb.txt, depth.txt (rgb/NNNNNN.<rgb_ext>, depth/NNNNNN.png) and groundtruth.txt (camera-to-world
+    ``c2w`` (N,4,4) as TUM lines ``t tx ty tz qx qy qz qw``) for frames at ``timestamps`` (N,) [s]; ``what``
+    goes into the header comments."""
     from lsw.io.atomic import atomic_write_text
 
-    stamps = [f"{t:.6f}" for t in scene.timestamps]
-    for name, sub, what in (("rgb.txt", "rgb", "color"), ("depth.txt", "depth", "depth")):
-        lines = [f"# {what} images (lsw synthetic, size {scene.size}, seed {scene.seed})", "# timestamp filename"]
-        lines += [f"{t} {sub}/{i:06d}.png" for i, t in enumerate(stamps)]
+    stamps = [f"{t:.6f}" for t in timestamps]
+    for name, sub, kind, ext in (("rgb.txt", "rgb", "color", rgb_ext), ("depth.txt", "depth", "depth", "png")):
+        lines = [f"# {kind} images ({what})", "# timestamp filename"]
+        lines += [f"{t} {sub}/{i:06d}.{ext}" for i, t in enumerate(stamps)]
         atomic_write_text(out / name, "\n".join(lines) + "\n")
-    q = rotmat_to_quat(scene.c2w[:, :3, :3])  # (N,4) wxyz
-    lines = ["# ground truth trajectory (camera-to-world, lsw synthetic)", "# timestamp tx ty tz qx qy qz qw"]
-    for t, T, (qw, qx, qy, qz) in zip(stamps, scene.c2w, q):
+    q = rotmat_to_quat(np.asarray(c2w)[:, :3, :3])  # (N,4) wxyz
+    lines = [f"# ground truth trajectory (camera-to-world, {what})", "# timestamp tx ty tz qx qy qz qw"]
+    for t, T, (qw, qx, qy, qz) in zip(stamps, c2w, q):
         vals = [T[0, 3], T[1, 3], T[2, 3], qx, qy, qz, qw]
         lines.append(t + " " + " ".join(f"{v:.9f}" for v in vals))
     atomic_write_text(out / "groundtruth.txt", "\n".join(lines) + "\n")
