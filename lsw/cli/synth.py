@@ -42,6 +42,11 @@ def add_parser(subparsers):
                    help="midpoint-subdivide the fused mesh K times before texturing (default 1)")
     g.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA",
                    help="Gaussian smoothing of the path [frames] (default 0: the reference poses as they are)")
+    g.add_argument("--mesh", default=None, metavar="PLY",
+                   help="render this coloured mesh (e.g. an earlier benchmark's mesh.ply) instead of fusing one; "
+                        "--from-frames still gives the path")
+    g.add_argument("--registered-color", action="store_true",
+                   help="control variant: the colour camera is the depth camera (registered colour)")
     g.add_argument("--jpeg-quality", type=int, default=None, metavar="Q", help="write colour as JPEG of quality Q")
     p.set_defaults(func=run)
     return p
@@ -107,8 +112,10 @@ def run_sensor(args) -> int:
         args.from_frames, args.out, frames=args.frames, voxel_size=args.voxel, fuse_stride=args.fuse_stride,
         color_stride=args.color_stride, smooth_sigma=args.smooth, seed=args.seed, jpeg_quality=args.jpeg_quality,
         device=args.device or "cpu", overwrite=args.overwrite, max_source_frames=args.source_frames,
-        subdivide=args.subdivide)
-    print(f"wrote {info['path']['frames']} frames 640x480 (kinect1 sensor model, seed {args.seed}; mesh of "
-          f"{info['vertices']} vertices fused from {info['fused_frames']} frames at {info['voxel_size_m']} m) to "
-          f"{out} in {time.perf_counter() - t0:.1f} s")
+        subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh)
+    mesh = (f"mesh {args.mesh}" if args.mesh else
+            f"mesh fused from {info['fused_frames']} frames at {info['voxel_size_m']} m")
+    print(f"wrote {info['path']['frames']} frames 640x480 (kinect1 sensor model, seed {args.seed}, "
+          f"{'registered' if args.registered_color else 'separate'} colour camera; {mesh}, {info['vertices']} "
+          f"vertices) to {out} in {time.perf_counter() - t0:.1f} s")
     return 0

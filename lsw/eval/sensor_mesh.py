@@ -170,32 +170,55 @@ def fused_scene_mesh(dataset, color_estimate: ColorCamera, voxel_size: float = 0
     return v, f, colors, info
 
 
+def _read_colored_mesh(path):
+    """(vertices (V,3) float64, faces (F,3) int64, colours (V,3) float32 in [0,1]) of a PLY with vertex colours."""
+    from lsw.io.mesh import read_mesh
+
+    m = read_mesh(path)
+    c = np.asarray(getattr(m.visual, "vertex_colors", None) if hasattr(m, "visual") else None)
+    if c.ndim != 2 or len(c) != len(m.vertices):
+        raise ValueError(f"{path}: mesh has no per-vertex colours")
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), (c[:, :3] / 255.0).astype(np.float32)
+
+
 def make_sensor_benchmark(frames_dir, out_dir, *, frames: int | None = None, voxel_size: float = 0.012,
                           fuse_stride: int = 1, color_stride: int = 5, smooth_sigma: float = 0.0, seed: int = 0,
                           jpeg_quality: int | None = None, model=None, device="cpu", overwrite: bool = False,
-                          progress=None, max_source_frames: int | None = None, subdivide: int = 1):
+                          progress=None, max_source_frames: int | None = None, subdivide: int = 1,
+                          registered_color: bool = False, mesh_file=None):
     """Build the sensor-like exact-truth benchmark from real frames: fuse ``frames_dir`` (any lsw dataset with
     reference poses, e.g. 7-Scenes) into a textured mesh (:func:`fused_scene_mesh`, colour through
     :func:`kinect_color_estimate`), take the frames' reference path (continued back and forth to ``frames``,
     smoothed with ``smooth_sigma`` frames; lsw.io.sensor_bench.extend_path / smooth_path) and render it as the
-    Kinect-v1-like sensor (lsw.io.sensor_bench.write_sensor_sequence). Returns (out Path, info dict)."""
+    Kinect-v1-like sensor (lsw.io.sensor_bench.write_sensor_sequence). ``registered_color``: the colour camera
+    is the depth camera itself (same intrinsics, identity T_color_depth) — the control that isolates what colour
+    misregistration costs. ``mesh_file``: a coloured mesh (e.g. an earlier benchmark's mesh.ply) used instead of
+    fusing, so variants of one benchmark share their scene. Returns (out Path, info dict)."""
     from pathlib import Path
 
     from lsw.io.datasets import open_dataset
-    from lsw.io.sensor_bench import extend_path, smooth_path, write_sensor_sequence
+    from lsw.io.sensor_bench import KINECT_DEPTH_INTRINSICS, extend_path, smooth_path, write_sensor_sequence
 
     out = Path(out_dir)
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out}: folder is not empty (use --overwrite to replace it)")
     ds = open_dataset(frames_dir, max_frames=max_source_frames)
-    estimate = kinect_color_estimate(ds.intrinsics.width, ds.intrinsics.height)
-    v, f, c, info = fused_scene_mesh(ds, estimate, voxel_size=voxel_size, fuse_stride=fuse_stride,
-                                     color_stride=color_stride, subdivide=subdivide, device=device)
+    if mesh_file is not None:
+        v, f, c = _read_colored_mesh(mesh_file)
+        info = {"mesh_file": str(Path(mesh_file).resolve()), "vertices": int(len(v)), "faces": int(len(f)),
+                "fused_frames": 0, "voxel_size_m": None}
+    else:
+        estimate = kinect_color_estimate(ds.intrinsics.width, ds.intrinsics.height)
+        v, f, c, info = fused_scene_mesh(ds, estimate, voxel_size=voxel_size, fuse_stride=fuse_stride,
+                                         color_stride=color_stride, subdivide=subdivide, device=device)
     path = smooth_path(extend_path(reference_path(ds), frames or len(ds)), smooth_sigma)
     info.update({"source_frames": str(Path(frames_dir).resolve()), "source_kind": ds.kind,
                  "path": {"frames": int(len(path)), "from": "the source frames' reference poses",
                           "continued": "back and forth" if len(path) > len(ds) else None,
                           "smooth_sigma_frames": float(smooth_sigma)}})
-    write_sensor_sequence(out, v, f, c, path, seed=seed, model=model, device=device, overwrite=overwrite,
+    cam = ColorCamera(KINECT_DEPTH_INTRINSICS, np.eye(4), "registered: the depth camera") if registered_color else None
+    info["registered_color"] = bool(registered_color)
+    write_sensor_sequence(out, v, f, c, path, color_camera=cam, seed=seed, model=model, device=device,
+                          overwrite=overwrite,
                           progress=progress, jpeg_quality=jpeg_quality, provenance=info)
     return out, info
