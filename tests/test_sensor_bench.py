@@ -166,11 +166,26 @@ def test_builder_from_real_frames(tmp_path):
 
     out = tmp_path / "k1"
     assert main(["synth", str(out), "--sensor", "kinect1", "--from-frames", str(SHARED_7SCENES), "--source-frames",
-                 "4", "--voxel", "0.05", "--color-stride", "2", "--frames", "6", "--device", "cpu"]) == 0
+                 "3", "--voxel", "0.05", "--color-stride", "2", "--frames", "4", "--device", "cpu"]) == 0
     ds = open_dataset(out)
-    assert len(ds) == 6 and ds.kind == "tum"
-    src = open_dataset(SHARED_7SCENES, max_frames=4)
-    np.testing.assert_allclose(ds[5].c2w_gt[:3, 3], src[1].c2w_gt[:3, 3], atol=1e-4)   # 0 1 2 3 2 1
+    assert len(ds) == 4 and ds.kind == "tum"
+    src = open_dataset(SHARED_7SCENES, max_frames=3)
+    np.testing.assert_allclose(ds[3].c2w_gt[:3, 3], src[1].c2w_gt[:3, 3], atol=1e-4)   # path 0 1 2 1
     d = ds[0].depth
     assert 0.5 < (d > 0).mean() < 0.97 and d[d > 0].min() >= 0.8 and d.max() <= 4.0
     assert read_color_camera(out / "color_camera.yaml").intrinsics.fx == 525.0
+    ctrl = tmp_path / "k1reg"                 # the control variant on the same scene and path
+    assert main(["synth", str(ctrl), "--sensor", "kinect1", "--from-frames", str(SHARED_7SCENES), "--source-frames",
+                 "3", "--mesh", str(out / "mesh.ply"), "--registered-color", "--frames", "4", "--device", "cpu"]) == 0
+    cam = read_color_camera(ctrl / "color_camera.yaml")
+    assert cam.intrinsics == ds.intrinsics and np.array_equal(cam.T_color_depth, np.eye(4))
+    assert (ctrl / "depth" / "000003.png").read_bytes() == (out / "depth" / "000003.png").read_bytes()
+
+
+def test_smooth_path_keeps_a_straight_constant_path():
+    c2w = np.stack([make_pose(np.eye(3), [0.1 * i, 0.0, 0.0]) for i in range(20)])
+    from lsw.io.sensor_bench import smooth_path
+
+    s = smooth_path(c2w, 2.0)
+    np.testing.assert_allclose(s[8:12], c2w[8:12], atol=1e-9)   # beyond the filter's reach of the ends
+    np.testing.assert_array_equal(smooth_path(c2w, 0.0), c2w)

@@ -211,6 +211,7 @@ def make_sensor_benchmark(frames_dir, out_dir, *, frames: int | None = None, vox
         estimate = kinect_color_estimate(ds.intrinsics.width, ds.intrinsics.height)
         v, f, c, info = fused_scene_mesh(ds, estimate, voxel_size=voxel_size, fuse_stride=fuse_stride,
                                          color_stride=color_stride, subdivide=subdivide, device=device)
+        c = (np.round(np.clip(c, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)   # render what mesh.ply holds
     path = smooth_path(extend_path(reference_path(ds), frames or len(ds)), smooth_sigma)
     info.update({"source_frames": str(Path(frames_dir).resolve()), "source_kind": ds.kind,
                  "path": {"frames": int(len(path)), "from": "the source frames' reference poses",
