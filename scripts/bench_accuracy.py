@@ -63,7 +63,7 @@ def run_lsw(ds, preset: str, device: str, overrides) -> dict:
     cfg = load_config(preset, overrides=list(overrides))
     slam, m = run_slam(ds, cfg, device=device, progress=False, out=None)
     ts, c2w = slam.trajectory()
-    return {"timestamps": ts, "c2w": c2w, "seconds": float(m["wall_s"]), "preset": preset,
+    return {"timestamps": ts, "c2w": c2w, "seconds": float(m["wall_s"]), "preset": preset, "overrides": list(overrides),
             "keyframes": int(m["keyframes"]), "tracking_failures": len(m["tracking_failures"]),
             "keyframe_depth_l1_m": m["keyframe_render"]["depth_l1"], "keyframe_psnr": m["keyframe_render"]["psnr"]}
 
@@ -235,7 +235,8 @@ def table_rows(doc: dict) -> list:
                     rows.append([dname, m, ref, a["error"]])
                     continue
                 segs = " ".join(_cm(s["global_rmse"]) for s in a["segments"])
-                rows.append([dname, m, ref, _cm(a["ate_rigid"]["rmse"]), _cm(a["ate_sim3"]["rmse"]),
+                label = m + "".join(f" {o}" for o in r.get("overrides", []))
+                rows.append([dname, label, ref, _cm(a["ate_rigid"]["rmse"]), _cm(a["ate_sim3"]["rmse"]),
                              f"{a['ate_sim3']['scale']:.4f}", _cm(a["drift"]["trans_rmse"]),
                              f"{a['drift']['rot_rmse']:.2f}", segs, _cm(r.get("keyframe_depth_l1_m")),
                              f"{r['fps']:.2f}" if r.get("fps") else "-"])
@@ -267,8 +268,10 @@ def parse_datasets(specs) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--datasets", action="append", required=True, metavar="NAME=PATH",
+    p.add_argument("--datasets", action="append", default=[], metavar="NAME=PATH",
                    help="dataset folders (repeatable or comma separated)")
+    p.add_argument("--table", nargs="+", default=None, metavar="JSON",
+                   help="only print the table of earlier results (no runs)")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma separated subset of {', '.join(METHODS)}")
     p.add_argument("--device", default="cpu", help="Warp device for lsw (cpu, cuda:0); CUDA:0 for Open3D if cuda")
     p.add_argument("--max-frames", type=int, default=None, help="use the first N frames of each dataset")
@@ -287,6 +290,12 @@ def main(argv=None) -> int:
     from lsw.eval.report import jsonable
 
     args = build_parser().parse_args(argv)
+    if args.table:
+        for path in args.table:
+            print_table(json.loads(Path(path).read_text()))
+        return 0
+    if not args.datasets:
+        raise SystemExit("bench_accuracy: give --datasets NAME=PATH (or --table JSON)")
     wp.config.quiet = True
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]

@@ -77,6 +77,7 @@ def test_bench_on_tiny(bench, tiny, tmp_path, capsys):
     o3d = d["methods"]["open3d"]
     assert "skipped" in o3d or math.isfinite(o3d["accuracy"]["gt"]["ate_sim3"]["rmse"])
     assert "| tiny | lsw-fast | gt |" in capsys.readouterr().out
+    assert bench.main(["--table", str(out)]) == 0 and "| tiny | opencv | gt |" in capsys.readouterr().out
 
 
 def test_missing_peer_is_skipped_with_one_line(bench, tiny, tmp_path, monkeypatch, capsys):
