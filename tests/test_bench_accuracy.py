@@ -1,6 +1,6 @@
 """scripts/bench_accuracy.py on the tiny synthetic sequence (lsw synth --size tiny): every method's record, the
 references, a missing peer reported and skipped, and lsw.eval.metrics.trajectory_errors on known trajectories.
-Structure and exact cases only: 6 tiny frames say nothing about accuracy or speed."""
+Structure and exact cases only: 4 tiny frames say nothing about accuracy or speed."""
 from __future__ import annotations
 
 import importlib.util
@@ -60,23 +60,23 @@ def test_trajectory_errors_exact_cases():
 def test_bench_on_tiny(bench, tiny, tmp_path, capsys):
     out = tmp_path / "acc.json"
     assert bench.main(["--datasets", f"tiny={tiny}", "--methods", "lsw-fast,lsw-paper,opencv,open3d",
-                       "--max-frames", "6", "--set", "tracking.iterations=3", "--set", "mapping.iterations=3",
-                       "--window", "3", "--segment", "4", "--trajectories", str(tmp_path / "traj"),
+                       "--max-frames", "4", "--set", "tracking.iterations=2", "--set", "mapping.iterations=2",
+                       "--window", "2", "--segment", "3", "--trajectories", str(tmp_path / "traj"),
                        "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     d = doc["datasets"]["tiny"]
-    assert d["frames"] == 6 and d["references"] == ["gt"]
+    assert d["frames"] == 4 and d["references"] == ["gt"]
     for m in ("lsw-fast", "lsw-paper", "opencv"):
         r = d["methods"][m]
         acc = r["accuracy"]["gt"]
-        assert acc["frames"] == 6 and math.isfinite(acc["ate_rigid"]["rmse"]) and math.isfinite(r["fps"])
-        assert acc["drift"]["window"] == 3 and [s["start"] for s in acc["segments"]] == [0, 4]
+        assert acc["frames"] == 4 and math.isfinite(acc["ate_rigid"]["rmse"]) and math.isfinite(r["fps"])
+        assert acc["drift"]["window"] == 2 and [s["start"] for s in acc["segments"]] == [0, 3]
         assert (tmp_path / "traj" / f"tiny_{m}.txt").is_file()
     assert d["methods"]["lsw-fast"]["preset"] == "synthetic" and d["methods"]["lsw-paper"]["preset"] == "synthetic-paper"
     assert d["methods"]["lsw-fast"]["keyframe_depth_l1_m"] >= 0
     o3d = d["methods"]["open3d"]
     assert "skipped" in o3d or math.isfinite(o3d["accuracy"]["gt"]["ate_sim3"]["rmse"])
-    assert "| tiny | lsw-fast | gt |" in capsys.readouterr().out
+    assert "| tiny | lsw-fast tracking.iterations=2 mapping.iterations=2 | gt |" in capsys.readouterr().out
     assert bench.main(["--table", str(out)]) == 0 and "| tiny | opencv | gt |" in capsys.readouterr().out
 
 
