@@ -23,10 +23,10 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def folder_stats(path: str, every: int) -> dict:
+def folder_stats(path: str, every: int, max_frames=None) -> dict:
     from lsw.io.datasets import open_dataset
 
-    ds = open_dataset(path)
+    ds = open_dataset(path, max_frames=max_frames)
     valid, ks, zs = [], [], []
     for k in range(0, len(ds), every):
         z = ds[k].depth.astype(np.float64)
@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--folders", nargs="+", required=True, metavar="NAME=PATH")
     p.add_argument("--every", type=int, default=10, help="use every k-th frame (default 10)")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each folder")
     p.add_argument("--out", default="bench_results/sensor_bench_stats.json")
     args = p.parse_args(argv)
     doc = {"what": "depth statistics, real vs sensor-like", "command": ["python", "scripts/sensor_bench_stats.py",
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
            "folders": {}}
     for spec in args.folders:
         name, path = spec.split("=", 1)
-        doc["folders"][name] = folder_stats(path, args.every)
+        doc["folders"][name] = folder_stats(path, args.every, args.max_frames)
         print(name, json.dumps(doc["folders"][name]))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1))

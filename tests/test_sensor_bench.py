@@ -189,3 +189,17 @@ def test_smooth_path_keeps_a_straight_constant_path():
     s = smooth_path(c2w, 2.0)
     np.testing.assert_allclose(s[8:12], c2w[8:12], atol=1e-9)   # beyond the filter's reach of the ends
     np.testing.assert_array_equal(smooth_path(c2w, 0.0), c2w)
+
+
+def test_cli_model_settings_are_checked(tmp_path, capsys):
+    from lsw.cli import main
+    from lsw.cli.synth import sensor_model
+
+    assert sensor_model(["gain_steps=0", "grazing_cos=[0.4, 0.2]", "blobs=false"]) == KinectV1Model(
+        gain_steps=0, grazing_cos=(0.4, 0.2), blobs=False)
+    for bad in ("nope=1", "gain_steps=abc", "blobs=1", "gain_drift_sigma=-1"):
+        with pytest.raises(ValueError):
+            sensor_model([bad])
+    rc = main(["synth", str(tmp_path / "x"), "--sensor", "kinect1", "--from-frames", str(tmp_path),
+               "--model-set", "nope=1"])
+    assert rc != 0 and "nope" in capsys.readouterr().err and not (tmp_path / "x").exists()

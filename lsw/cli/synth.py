@@ -47,6 +47,8 @@ def add_parser(subparsers):
                         "--from-frames still gives the path")
     g.add_argument("--registered-color", action="store_true",
                    help="control variant: the colour camera is the depth camera (registered colour)")
+    g.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a lsw.io.kinect_v1.KinectV1Model parameter, e.g. gain_steps=0 (repeatable)")
     g.add_argument("--jpeg-quality", type=int, default=None, metavar="Q", help="write colour as JPEG of quality Q")
     p.set_defaults(func=run)
     return p
@@ -107,15 +109,44 @@ def run_sensor(args) -> int:
                          f"{args.smooth} and {args.subdivide}")
     if args.frames is not None and args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    model = sensor_model(args.model_set)
     t0 = time.perf_counter()
     out, info = make_sensor_benchmark(
         args.from_frames, args.out, frames=args.frames, voxel_size=args.voxel, fuse_stride=args.fuse_stride,
         color_stride=args.color_stride, smooth_sigma=args.smooth, seed=args.seed, jpeg_quality=args.jpeg_quality,
         device=args.device or "cpu", overwrite=args.overwrite, max_source_frames=args.source_frames,
-        subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh)
+        subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh, model=model)
     mesh = (f"mesh {args.mesh}" if args.mesh else
             f"mesh fused from {info['fused_frames']} frames at {info['voxel_size_m']} m")
     print(f"wrote {info['path']['frames']} frames 640x480 (kinect1 sensor model, seed {args.seed}, "
           f"{'registered' if args.registered_color else 'separate'} colour camera; {mesh}, {info['vertices']} "
           f"vertices) to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def sensor_model(settings):
+    """KinectV1Model with ``KEY=VALUE`` settings (values parsed as YAML scalars/lists); ValueError naming a bad key."""
+    import dataclasses
+
+    import yaml
+
+    from lsw.io.kinect_v1 import KinectV1Model
+
+    fields = {f.name: f.default for f in dataclasses.fields(KinectV1Model)}
+    values = {}
+    for item in settings:
+        key, sep, raw = item.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--model-set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(fields))}")
+        val = yaml.safe_load(raw)
+        val = tuple(val) if isinstance(val, list) else val
+        want = fields[key]
+        numeric = isinstance(val, (int, float)) and not isinstance(val, bool)
+        ok = (isinstance(val, bool) if isinstance(want, bool) else
+              (isinstance(val, int) and numeric) if isinstance(want, int) else
+              numeric if isinstance(want, float) else
+              isinstance(val, tuple) and len(val) == len(want) and all(isinstance(v, (int, float)) for v in val))
+        if not ok:
+            raise ValueError(f"--model-set {item!r}: {key} expects a value like {want!r}")
+        values[key] = val
+    return KinectV1Model(**values)
