@@ -98,6 +98,7 @@ def run(args) -> int:
 def run_sensor(args) -> int:
     """``lsw synth OUT --sensor kinect1 --from-frames DIR``."""
     from lsw.eval.sensor_mesh import make_sensor_benchmark
+    from lsw.io.sensor_bench import KINECT_DEPTH_INTRINSICS
 
     if args.sensor is None or args.from_frames is None:
         raise ValueError("--sensor kinect1 and --from-frames DIR go together")
@@ -118,7 +119,7 @@ def run_sensor(args) -> int:
         subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh, model=model)
     mesh = (f"mesh {args.mesh}" if args.mesh else
             f"mesh fused from {info['fused_frames']} frames at {info['voxel_size_m']} m")
-    print(f"wrote {info['path']['frames']} frames 640x480 (kinect1 sensor model, seed {args.seed}, "
+    print(f"wrote {info['path']['frames']} frames {KINECT_DEPTH_INTRINSICS.width}x{KINECT_DEPTH_INTRINSICS.height} (kinect1 sensor model, seed {args.seed}, "
           f"{'registered' if args.registered_color else 'separate'} colour camera; {mesh}, {info['vertices']} "
           f"vertices) to {out} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -191,8 +191,8 @@ def apply_color_pipeline(rgb: np.ndarray, gain, model: KinectV1Model, rng: np.ra
 def default_color_camera(width: int = 640, height: int = 480) -> ColorCamera:
     """The benchmark's colour camera (exact truth by construction): fx 525.0, fy 524.0, principal point
     (318.3, 243.7) at 640x480 (scaled for other sizes), centre 2.5 cm along the depth camera's +x (and 1 mm
-    down, 2 mm back), rotated by (0.30°, −0.20°, 0.15°) about x, y, z — Kinect-v1-like (the colour camera sits
-    between the IR camera and the projector), deliberately not the estimate the mesh was textured with."""
+    down, 2 mm back), rotated by the rotation vector (0.30°, −0.20°, 0.15°) — Kinect-v1-like (the colour camera
+    sits between the IR camera and the projector), deliberately not the estimate the mesh was textured with."""
     from lsw.geometry import make_pose, so3_exp
 
     s = width / 640.0
