@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lsw.geometry import invert_pose, make_pose
-from lsw.io.color_camera import read_color_camera
+from lsw.io.color_camera import read_color_camera, write_color_camera
 from lsw.io.kinect_v1 import (KinectV1Model, default_color_camera, depth_dropout_mask, depth_step, disparity_depth,
                               exposure_gains)
 from lsw.io.mesh_raycast import MeshScene, raycast, raycast_reference
@@ -180,6 +180,13 @@ def test_builder_from_real_frames(tmp_path):
     cam = read_color_camera(ctrl / "color_camera.yaml")
     assert cam.intrinsics == ds.intrinsics and np.array_equal(cam.T_color_depth, np.eye(4))
     assert (ctrl / "depth" / "000003.png").read_bytes() == (out / "depth" / "000003.png").read_bytes()
+    own = default_color_camera()
+    write_color_camera(tmp_path / "cam.yaml", type(own)(Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480),
+                                                        own.T_color_depth, "test"))
+    assert main(["synth", str(tmp_path / "k1cam"), "--sensor", "kinect1", "--from-frames", str(SHARED_7SCENES),
+                 "--source-frames", "3", "--mesh", str(out / "mesh.ply"), "--color-camera", str(tmp_path / "cam.yaml"),
+                 "--frames", "1", "--device", "cpu"]) == 0
+    assert read_color_camera(tmp_path / "k1cam" / "color_camera.yaml").intrinsics.fx == 600.0
 
 
 def test_smooth_path_keeps_a_straight_constant_path():
@@ -203,3 +210,7 @@ def test_cli_model_settings_are_checked(tmp_path, capsys):
     rc = main(["synth", str(tmp_path / "x"), "--sensor", "kinect1", "--from-frames", str(tmp_path),
                "--model-set", "nope=1"])
     assert rc != 0 and "nope" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    write_color_camera(tmp_path / "cam.yaml", default_color_camera())
+    rc = main(["synth", str(tmp_path / "y"), "--sensor", "kinect1", "--from-frames", str(tmp_path),
+               "--registered-color", "--color-camera", str(tmp_path / "cam.yaml")])
+    assert rc != 0 and "exclude" in capsys.readouterr().err and not (tmp_path / "y").exists()

@@ -47,6 +47,8 @@ def add_parser(subparsers):
                         "--from-frames still gives the path")
     g.add_argument("--registered-color", action="store_true",
                    help="control variant: the colour camera is the depth camera (registered colour)")
+    g.add_argument("--color-camera", default=None, metavar="YAML",
+                   help="the colour camera's truth from a color_camera.yaml (default: the Kinect-v1-like one)")
     g.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
                    help="a lsw.io.kinect_v1.KinectV1Model parameter, e.g. gain_steps=0 (repeatable)")
     g.add_argument("--jpeg-quality", type=int, default=None, metavar="Q", help="write colour as JPEG of quality Q")
@@ -111,12 +113,18 @@ def run_sensor(args) -> int:
     if args.frames is not None and args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     model = sensor_model(args.model_set)
+    cam = None
+    if args.color_camera is not None:
+        from lsw.io.color_camera import read_color_camera
+
+        cam = read_color_camera(args.color_camera)
     t0 = time.perf_counter()
     out, info = make_sensor_benchmark(
         args.from_frames, args.out, frames=args.frames, voxel_size=args.voxel, fuse_stride=args.fuse_stride,
         color_stride=args.color_stride, smooth_sigma=args.smooth, seed=args.seed, jpeg_quality=args.jpeg_quality,
         device=args.device or "cpu", overwrite=args.overwrite, max_source_frames=args.source_frames,
-        subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh, model=model)
+        subdivide=args.subdivide, registered_color=args.registered_color, mesh_file=args.mesh, model=model,
+        color_camera=cam)
     mesh = (f"mesh {args.mesh}" if args.mesh else
             f"mesh fused from {info['fused_frames']} frames at {info['voxel_size_m']} m")
     print(f"wrote {info['path']['frames']} frames {KINECT_DEPTH_INTRINSICS.width}x{KINECT_DEPTH_INTRINSICS.height} (kinect1 sensor model, seed {args.seed}, "

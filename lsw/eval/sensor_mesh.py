@@ -185,7 +185,7 @@ def make_sensor_benchmark(frames_dir, out_dir, *, frames: int | None = None, vox
                           fuse_stride: int = 1, color_stride: int = 5, smooth_sigma: float = 0.0, seed: int = 0,
                           jpeg_quality: int | None = None, model=None, device="cpu", overwrite: bool = False,
                           progress=None, max_source_frames: int | None = None, subdivide: int = 1,
-                          registered_color: bool = False, mesh_file=None):
+                          registered_color: bool = False, mesh_file=None, color_camera: ColorCamera | None = None):
     """Build the sensor-like exact-truth benchmark from real frames: fuse ``frames_dir`` (any lsw dataset with
     reference poses, e.g. 7-Scenes) into a textured mesh (:func:`fused_scene_mesh`, colour through
     :func:`kinect_color_estimate`), take the frames' reference path (continued back and forth to ``frames``,
@@ -193,12 +193,15 @@ def make_sensor_benchmark(frames_dir, out_dir, *, frames: int | None = None, vox
     Kinect-v1-like sensor (lsw.io.sensor_bench.write_sensor_sequence). ``registered_color``: the colour camera
     is the depth camera itself (same intrinsics, identity T_color_depth) — the control that isolates what colour
     misregistration costs. ``mesh_file``: a coloured mesh (e.g. an earlier benchmark's mesh.ply) used instead of
-    fusing, so variants of one benchmark share their scene. Returns (out Path, info dict)."""
+    fusing, so variants of one benchmark share their scene. ``color_camera``: the colour camera's truth other than
+    lsw.io.kinect_v1.default_color_camera. Returns (out Path, info dict)."""
     from pathlib import Path
 
     from lsw.io.datasets import open_dataset
     from lsw.io.sensor_bench import KINECT_DEPTH_INTRINSICS, extend_path, smooth_path, write_sensor_sequence
 
+    if registered_color and color_camera is not None:
+        raise ValueError("registered_color and color_camera exclude each other")
     out = Path(out_dir)
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out}: folder is not empty (use --overwrite to replace it)")
@@ -217,7 +220,8 @@ def make_sensor_benchmark(frames_dir, out_dir, *, frames: int | None = None, vox
                  "path": {"frames": int(len(path)), "from": "the source frames' reference poses",
                           "continued": "back and forth" if len(path) > len(ds) else None,
                           "smooth_sigma_frames": float(smooth_sigma)}})
-    cam = ColorCamera(KINECT_DEPTH_INTRINSICS, np.eye(4), "registered: the depth camera") if registered_color else None
+    cam = ColorCamera(KINECT_DEPTH_INTRINSICS, np.eye(4), "registered: the depth camera") if registered_color \
+        else color_camera
     info["registered_color"] = bool(registered_color)
     write_sensor_sequence(out, v, f, c, path, color_camera=cam, seed=seed, model=model, device=device,
                           overwrite=overwrite,
