@@ -10,8 +10,9 @@ Depth (structured light: an IR projector ``baseline_m`` along the IR camera's +x
   ``sigma_d = sqrt((c·f·b)² − q²/12)`` px with q the disparity step; it is spatially correlated over
   ``noise_correlation_px`` (Gaussian filter of white noise, renormalised to unit variance), as block matching is;
 * disparity quantisation: the sensor reports disparity in steps of ``disparity_step_px`` = 1/8 px
-  (Khoshelham & Elberink 2012; Smisek et al. 2011), so depth comes in steps ``z²·q/(f·b)`` (1/8 px, f = 585 px,
-  b = 7.5 cm: z²/351 m, 11.4 mm at 2 m);
+  (the ROS kinect_calibration technical notes, Konolige & Mihelich 2011; the real 7-Scenes depth shows steps
+  z²/346, scripts/sensor_bench_stats.py), so depth comes in steps ``z²·q/(f·b)`` (1/8 px, f = 585 px, b = 7.5 cm:
+  z²/351 m, 11.4 mm at 2 m);
 * missing depth: outside [min_depth_m, max_depth_m] (Kinect for Windows default range 0.8–4 m); at grazing
   incidence (drop probability rising from 0 at cos = ``grazing_cos[0]`` to 1 at ``grazing_cos[1]``; Nguyen,
   Izadi & Lovell 2012 report the axial noise blowing up beyond ~70°); in a band of ``edge_band_px`` around depth
