@@ -14,6 +14,7 @@ nav:
       - Datasets: datasets.md
       - Recordings and live cameras: recordings.md
       - The depth–colour camera model: camera-model.md
+      - Accuracy on real sensors: accuracy.md
       - Configuration: configuration.md
       - The pipeline: pipeline.md
       - Evaluation protocol: evaluation.md
