@@ -187,12 +187,17 @@ def evaluate(run: dict, refs: dict, window: int, segment: int) -> dict:
 
 
 def bench_dataset(name: str, path: str, methods, args) -> dict:
+    from lsw.config import load_config
+    from lsw.io.color_camera import color_camera_choice
     from lsw.io.datasets import open_dataset
 
-    ds = open_dataset(path, max_frames=args.max_frames)
+    # the frames every method gets: opened with the colour camera that the input.* of --set name (as lsw run does)
+    camera = color_camera_choice(load_config("base", overrides=[o for o in args.set if o.startswith("input.")]).input)
+    ds = open_dataset(path, max_frames=args.max_frames, color_camera=camera)
     refs = references(ds)
     entry = {"path": str(Path(path).resolve()), "kind": ds.kind, "frames": len(ds),
-             "resolution": [ds.intrinsics.width, ds.intrinsics.height], "references": sorted(refs), "methods": {}}
+             "resolution": [ds.intrinsics.width, ds.intrinsics.height], "references": sorted(refs),
+             "color_camera": ds.color_camera.source if ds.color_camera is not None else "registered", "methods": {}}
     for m in methods:
         _log(f"{name}: {m} on {len(ds)} frames ...")
         try:
