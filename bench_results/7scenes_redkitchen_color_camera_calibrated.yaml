@@ -10,5 +10,5 @@ T_color_depth:
 - [0.0, 1.0, 0.0, 0.0060834900036197135]
 - [0.0, 0.0, 1.0, 0.0]
 - [0.0, 0.0, 0.0, 1.0]
-source: lsw calibrate /work/shared/data/7scenes-redkitchen-0-499 (20 frames, edge
+source: lsw calibrate ../shared/data/7scenes-redkitchen-0-499 (20 frames, edge
   score 0.4547 -> 0.6594)
