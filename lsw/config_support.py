@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from lsw.io.text_file import checked_file_size, read_text_file  # noqa: F401 (checked_file_size: re-exported)
+from lsw.io.text_file import read_text_file
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
