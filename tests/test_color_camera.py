@@ -133,6 +133,10 @@ def test_folder_file_and_config_overrides(tiny, tmp_path):
         threaded = list(ds.iter_prefetch(workers=2, ahead=4))        # two loader threads, own buffers each
         assert all(np.array_equal(a.rgb, ds[a.index].rgb) and np.array_equal(a.color_valid, ds[a.index].color_valid)
                    for a in threaded) and len(threaded) == len(ds)
+        here = list(ds.iter_prefetch(workers=2, ahead=4, device="cpu"))   # registered in this thread, threads decode
+        assert [a.index for a in here] == [a.index for a in threaded]
+        assert all(np.array_equal(a.rgb, b.rgb) and np.array_equal(a.color_valid, b.color_valid)
+                   for a, b in zip(here, threaded))
         cfg = load_config("base", overrides=["input.color_fx=47", "input.color_translation=[-0.03, 0, 0]"])
         over = open_dataset(tiny, color_camera=color_camera_choice(cfg.input))
         assert over.color_camera.intrinsics.fx == 47.0 and over.color_camera.intrinsics.fy == 50.0

@@ -81,6 +81,10 @@ def test_lossless_recording_is_the_folder_frame_for_frame(key, bags, folder):
     if key in ("realsense", "ros1-unregistered-tf"):          # separate cameras: the parsed ColorCamera
         assert ds.color_camera is not None
         np.testing.assert_allclose(ds.color_camera.T_color_depth[:3, 3], [-0.015, 0, 0], atol=1e-9)
+        here = list(ds.iter_prefetch(device="cpu"))           # registered in the iterating thread (as on CUDA)
+        assert len(here) == len(streamed)
+        for f, s in zip(streamed, here):
+            assert np.array_equal(f.rgb, s.rgb) and np.array_equal(f.color_valid, s.color_valid)
     else:
         assert ds.color_camera is None
 

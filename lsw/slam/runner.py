@@ -22,19 +22,24 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import warp as wp
+
 from lsw.io.host_memory import TRIM_EVERY, release_free_heap
 from lsw.slam.records import unstack_poses
 
 log = logging.getLogger(__name__)
 
 
-def frames_from(dataset, start: int = 0):
+def frames_from(dataset, start: int = 0, device=None):
     """Iterate the frames of ``dataset`` whose position is >= ``start`` (positions 0..len-1), with the
     dataset's own skipping and logging of bad frames; positions before ``start`` are not decoded. From
-    the start, a dataset's ``iter_prefetch`` (decoding the next frames in background threads) is used."""
+    the start, a dataset's ``iter_prefetch`` (decoding the next frames in background threads) is used;
+    with a CUDA ``device`` (the SLAM's) the colour of an unregistered sensor is registered on it, in this
+    thread (on the CPU the loader threads register it)."""
     if start <= 0:
         prefetch = getattr(dataset, "iter_prefetch", None)
-        yield from (prefetch() if prefetch is not None else dataset)
+        on_gpu = device is not None and wp.get_device(device).is_cuda
+        yield from (prefetch(device=device if on_gpu else None) if prefetch is not None else dataset)
         return
     iterate = getattr(dataset, "_iterate", None)
     if iterate is None:  # a plain iterable of Frames
@@ -113,7 +118,7 @@ def run_sequence(slam, dataset, *, start: int = 0, gts: list | None = None, wall
     run = SequenceRun(gts=[] if gts is None else gts, wall_s=float(wall_s))
     t0 = time.perf_counter()
     with InterruptGuard() as interrupt:
-        for frame in frames_from(dataset, start):
+        for frame in frames_from(dataset, start, device=slam.device):
             result = slam.step(frame)
             run.gts.append(frame.c2w_gt)
             if result.new_submap or len(run.gts) % TRIM_EVERY == 0:

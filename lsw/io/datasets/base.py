@@ -130,8 +130,12 @@ class RGBDDataset:
 
     def _load_checked(self, i: int, rec) -> Frame:
         """``_load`` with the readers' errors as BadFrameError naming the frame."""
+        return self._checked(i, self._load, i, rec)
+
+    def _checked(self, i: int, fn, *args):
+        """``fn(*args)`` with the readers' errors as BadFrameError naming frame ``i``."""
         try:
-            return self._load(i, rec)
+            return fn(*args)
         except BadFrameError:
             raise
         except Exception as e:  # ValueError/OSError from the readers, cv2.error from resize/remap
@@ -142,24 +146,35 @@ class RGBDDataset:
     def __iter__(self):
         return self._iterate(self.__getitem__)
 
-    def iter_prefetch(self, workers: int = 2, ahead: int = 4):
+    def iter_prefetch(self, workers: int = 2, ahead: int = 4, device=None):
         """Like ``iter(ds)`` (same frames, same skips and errors) but decodes up to ``ahead``
-        frames in ``workers`` background threads (OpenCV decoding releases the GIL)."""
+        frames in ``workers`` background threads (OpenCV decoding releases the GIL).
+
+        ``device``: None registers the colour of a dataset with a colour camera in the loader threads (on
+        the CPU); a Warp device registers it on that device in the iterating thread, the threads only
+        decoding (for a CUDA device: the kernels take ~1 ms there, ~30 ms on the CPU's one thread a launch)."""
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor
 
         workers = _check_count("workers", workers, 1)
         ahead = _check_count("ahead", ahead, 1)
+        on_device = self.color_camera is not None and device is not None
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lsw-load") as pool:
             pending = deque()
             nxt = 0
 
+            def submit(i):
+                if on_device:
+                    return pool.submit(self._checked, i, self._decode, i, self._records[i])
+                return pool.submit(self.__getitem__, i)
+
             def get(i):
                 nonlocal nxt
                 while nxt < len(self) and len(pending) < ahead:
-                    pending.append(pool.submit(self.__getitem__, nxt))
+                    pending.append(submit(nxt))
                     nxt += 1
-                return pending.popleft().result()
+                done = pending.popleft().result()
+                return self._checked(i, self._finish, done, device) if on_device else done
 
             try:
                 yield from self._iterate(get)
@@ -233,8 +248,8 @@ class RGBDDataset:
         "undistorts its images"), or None."""
         return None
 
-    def _registered_images(self, i: int, rec: FrameRecord):
-        """(rgb, depth, color_valid) of a frame at the depth size, before cropping."""
+    def _decode(self, i: int, rec: FrameRecord) -> "DecodedFrame":
+        """Read and check the images of a frame (colour at the colour camera's size when there is one)."""
         rgb = self._read_rgb(rec)
         depth = self._read_depth(rec)
         k = self.source_intrinsics
@@ -248,7 +263,7 @@ class RGBDDataset:
                 raise BadFrameError(
                     f"{self.kind} frame {i}: {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
                     f"the intrinsics expect {k.width}x{k.height}")
-            return rgb, depth, None
+            return DecodedFrame(i, rec, rgb, depth)
         kc = self.color_camera.intrinsics
         if rgb.shape[:2] != (kc.height, kc.width):
             raise BadFrameError(f"{self.kind} frame {i}: colour {rec.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}, "
@@ -256,12 +271,25 @@ class RGBDDataset:
         if depth.shape != (k.height, k.width):
             raise BadFrameError(f"{self.kind} frame {i}: depth {rec.depth_path} is {depth.shape[1]}x{depth.shape[0]}, "
                                 f"the depth intrinsics expect {k.width}x{k.height}")
+        return DecodedFrame(i, rec, rgb, depth)
+
+    def _registered(self, decoded: "DecodedFrame", device) -> tuple:
+        """(rgb, depth, color_valid) at the depth size before cropping: the colour registered onto the depth
+        camera on ``device`` when the dataset has a colour camera (color_valid None otherwise)."""
+        if self.color_camera is None:
+            return decoded.rgb, decoded.depth, None
         from lsw.io.color_registration import register_color   # Warp: ~2 s to import, only with a colour camera
-        rgb, valid = register_color(rgb, depth, k, self.color_camera)
-        return rgb, depth, valid
+        rgb, valid = register_color(decoded.rgb, decoded.depth, self.source_intrinsics, self.color_camera,
+                                    device=device)
+        return rgb, decoded.depth, valid
 
     def _load(self, i: int, rec: FrameRecord) -> Frame:
-        rgb, depth, color_valid = self._registered_images(i, rec)
+        return self._finish(self._decode(i, rec), "cpu")
+
+    def _finish(self, decoded: "DecodedFrame", device) -> Frame:
+        """The Frame of decoded images: colour registered (on ``device``), cropped, pose checked."""
+        i, rec = decoded.index, decoded.record
+        rgb, depth, color_valid = self._registered(decoded, device)
         if self.crop:
             c = self.crop
             rgb, depth = rgb[c:-c, c:-c], depth[c:-c, c:-c]
@@ -284,6 +312,16 @@ class RGBDDataset:
         return Frame(index=i, timestamp=float(rec.timestamp), rgb=np.ascontiguousarray(rgb),
                      depth=np.ascontiguousarray(depth), c2w_gt=c2w, source=str(rec.rgb_path),
                      color_valid=None if color_valid is None else np.ascontiguousarray(color_valid))
+
+
+@dataclass
+class DecodedFrame:
+    """The checked images of frame ``index`` before registration and cropping (``RGBDDataset._decode``)."""
+
+    index: int
+    record: FrameRecord
+    rgb: np.ndarray       # (Hc,Wc,3) float32: the colour camera's size, or the depth size without one
+    depth: np.ndarray     # (H,W) float32 metres
 
 
 # ---- helpers shared by the loaders ----------------------------------------------------------------

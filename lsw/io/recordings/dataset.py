@@ -232,20 +232,23 @@ class RecordingDataset(RGBDDataset):
     def __iter__(self):
         return self._iterate(self._streamed_getter())
 
-    def iter_prefetch(self, workers: int = 2, ahead: int = 4):
+    def iter_prefetch(self, workers: int = 2, ahead: int = 4, device=None):
         """Like ``iter(ds)``; messages are read in this thread in file order and, for JPEG / PNG /
         compressedDepth streams, decoded in ``workers`` threads up to ``ahead`` frames ahead (the codecs
-        release the GIL; raw images are decoded here: threads only add overhead to them, measured)."""
+        release the GIL; raw images are decoded here: threads only add overhead to them, measured).
+        ``device``: as :meth:`RGBDDataset.iter_prefetch` (registers the colour on that device in this thread)."""
         from concurrent.futures import ThreadPoolExecutor
+        on_device = self.color_camera is not None and device is not None
         if not any(self.source.topics[t].msgtype.endswith("CompressedImage") for t in (self.streams.rgb,
                                                                                         self.streams.depth)):
-            yield from iter(self)
+            yield from self._iterate(self._streamed_getter(device=device if on_device else None))
             return
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lsw-decode") as pool:
-            yield from self._iterate(self._streamed_getter(pool, ahead))
+            yield from self._iterate(self._streamed_getter(pool, ahead, device if on_device else None))
 
-    def _streamed_getter(self, pool=None, ahead: int = 4):
-        """get(i) for ``_iterate``: frame i from one pass over the bag (see the module doc)."""
+    def _streamed_getter(self, pool=None, ahead: int = 4, device=None):
+        """get(i) for ``_iterate``: frame i from one pass over the bag (see the module doc); with ``device``
+        the colour is registered on that device in the calling thread."""
         st, recs = self.streams, self._records
         last_use = {}
         for n, r in enumerate(recs):
@@ -275,15 +278,23 @@ class RecordingDataset(RGBDDataset):
                     buf.pop(k, None)
             return out
 
+        def load(i, rec):   # in a decode thread, or here
+            if device is None:
+                return self._load_checked(i, rec)
+            return self._checked(i, self._decode, i, rec)
+
+        def finish(i, loaded):
+            return loaded if device is None else self._checked(i, self._finish, loaded, device)
+
         if pool is None:
-            return lambda i: self._load_checked(i, with_messages(i))
+            return lambda i: finish(i, load(i, with_messages(i)))
         pending: dict = {}
         submitted = [0]
 
         def get(i):
             while submitted[0] < len(recs) and submitted[0] <= i + ahead:
                 j = submitted[0]
-                pending[j] = pool.submit(self._load_checked, j, with_messages(j))
+                pending[j] = pool.submit(load, j, with_messages(j))
                 submitted[0] += 1
-            return pending.pop(i).result()
+            return finish(i, pending.pop(i).result())
         return get
