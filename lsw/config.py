@@ -76,6 +76,8 @@ class TrackingConfig:
     cull_margin: float = checked(0.1, NON_NEGATIVE)        # ... fraction of the image size added around the frustum
     recovery: bool = True              # on a detected tracking failure re-localise, else start a new submap
     fail_loss_ratio: float = checked(0.0, NON_NEGATIVE)    # gn: failure when the final loss > ratio × its running level (0: off)
+    depth_only_retry: bool = False     # gn, recovery: a frame still failed after the odometry retry is aligned once more
+                                       # on depth alone (colour off: an exposure jump, glare) before it counts as failed
 
 
 @dataclass

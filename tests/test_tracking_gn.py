@@ -198,6 +198,35 @@ def test_failed_frame_starts_a_new_submap(tmp_path, device):
     assert not results[5].tracked and not results[5].new_submap and len(slam.submaps) == 1
 
 
+def test_depth_only_retry_keeps_a_frame_whose_colour_broke(tmp_path, device):
+    """tracking.depth_only_retry: a frame whose colour no longer matches the map (an exposure step to 0.3x:
+    the final loss jumps, the failure check fires; odometry cannot fix colour) but whose depth does is
+    aligned again on depth alone and kept — tracked, no new submap, its pose error that of its neighbour;
+    without the retry it fails and starts a submap."""
+    from lsw.io import synthetic as synth
+    from lsw.io.datasets import open_dataset
+    from lsw.slam.system import SLAM
+    ds = open_dataset(synth.generate_sequence(tmp_path / "scene", size="tiny", seed=0), max_frames=8)
+    over = ["loop.enabled=false", "mapping.iterations=15", "mapping.new_submap_iterations=30",
+            "mapping.keyframe_every=1", "tracking.first_pose_from_gt=true"]
+    runs = {}
+    for retry in ("false", "true"):
+        frames = list(ds)
+        frames[5].rgb = (0.3 * frames[5].rgb).astype(np.float32)
+        cfg = load_config("synthetic", overrides=[*over, f"tracking.depth_only_retry={retry}"])
+        assert cfg.tracking.method == "gn" and cfg.tracking.recovery and cfg.tracking.fail_loss_ratio > 0
+        slam = SLAM(cfg, ds.intrinsics, device)
+        runs[retry] = ([slam.step(f) for f in frames], slam, frames)
+    plain, (kept, slam, frames) = runs["false"][0], runs["true"]
+    assert not plain[5].tracked and plain[5].new_submap
+    assert all(r.tracked for r in kept[1:]) and not any(r.new_submap for r in kept[1:]) and len(slam.submaps) == 1
+    assert slam.tracker.depth_only_frames >= 1
+    e4, _ = _errors(kept[4].c2w, frames[4].c2w_gt)
+    e5, _ = _errors(kept[5].c2w, frames[5].c2w_gt)
+    e5_plain, _ = _errors(plain[5].c2w, frames[5].c2w_gt)
+    assert abs(e5 - e4) < 0.01 and e5 < e5_plain, (e4, e5, e5_plain)
+
+
 def test_device_pyramid_matches_host_downscale(device, rng):
     """lsw.kernels.image: the device block downscales give the host functions' results (NaN, 0 and depth
     steps included)."""

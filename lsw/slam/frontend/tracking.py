@@ -21,13 +21,14 @@ renders overflowed the capacity is re-run eagerly and the capacity grows for the
 
 Failures: RGB-D odometry re-initialisation when the initial loss jumps (``reinit_loss_ratio``), the
 depth-residual jump check (``jump_residual_ratio``), and with ``recovery`` (Gauss–Newton) a failed frame
-is retried from the odometry pose; a frame still failed is reported (``ok`` False) and, with
-``recovery``, lsw.slam.system starts a new submap from it.
+is retried from the odometry pose and, with ``depth_only_retry``, once more on depth alone (an
+exposure step or glare can break the colour term while the geometry still aligns); a frame still
+failed is reported (``ok`` False) and, with ``recovery``, lsw.slam.system starts a new submap from it.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
@@ -97,12 +98,20 @@ class Tracker:
         self._step = None             # lsw.slam.frontend.tracking_step.TrackingStep (fixed device buffers)
         self._last_count = 0          # intersection count of the last initial render
         self._gn = None               # lsw.slam.frontend.tracking_gn.GaussNewtonTracker (method "gn")
+        self._gn_depth = None         # ... its depth-only twin (``depth_only_retry``), made on first use
+        self.depth_only_frames = 0    # frames kept by the depth-only retry
 
     def __getstate__(self):
         """Pickling (checkpoints): device caches (buffers, renderers, graphs) are dropped, rebuilt lazily."""
         state = dict(self.__dict__)
-        state.update(_harness=None, _step=None, _gn=None)
+        state.update(_harness=None, _step=None, _gn=None, _gn_depth=None)
         return state
+
+    def __setstate__(self, state):
+        """Checkpoints of older versions lack the depth-only retry's fields."""
+        state.setdefault("_gn_depth", None)
+        state.setdefault("depth_only_frames", 0)
+        self.__dict__.update(state)
 
     def _get_harness(self):
         if self._harness is None:
@@ -232,6 +241,8 @@ class Tracker:
                          f"{cfg.reinit_loss_ratio:.0f}x running {self.running_loss:.4g}", res_o.loss, res.loss)
                 if not failed_o and (failed or res_o.loss < res.loss):
                     res, resid, failed, reinit = res_o, resid_o, False, True
+        if failed and cfg.recovery and cfg.depth_only_retry:
+            res, resid, failed = self._retry_depth_only(gaussians, rgb, depth, c2w_init, res, resid)
         if failed:
             c2w, ok, loss = np.array(c2w_init, dtype=np.float64), False, init_loss
         else:
@@ -244,14 +255,30 @@ class Tracker:
         return TrackResult(c2w=c2w, loss=float(loss), init_loss=float(init_loss), ok=ok, reinitialised=reinit,
                            iterations=res.evaluations)
 
-    def _gn_check(self, res):
-        """(depth residual, failed) of a Gauss–Newton result: failed when the alignment failed or the
-        jump check (``jump_residual_ratio``) fires."""
+    def _retry_depth_only(self, gaussians, rgb, depth, c2w_init, res, resid):
+        """``depth_only_retry``: align the failed frame again from ``c2w_init`` with the colour term off (its
+        own GaussNewtonTracker, λ_c = 0, no exposure); kept when it passes the alignment and jump checks.
+        Returns (result, depth residual, failed)."""
+        if self._gn_depth is None:
+            from lsw.slam.frontend.tracking_gn import GaussNewtonTracker
+            depth_cfg = replace(self.cfg, lambda_color=0.0, gn_exposure=False)
+            self._gn_depth = GaussNewtonTracker(depth_cfg, self.intr, self.device, mode=self.mode)
+        res_d = self._gn_depth.track(gaussians, rgb, depth, invert_pose(c2w_init))
+        resid_d, failed_d = self._gn_check(res_d, self._gn_depth, check_loss=False)
+        log.info("tracking: depth-only retry %s (depth residual %.3g m)", "failed" if failed_d else "kept", resid_d)
+        self.depth_only_frames += 0 if failed_d else 1
+        return (res, resid, True) if failed_d else (res_d, resid_d, False)
+
+    def _gn_check(self, res, gn=None, check_loss: bool = True):
+        """(depth residual, failed) of a Gauss–Newton result of ``gn`` (default the tracker's): failed when
+        the alignment failed, the final loss jumped (``fail_loss_ratio``, with ``check_loss``) or the jump
+        check (``jump_residual_ratio``) fires."""
+        gn = self._gn if gn is None else gn
         if not res.ok:
             log.warning("tracking: Gauss-Newton alignment failed (too little overlap or non-finite sums)")
             return float("nan"), True
         ratio = self.cfg.fail_loss_ratio
-        if ratio > 0 and len(self._final_losses) >= 3 and np.isfinite(res.loss):
+        if check_loss and ratio > 0 and len(self._final_losses) >= 3 and np.isfinite(res.loss):
             level = float(np.median(self._final_losses))
             if res.loss > ratio * max(level, 1e-9):
                 log.warning("tracking: final loss %.3g is %.1fx its running level %.3g (sudden jump?)", res.loss,
@@ -259,7 +286,7 @@ class Tracker:
                 return float("nan"), True
         if self.cfg.jump_residual_ratio <= 0:
             return float("nan"), False
-        resid = self._gn.depth_residual()
+        resid = gn.depth_residual()
         return resid, self._jumped(resid)
 
     def _jumped(self, resid: float) -> bool:
