@@ -257,8 +257,9 @@ class Tracker:
 
     def _retry_depth_only(self, gaussians, rgb, depth, c2w_init, res, resid):
         """``depth_only_retry``: align the failed frame again from ``c2w_init`` with the colour term off (its
-        own GaussNewtonTracker, λ_c = 0, no exposure); kept when it passes the alignment and jump checks.
-        Returns (result, depth residual, failed)."""
+        own GaussNewtonTracker, λ_c = 0, no exposure); kept when it passes the alignment and jump checks,
+        and then the running level of the final loss (``fail_loss_ratio``) starts again: the colour loss of
+        the next frames is the new normal, not a failure. Returns (result, depth residual, failed)."""
         if self._gn_depth is None:
             from lsw.slam.frontend.tracking_gn import GaussNewtonTracker
             depth_cfg = replace(self.cfg, lambda_color=0.0, gn_exposure=False)
@@ -266,8 +267,11 @@ class Tracker:
         res_d = self._gn_depth.track(gaussians, rgb, depth, invert_pose(c2w_init))
         resid_d, failed_d = self._gn_check(res_d, self._gn_depth, check_loss=False)
         log.info("tracking: depth-only retry %s (depth residual %.3g m)", "failed" if failed_d else "kept", resid_d)
-        self.depth_only_frames += 0 if failed_d else 1
-        return (res, resid, True) if failed_d else (res_d, resid_d, False)
+        if failed_d:
+            return res, resid, True
+        self.depth_only_frames += 1
+        self._final_losses = []   # the colour loss level changed (an exposure step stays): measure it anew
+        return res_d, resid_d, False
 
     def _gn_check(self, res, gn=None, check_loss: bool = True):
         """(depth residual, failed) of a Gauss–Newton result of ``gn`` (default the tracker's): failed when
