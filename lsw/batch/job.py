@@ -145,15 +145,14 @@ def _slam_stage(job: dict, job_dir: Path, device: str, checkpoint_every: int, re
     """SLAM into ``job_dir`` (resuming a checkpoint of this job); returns False if interrupted."""
     from lsw.config import config_from_dict
     from lsw.eval.run_outputs import collect_metrics, write_outputs
-    from lsw.io.color_camera import camera_record, color_camera_choice
+    from lsw.io.color_camera import camera_record
     from lsw.io.datasets import open_dataset
     from lsw.slam.checkpoint import CHECKPOINT_NAME, RunCheckpointer, read_checkpoint
     from lsw.slam.runner import resume_point, run_sequence
     from lsw.slam.system import SLAM
 
     cfg = config_from_dict(job["config"], f"job {job['id']}")
-    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"], input=cfg.input,
-                      color_camera=color_camera_choice(cfg.input))
+    ds = open_dataset(job["dataset"], stride=job["stride"], max_frames=job["max_frames"], input=cfg.input)
     info = {"dataset": job["dataset"], "stride": job["stride"], "max_frames": job["max_frames"],
             "dataset_len": len(ds), "checkpoint_every": checkpoint_every, "batch_job": job["fingerprint"],
             "color_camera": camera_record(ds.color_camera)}

@@ -28,7 +28,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from lsw.config import load_config
     from lsw.io.calibration import calibrate_color_camera, edge_score, sample_frames
-    from lsw.io.color_camera import FILE_NAME, color_camera_choice, write_color_camera
+    from lsw.io.color_camera import FILE_NAME, write_color_camera
     from lsw.io.datasets import open_dataset
 
     if not Path(args.dataset).is_dir():
@@ -41,7 +41,7 @@ def run(args) -> int:
     if not out.resolve().parent.is_dir():
         raise FileNotFoundError(f"--out {out}: folder {out.resolve().parent} does not exist")
     cfg = load_config("base", overrides=args.overrides)
-    ds = open_dataset(args.dataset, color_camera=color_camera_choice(cfg.input))
+    ds = open_dataset(args.dataset, input=cfg.input)
     t0 = time.perf_counter()
     used, frames = sample_frames(ds, args.frames)
     print(f"lsw calibrate: {ds.name} ({ds.kind}), {len(used)} frames ({used[0]}..{used[-1]}), depth camera "

@@ -256,18 +256,15 @@ def open_with_config(dataset, config, overrides, stride=1, max_frames=None):
     """(dataset, Config) for ``lsw run``: a folder is opened first and picks its preset; a recording needs
     the config first (its ``input`` section names topics and tolerances; default preset tum)."""
     from lsw.config import load_config
-    from lsw.io.color_camera import color_camera_choice
     from lsw.io.datasets import detect_kind, open_dataset
     from lsw.io.recordings import is_recording
     if not Path(dataset).exists():
         raise FileNotFoundError(f"DATASET {dataset}: no such folder or recording")
     if is_recording(dataset):
         cfg = load_config(config or "tum", overrides=overrides)
-        return open_dataset(dataset, stride=stride, max_frames=max_frames, input=cfg.input), cfg
-    # a folder: its kind picks the preset, whose input section (the colour camera) opens it
-    cfg = load_config(config or preset_for(detect_kind(dataset), Path(dataset)), overrides=overrides)
-    ds = open_dataset(dataset, stride=stride, max_frames=max_frames, color_camera=color_camera_choice(cfg.input))
-    return ds, cfg
+    else:   # a folder: its kind picks the preset, whose input section (the colour camera) opens it
+        cfg = load_config(config or preset_for(detect_kind(dataset), Path(dataset)), overrides=overrides)
+    return open_dataset(dataset, stride=stride, max_frames=max_frames, input=cfg.input), cfg
 
 
 def _run_and_report(ds, cfg, device, args, out, info, resume) -> int:

@@ -24,6 +24,7 @@ import importlib
 import inspect
 from pathlib import Path
 
+from lsw.io.color_camera import color_camera_choice
 from lsw.io.datasets.base import BadFrameError, FrameRecord, RGBDDataset
 from lsw.io.recordings import is_recording
 
@@ -92,7 +93,8 @@ def open_dataset(path, kind=None, stride=1, max_frames=None, input=None, **optio
     """Open an RGB-D dataset folder or recording -> RGBDDataset (``len``, ``ds[i]`` -> Frame, iteration).
 
     kind: None (detect), "tum", "replica", "scannet", "scannetpp", "7scenes", "generic" or "rosbag";
-    input: the recording options (``lsw.config.InputConfig``; ignored by folder kinds);
+    input: the ``input`` section of the config (``lsw.config.InputConfig``): a recording's options, and for
+    a folder the colour camera (``lsw.io.color_camera.color_camera_choice``) unless ``color_camera`` is given;
     stride / max_frames: keep every stride-th frame, then at most max_frames; options: the
     loader's keyword options (e.g. ``crop``, ``intrinsics``, ``fx``...; see each loader).
     Options set to None are ignored.
@@ -109,6 +111,8 @@ def open_dataset(path, kind=None, stride=1, max_frames=None, input=None, **optio
         options.pop("color_camera", None)
     elif not root.is_dir():
         raise ValueError(f"{root}: is not a folder")
+    elif options.get("color_camera") is None and input is not None:
+        options["color_camera"] = color_camera_choice(input)
     cls = dataset_class("rosbag" if kind in RECORDING_KINDS else kind)
     options = {k: v for k, v in options.items() if v is not None}
     accepted = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "root")]
