@@ -311,6 +311,8 @@ class InputConfig:
                                                     # Odometry / TransformStamped / TFMessage ("" = none)
     gt_frame: str = checked("", ROS_NAME)           # with a TF gt_topic: the child frame whose pose is the camera's
     max_dt: float = checked(0.02, POSITIVE)        # colour-depth pairing tolerance [s]
+    stamp: str = checked("auto", one_of("auto", "header", "log"))  # pairing / frame / ground-truth times: "header"
+                                       # stamps (capture time), "log" (receive) times, "auto": header if all have one
     gt_max_dt: float = checked(0.1, POSITIVE)      # ground truth: interpolate across gaps up to this [s]
     depth_scale: float = checked(0.0, NON_NEGATIVE)  # 16-bit depth units per metre (0: the recording's,
                                                      # RealSense depth units, else 1000 = millimetres)

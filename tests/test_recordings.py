@@ -110,7 +110,8 @@ def test_iteration_streams_instead_of_random_reads(bags, folder, monkeypatch):
 
 
 def test_pairing_tolerance_and_counts(folder, tmp_path):
-    """Depth 5 ms after colour pairs within 20 ms but not within 2 ms; counts are reported."""
+    """Depth logged 5 ms after colour (same header stamps) pairs by log time within 20 ms but not within
+    2 ms; on the header stamps (the default) within 2 ms too; counts are reported."""
     from lsw.io.recordings.bag import BagSource
     from lsw.io.recordings.writer import _Out, _color_message, _depth_message
     path = tmp_path / "skew.bag"
@@ -127,11 +128,14 @@ def test_pairing_tolerance_and_counts(folder, tmp_path):
     w.close()
     assert set(BagSource(path).topics) == {"/cam/color/image_raw", "/cam/color/camera_info",
                                            "/cam/aligned_depth_to_color/image_raw"}
-    ds = open_dataset(path, input={"depth_scale": SCALE})
-    assert ds.pairing["frames"] == 9 and ds.pairing["unpaired_color"] == 1
-    _same_frames(ds[4], folder[5])
-    with pytest.raises(ValueError, match="within 0.002 s"):
-        open_dataset(path, input={"max_dt": 0.002})
+    for stamp in ("log", "auto"):
+        ds = open_dataset(path, input={"depth_scale": SCALE, "stamp": stamp})
+        assert ds.pairing["frames"] == 9 and ds.pairing["unpaired_color"] == 1
+        assert ds.pairing["stamp"] == ("log times" if stamp == "log" else "header stamps")
+        _same_frames(ds[4], folder[5])
+    with pytest.raises(ValueError, match="within 0.002 s on their log times"):
+        open_dataset(path, input={"max_dt": 0.002, "stamp": "log"})
+    assert len(open_dataset(path, input={"max_dt": 0.002})) == 9
 
 
 def test_lsw_run_on_a_bag_gives_the_folder_trajectory_bit_for_bit(scene, bags, tmp_path):
@@ -252,15 +256,6 @@ def test_truncated_ros1_bag_uses_the_frames_before_the_damage(folder, tmp_path, 
         _same_frames(f, s)
     _same_frames(ds[1], folder[1])
     assert main(["inspect", str(cut)]) == 0
-
-
-def test_truncated_mcap_is_one_clear_line(bags, tmp_path):
-    src = bags["mcap-png-compressedDepth"]
-    mcap = next(src.glob("*.mcap"))
-    cut = tmp_path / "cut.mcap"
-    cut.write_bytes(mcap.read_bytes()[:mcap.stat().st_size // 2])
-    with pytest.raises(ValueError, match=r"cut.mcap: cannot read the bag"):
-        open_dataset(cut)
 
 
 def test_missing_rosbags_names_the_extra(bags, monkeypatch):

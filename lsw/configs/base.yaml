@@ -17,6 +17,9 @@ input:                     # how frames enter lsw: the colour camera (docs/camer
   gt_topic: ""             # ground truth (PoseStamped, PoseWithCovarianceStamped, Odometry, TransformStamped, TF)
   gt_frame: ""             # with a TF ground-truth topic: the child frame to use
   max_dt: 0.02             # colour-depth pairing tolerance [s]
+  stamp: auto              # time base of pairing, frame times and ground truth: header (each message's
+                           # header.stamp, the capture time) | log (the recorder's receive time) | auto:
+                           # header when every colour and depth message has a non-zero stamp, else log
   gt_max_dt: 0.1           # ground truth interpolated to frame times across gaps up to this [s]
   depth_scale: 0.0         # 16-bit depth units per metre; 0: RealSense depth units from the file, else 1000 (mm)
   camera_width: 640        # lsw run --camera realsense: stream size and frame rate

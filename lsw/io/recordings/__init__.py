@@ -16,15 +16,18 @@ RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
 
 def is_recording(path) -> bool:
     """A ``.bag`` / ``.mcap`` / ``.db3`` file, or a ROS 2 bag folder (``metadata.yaml`` naming
-    ``rosbag2_bagfile_information``)."""
+    ``rosbag2_bagfile_information``, or — its metadata.yaml lost — a folder holding ``.db3`` / ``.mcap``
+    files and no metadata.yaml)."""
     p = Path(path)
     if p.is_file():
         return p.suffix.lower() in RECORDING_SUFFIXES
+    if not p.is_dir():
+        return False
     meta = p / "metadata.yaml"
-    if p.is_dir() and meta.is_file():
+    if meta.is_file():
         with meta.open("rb") as f:
             return b"rosbag2_bagfile_information" in f.read(4096)
-    return False
+    return any(q.suffix in (".db3", ".mcap") and q.is_file() for q in p.iterdir())
 
 
 def open_recording(path, stride=1, max_frames=None, input=None, **options):

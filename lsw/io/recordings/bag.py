@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lsw.io.recordings.messages import header_stamp_ns
+
 log = logging.getLogger("lsw.io")
 
 INSTALL_HINT = 'pip install "lsw[ros]"'
@@ -56,47 +58,156 @@ def _is_damage(text: str) -> bool:
                                    "header could not", "unexpected", "could not read"))
 
 
+_ROS2_DAMAGE = ("magic is invalid", "invalid mcap footer", "truncated record", "summary offset", "malformed",
+                "disk i/o", "not a database", "size mismatch", "checksum mismatch", "unexpected record",
+                "invalid message record", "invalid chunk record", "seems to be empty", "corrupt")
+_METADATA_KEYS = ("version", "storage_identifier", "relative_file_paths", "topics_with_message_count",
+                  "duration", "starting_time", "message_count")
+
+
+def storage_files(folder: Path) -> list[Path]:
+    """The ROS 2 storage files (``.db3``, ``.mcap``) of a bag folder, in name order (split bags: _0, _1 ...)."""
+    files = [p for p in folder.iterdir() if p.suffix in (".db3", ".mcap") and p.is_file()]
+    return sorted(files, key=lambda p: (len(p.stem), p.stem))
+
+
+def metadata_problem(folder: Path) -> str | None:
+    """Why the ``metadata.yaml`` of a ROS 2 bag folder cannot be used (missing, unreadable, cut short,
+    inconsistent counts), or None."""
+    from lsw.config_support import read_yaml_file
+    meta = folder / "metadata.yaml"
+    if not meta.is_file():
+        return "metadata.yaml is missing"
+    try:
+        info = read_yaml_file(meta)
+    except ValueError as exc:
+        return f"metadata.yaml is cut short or invalid ({str(exc).removeprefix(str(meta) + ': ')})"
+    info = info.get("rosbag2_bagfile_information") if isinstance(info, dict) else None
+    if not isinstance(info, dict):
+        return "metadata.yaml holds no rosbag2_bagfile_information"
+    missing = [k for k in _METADATA_KEYS if k not in info]
+    if missing:
+        return f"metadata.yaml is cut short or incomplete (no {', '.join(missing)})"
+    topics = info["topics_with_message_count"]
+    try:
+        counted = sum(int(t["message_count"]) for t in topics)
+        names = [t["topic_metadata"]["name"] for t in topics]
+    except (TypeError, KeyError, ValueError):
+        return "metadata.yaml is cut short or incomplete (a topic entry without its name or count)"
+    if counted != info["message_count"] or len(set(names)) != len(names):
+        return (f"metadata.yaml is inconsistent (its topics count {counted} messages, its message_count says "
+                f"{info['message_count']})")
+    return None
+
+
+def sqlite_cut_short(path: Path) -> bool:
+    """Whether an SQLite file is shorter than its header declares or ends inside a page (SQLite itself
+    may open such a file and read the missing part of its last page as zeros)."""
+    from lsw.io.recordings.sqlite_scan import declared_size
+    try:
+        page, declared = declared_size(path)
+    except ValueError:
+        return True
+    size = path.stat().st_size
+    return size % page != 0 or size < declared
+
+
+def scan_storage(path: Path, files: list[Path]):
+    """The readable messages of ROS 2 storage files (McapScan / Sqlite3Scan; a ScanSet of several)."""
+    from lsw.io.recordings.mcap_scan import McapScan
+    from lsw.io.recordings.scan_index import ScanSet
+    from lsw.io.recordings.sqlite_scan import Sqlite3Scan
+    scans = []
+    try:
+        for f in files:
+            scans.append(McapScan(f) if f.suffix == ".mcap" else Sqlite3Scan(f))
+    except BaseException:
+        for scan in scans:
+            scan.close()
+        raise
+    return scans[0] if len(scans) == 1 else ScanSet(path, scans)
+
+
 class BagSource:
     """Random and streamed access to the messages of one bag (see the module doc).
 
     ``path``: the bag file, ROS 2 bag folder or ``.mcap`` / ``.db3`` file; ``topics``: name -> TopicInfo;
-    ``format``: "ros1" or "ros2"; ``damage``: None, or what stopped the scan of an unindexed ROS 1 bag.
+    ``format``: "ros1" or "ros2"; ``damage``: None, or what is damaged (where the scan of a bag without
+    a usable index stopped; a ROS 2 folder's unusable metadata.yaml).
     """
 
     def __init__(self, path):
         self.path = Path(path)
         self.damage = None
         self._times: dict[str, np.ndarray] = {}
+        self._stamps: dict[str, np.ndarray] = {}
         self._lock = threading.Lock()          # read() may be called from decoding threads
         self.format = "ros1" if self.path.suffix == ".bag" else "ros2"
         hl = require_rosbags(self.path)
         self._scan = self._reader = None
-        try:
-            self._reader = hl.AnyReader([self.path])
-            self._reader.open()
-            inner = self._reader.readers[0]
-            if self.format == "ros1" and all(hasattr(inner, a) for a in ("indexes", "chunks", "path")):
-                from lsw.io.recordings.ros1_scan import Ros1Scan
-                self._scan = Ros1Scan.from_index(inner)   # the index rosbags read; data sliced, not copied
-        except Exception as exc:   # rosbags raises its own error classes (AnyReaderError, ReaderError, ...)
-            if isinstance(exc, (FileNotFoundError, PermissionError)):
-                raise
-            text = " ".join(str(a) for a in exc.args) or type(exc).__name__
-            if self.format == "ros1" and _is_damage(text):
-                from lsw.io.recordings.ros1_scan import Ros1Scan
-                self._reader = None
-                self._scan = Ros1Scan(self.path)
-                self.damage = self._scan.damage or f"the bag has no index ({text})"
-                log.warning("%s: %s; scanned the file: %d messages before the damage are used", self.path,
-                            self.damage, self._scan.message_count)
-            else:
-                raise ValueError(f"{self.path}: cannot read the bag ({text})") from None
+        if self.format == "ros1":
+            self._open_ros1(hl)
+        else:
+            self._open_ros2(hl)
         conns = self._scan.connections if self._scan is not None else self._reader.connections
         self._conns: dict[str, list] = {}
         for c in conns:
             self._conns.setdefault(c.topic, []).append(c)
         self.topics = {t: TopicInfo(t, cs[0].msgtype, int(sum(c.msgcount for c in cs)))
                        for t, cs in sorted(self._conns.items())}
+
+    def _open_ros1(self, hl) -> None:
+        from lsw.io.recordings.ros1_scan import Ros1Scan
+        try:
+            self._reader = hl.AnyReader([self.path])
+            self._reader.open()
+            inner = self._reader.readers[0]
+            if all(hasattr(inner, a) for a in ("indexes", "chunks", "path")):
+                self._scan = Ros1Scan.from_index(inner)   # the index rosbags read; data sliced, not copied
+        except Exception as exc:   # rosbags raises its own error classes (AnyReaderError, ReaderError, ...)
+            if isinstance(exc, (FileNotFoundError, PermissionError)):
+                raise
+            text = " ".join(str(a) for a in exc.args) or type(exc).__name__
+            if not _is_damage(text):
+                raise ValueError(f"{self.path}: cannot read the bag ({text})") from None
+            self._reader = None
+            self._scan = Ros1Scan(self.path)
+            self.damage = self._scan.damage or f"the bag has no index ({text})"
+            log.warning("%s: %s; scanned the file: %d messages before the damage are used", self.path,
+                        self.damage, self._scan.message_count)
+
+    def _open_ros2(self, hl) -> None:
+        """rosbags' reader; a folder with an unusable metadata.yaml: its storage files without it; a
+        storage file rosbags finds damaged: scanned (McapScan, Sqlite3Scan)."""
+        paths = [self.path]
+        if self.path.is_dir():
+            problem = metadata_problem(self.path)
+            if problem is not None:
+                paths = storage_files(self.path)
+                if not paths:
+                    raise ValueError(f"{self.path}: {problem}, and the folder holds no .db3 / .mcap storage file")
+                self.damage = f"{problem}; read {', '.join(p.name for p in paths)} without it"
+                log.warning("%s: %s", self.path, self.damage)
+        files = storage_files(self.path) if self.path.is_dir() and paths == [self.path] else paths
+        short = next((f.name for f in files if f.suffix == ".db3" and sqlite_cut_short(f)), None)
+        text = f"{short} is shorter than its header says" if short else None
+        if short is None:
+            try:
+                self._reader = hl.AnyReader(paths)
+                self._reader.open()
+                return
+            except Exception as exc:   # rosbags raises its own error classes (AnyReaderError, ReaderError, ...)
+                if isinstance(exc, (FileNotFoundError, PermissionError)):
+                    raise
+                text = " ".join(str(a) for a in exc.args) or type(exc).__name__
+                if not any(w in text.lower() for w in _ROS2_DAMAGE):
+                    raise ValueError(f"{self.path}: cannot read the bag ({text})") from None
+        self._reader = None
+        self._scan = scan_storage(self.path, files)
+        where = self._scan.damage or f"rosbags cannot open it ({text})"
+        self.damage = f"{self.damage}; {where}" if self.damage else where
+        log.warning("%s: %s; scanned the storage: %d messages before the damage are used", self.path,
+                    where, self._scan.message_count)
 
     # ---- index -------------------------------------------------------------------------------
     def times(self, topic: str) -> np.ndarray:
@@ -116,19 +227,45 @@ class BagSource:
                 self._times[t] = self._scan.times(self._conns[t])
             return
         times = self._sqlite_times(todo)
-        if times is not None:
-            self._times.update(times)
-            return
-        found = {t: [] for t in todo}
-        for topic, stamp, _ in self.messages(todo):
-            found[topic].append(stamp)
-        for t, s in found.items():
-            self._times[t] = np.array(s, dtype=np.int64)
+        if times is None:
+            found = {t: [] for t in todo}
+            for topic, stamp, _ in self.messages(todo):
+                found[topic].append(stamp)
+            times = {t: np.array(s, dtype=np.int64) for t, s in found.items()}
+        self._times.update(times)
+        for t, ts in times.items():
+            if len(ts) != self.topics[t].count:      # metadata.yaml's count, not the storage's
+                log.warning("%s: metadata.yaml counts %d messages of %s, the storage holds %d: the storage's are "
+                            "used", self.path, self.topics[t].count, t, len(ts))
+                self.topics[t].count = len(ts)
+
+    def header_stamps(self, topics) -> dict:
+        """{topic: (N,) int64 header stamps [ns] of its messages in log-time order (the order of
+        ``times``); 0 where a message's first bytes hold no valid stamp}: read from the first bytes of each
+        serialised message (a std_msgs/Header leads it), nothing deserialised; cached."""
+        todo = [t for t in topics if t not in self._stamps]
+        if todo:
+            found = self._sqlite_column(todo, "substr(messages.data, 1, 16)")
+            if found is None:
+                found = {t: [] for t in todo}
+                for topic, _, raw in self.messages(todo):
+                    found[topic].append(raw[:16])
+            ros1 = self.format == "ros1"
+            for t, heads in found.items():
+                self._stamps[t] = np.array([header_stamp_ns(h, ros1) for h in heads], dtype=np.int64)
+        return {t: self._stamps[t] for t in topics}
 
     def _sqlite_times(self, topics):
-        """{topic: sorted times} read from the ``messages`` table of every uncompressed sqlite3 file of a
-        ROS 2 bag (timestamps only, no message data), or None for another storage."""
+        """{topic: sorted times} from the ``messages`` table (see ``_sqlite_column``), or None."""
+        found = self._sqlite_column(topics, "messages.timestamp")
+        return None if found is None else {t: np.sort(np.array(v, dtype=np.int64)) for t, v in found.items()}
+
+    def _sqlite_column(self, topics, column: str):
+        """{topic: [column of each message in time order]} read from the ``messages`` table of every
+        uncompressed sqlite3 file of a ROS 2 bag that rosbags reads, or None for another storage."""
         import sqlite3
+        if self._reader is None or len(self._reader.readers) != 1:
+            return None
         storage = getattr(self._reader.readers[0], "storage", None)
         parts = getattr(storage, "storages", [storage])
         paths = [getattr(p, "path", None) for p in parts]
@@ -142,11 +279,11 @@ class BagSource:
                 with contextlib.closing(sqlite3.connect(f"file:{p}?mode=ro", uri=True)) as db:
                     for t in topics:
                         found[t] += [r[0] for r in db.execute(
-                            "SELECT messages.timestamp FROM messages JOIN topics ON topics.id = messages.topic_id "
-                            "WHERE topics.name = ?", (t,))]
+                            f"SELECT {column} FROM messages JOIN topics ON topics.id = messages.topic_id "
+                            "WHERE topics.name = ? ORDER BY messages.timestamp, messages.id", (t,))]
         except sqlite3.Error:
             return None
-        return {t: np.sort(np.array(v, dtype=np.int64)) for t, v in found.items()}
+        return found
 
     # ---- reading -----------------------------------------------------------------------------
     def messages(self, topics, start=None, stop=None):

@@ -18,7 +18,7 @@ import re
 
 import numpy as np
 
-from lsw.io.recordings.messages import camera_model, pose_of, transform_of
+from lsw.io.recordings.messages import camera_model, pose_of, stamp_of, transform_of
 from lsw.io.recordings.streams import is_registered_name
 from lsw.io.types import ColorCamera, Intrinsics
 
@@ -135,22 +135,29 @@ def color_camera_of(source, streams, depth_cam, color_cam, realsense: bool) -> C
     return ColorCamera(intrinsics_of(color_cam), T, f"{source.path} ({streams.color_info}; {where})")
 
 
-def gt_poses(source, topic: str, child_frame: str):
-    """(times [ns] (M,), poses (M,4,4)) of a ground-truth topic, in time order."""
+def gt_poses(source, topic: str, child_frame: str, header: bool = False):
+    """(times [ns] (M,), poses (M,4,4)) of a ground-truth topic, in time order: its header stamps when
+    ``header`` (the frames are on header stamps) and every pose has one, else its log times (with a
+    warning when ``header`` asked for stamps)."""
     if topic not in source.topics:
         raise ValueError(f"{source.path}: input.gt_topic {topic!r} is not in the bag (topics: "
                          f"{', '.join(source.topics)})")
-    stamps, poses = [], []
+    logs, stamps, poses = [], [], []
     for t, msg in source.all(topic):
         try:
             T = pose_of(msg, child_frame)
         except ValueError as exc:
             raise ValueError(f"{source.path}: input.gt_topic {topic}: {exc}") from None
         if T is not None and np.all(np.isfinite(T)):
-            stamps.append(t)
+            logs.append(t)
+            stamps.append(stamp_of(msg, child_frame))
             poses.append(T)
     if not poses:
         extra = f" for child frame {child_frame!r} (set input.gt_frame)" if topic.endswith("tf") or child_frame else ""
         raise ValueError(f"{source.path}: input.gt_topic {topic} holds no usable pose{extra}")
-    order = np.argsort(np.array(stamps), kind="stable")
-    return np.array(stamps, dtype=np.int64)[order], np.stack(poses)[order]
+    times = stamps if header and min(stamps) > 0 else logs
+    if header and times is logs:
+        log.warning("%s: the frames are on header stamps but %d of %d poses of %s have none: the poses' log "
+                    "times are used", source.path, sum(1 for s in stamps if s <= 0), len(stamps), topic)
+    order = np.argsort(np.array(times), kind="stable")
+    return np.array(times, dtype=np.int64)[order], np.stack(poses)[order]

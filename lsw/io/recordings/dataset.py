@@ -4,12 +4,17 @@ RealSense SDK file), the same sequence protocol as the folder loaders (``len``, 
 Opening reads the bag's index, the first message of each image and CameraInfo topic, the extrinsics
 and the ground-truth topic — never the images. Then:
 
-- pairing: each colour message takes the nearest depth message within ``input.max_dt`` seconds by log
-  time (the time the recorder stored; a RealSense SDK file stores the frame time), one to one (a
-  depth message contested by two colour ones goes to the nearer); ``pairing`` holds the counts of
-  frames and of unpaired colour and depth messages (logged);
-- frame times: the colour message's log time [s]; ground truth (``input.gt_topic``) interpolated to it
-  (translation linear, rotation on SO(3)) across gaps up to ``input.gt_max_dt``, else None;
+- time base (``input.stamp``): ``header`` — each message's ``header.stamp`` (the sensor's capture
+  time; read from the first bytes of the serialised messages in one pass, nothing decoded), ``log`` —
+  the time the recorder stored (receive time; a RealSense SDK file stores the frame time), ``auto`` —
+  header stamps when every colour and depth message has a non-zero one, else log times;
+- pairing: each colour message takes the nearest depth message within ``input.max_dt`` seconds on that
+  time base, one to one (a depth message contested by two colour ones goes to the nearer); ``pairing``
+  holds the counts of frames and of unpaired colour and depth messages and the time base (logged);
+- frame times: the colour message's time on that base [s], frames in its order; ground truth
+  (``input.gt_topic``) on the same base (its header stamps under ``header``; log times, with a
+  warning, when its messages carry none) interpolated to it (translation linear, rotation on SO(3))
+  across gaps up to ``input.gt_max_dt``, else None;
 - iteration streams the paired messages in file order (each chunk read once, a message kept only until
   its frame is made: memory independent of the bag's length); ``ds[i]`` reads the two messages through
   the bag's index;
@@ -40,7 +45,9 @@ from lsw.io.recordings.streams import INFO_TYPE, is_realsense, select_streams
 log = logging.getLogger("lsw.io")
 
 _OPTION_DEFAULTS = {"rgb_topic": "", "depth_topic": "", "color_info_topic": "", "depth_info_topic": "",
-                    "gt_topic": "", "gt_frame": "", "max_dt": 0.02, "gt_max_dt": 0.1, "depth_scale": 0.0}
+                    "gt_topic": "", "gt_frame": "", "max_dt": 0.02, "gt_max_dt": 0.1, "depth_scale": 0.0,
+                    "stamp": "auto"}
+STAMP_CHOICES = ("auto", "header", "log")
 
 
 @dataclass
@@ -55,6 +62,7 @@ class InputOptions:
     max_dt: float = 0.02
     gt_max_dt: float = 0.1
     depth_scale: float = 0.0
+    stamp: str = "auto"
 
 
 def input_options(value) -> InputOptions:
@@ -65,8 +73,12 @@ def input_options(value) -> InputOptions:
         unknown = sorted(set(value) - set(_OPTION_DEFAULTS))
         if unknown:
             raise ValueError(f"input options: unknown key(s) {', '.join(unknown)}")
-        return InputOptions(**value)
-    return InputOptions(**{k: getattr(value, k, d) for k, d in _OPTION_DEFAULTS.items()})
+        opts = InputOptions(**value)
+    else:
+        opts = InputOptions(**{k: getattr(value, k, d) for k, d in _OPTION_DEFAULTS.items()})
+    if opts.stamp not in STAMP_CHOICES:
+        raise ValueError(f"input.stamp must be one of {', '.join(STAMP_CHOICES)}, got {opts.stamp!r}")
+    return opts
 
 
 @dataclass
@@ -79,20 +91,40 @@ class MessageFrame(FrameRecord):
 
 
 def pair_by_time(t_color: np.ndarray, t_depth: np.ndarray, max_dt_ns: int) -> list[tuple[int, int]]:
-    """One-to-one (colour index, depth index) pairs, nearest within ``max_dt_ns``, in colour order."""
+    """One-to-one (colour index, depth index) pairs, nearest within ``max_dt_ns``, in colour order
+    (neither array needs to be sorted)."""
     if len(t_color) == 0 or len(t_depth) == 0:
         return []
-    j = np.clip(np.searchsorted(t_depth, t_color), 1, len(t_depth) - 1) if len(t_depth) > 1 else \
+    order = np.argsort(t_depth, kind="stable")
+    t_sorted = t_depth[order]
+    j = np.clip(np.searchsorted(t_sorted, t_color), 1, len(t_sorted) - 1) if len(t_sorted) > 1 else \
         np.zeros(len(t_color), dtype=np.int64)
-    if len(t_depth) > 1:
-        left = np.abs(t_color - t_depth[j - 1]) <= np.abs(t_depth[j] - t_color)
+    if len(t_sorted) > 1:
+        left = np.abs(t_color - t_sorted[j - 1]) <= np.abs(t_sorted[j] - t_color)
         j = np.where(left, j - 1, j)
-    dt = np.abs(t_depth[j] - t_color)
+    dt = np.abs(t_sorted[j] - t_color)
     taken: dict[int, int] = {}
     for i in np.argsort(dt, kind="stable"):
         if dt[i] <= max_dt_ns and int(j[i]) not in taken:
             taken[int(j[i])] = int(i)
-    return sorted((i, d) for d, i in taken.items())
+    return sorted((i, int(order[d])) for d, i in taken.items())
+
+
+def image_times(source, rgb: str, depth: str, stamp: str):
+    """(colour times, depth times, base): per message in log-time order, the times [ns] to pair on and
+    "header stamps" / "log times" (``stamp``: "auto" | "header" | "log", see the module doc)."""
+    logs = source.times(rgb), source.times(depth)
+    if stamp == "log":
+        return logs[0], logs[1], "log times"
+    heads = source.header_stamps([rgb, depth])
+    missing = {t: int(np.count_nonzero(heads[t] <= 0)) for t in (rgb, depth)}
+    if not any(missing.values()):
+        return heads[rgb], heads[depth], "header stamps"
+    what = "; ".join(f"{n} of {len(heads[t])} messages of {t}" for t, n in missing.items() if n)
+    if stamp == "header":
+        raise ValueError(f"{source.path}: input.stamp is header but {what} have no header stamp (zero); use "
+                         f"input.stamp=log (or auto)")
+    return logs[0], logs[1], f"log times ({what} have no header stamp)"
 
 
 def interpolate_poses(t_query: np.ndarray, t_pose: np.ndarray, poses: np.ndarray, max_gap_ns: int) -> list:
@@ -163,21 +195,21 @@ class RecordingDataset(RGBDDataset):
     def _frames(self, opts) -> list:
         src, st = self.source, self.streams
         src.index([st.rgb, st.depth])
-        t_rgb, t_depth = src.times(st.rgb), src.times(st.depth)
-        pairs = pair_by_time(t_rgb, t_depth, int(round(opts.max_dt * 1e9)))
+        t_rgb, t_depth, base = image_times(src, st.rgb, st.depth, opts.stamp)
+        pairs = sorted(pair_by_time(t_rgb, t_depth, int(round(opts.max_dt * 1e9))), key=lambda p: t_rgb[p[0]])
         self.pairing = {"frames": len(pairs), "color_messages": len(t_rgb), "depth_messages": len(t_depth),
                         "unpaired_color": len(t_rgb) - len(pairs), "unpaired_depth": len(t_depth) - len(pairs),
-                        "max_dt": opts.max_dt}
-        log.info("%s: %d frames from %s + %s; %d colour and %d depth messages without a partner within %.3f s",
-                 src.path, len(pairs), st.rgb, st.depth, self.pairing["unpaired_color"],
+                        "max_dt": opts.max_dt, "stamp": base.split(" (")[0]}
+        log.info("%s: %d frames from %s + %s paired on %s; %d colour and %d depth messages without a partner "
+                 "within %.3f s", src.path, len(pairs), st.rgb, st.depth, base, self.pairing["unpaired_color"],
                  self.pairing["unpaired_depth"], opts.max_dt)
         if not pairs:
             raise ValueError(f"{src.path}: no colour message of {st.rgb} has a depth message of {st.depth} within "
-                             f"{opts.max_dt} s (raise input.max_dt)")
+                             f"{opts.max_dt} s on their {base} (raise input.max_dt)")
         t_frames = np.array([t_rgb[i] for i, _ in pairs], dtype=np.int64)
         c2ws = [None] * len(pairs)
         if opts.gt_topic:
-            t_gt, poses = calib.gt_poses(src, opts.gt_topic, opts.gt_frame)
+            t_gt, poses = calib.gt_poses(src, opts.gt_topic, opts.gt_frame, header=base == "header stamps")
             c2ws = interpolate_poses(t_frames, t_gt, poses, int(round(opts.gt_max_dt * 1e9)))
         return [MessageFrame(f"{src.path}:{st.rgb}#{i}", f"{src.path}:{st.depth}#{d}", float(t) * 1e-9, c2w,
                              rgb_k=i, depth_k=d) for (i, d), t, c2w in zip(pairs, t_frames, c2ws)]

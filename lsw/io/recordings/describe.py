@@ -113,8 +113,8 @@ def format_description(d: dict) -> str:
         lines.append(f"  lsw cannot use it: {d['problem']}")
         return "\n".join(lines)
     p = d["pairing"]
-    lines += [f"  frames       {d['frames']} colour-depth pairs within {p['max_dt']} s ({p['unpaired_color']} colour, "
-              f"{p['unpaired_depth']} depth messages unpaired)",
+    lines += [f"  frames       {d['frames']} colour-depth pairs within {p['max_dt']} s on {p['stamp']} "
+              f"({p['unpaired_color']} colour, {p['unpaired_depth']} depth messages unpaired)",
               f"  camera       {_camera_line(d['intrinsics'])} (depth), distortion {d['distortion']}, "
               f"depth scale {d['depth_scale']:g}/m"]
     if d["registered"]:

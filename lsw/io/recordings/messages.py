@@ -7,7 +7,9 @@
   quantisation a, b — then a 16-bit PNG: depth units for 16UC1, inverse depth for 32FC1, where
   depth = a / (v - b), v = 0 invalid) -> (stored array, "units" | "metres");
 - :func:`camera_model`: ``CameraInfo`` -> :class:`CameraModel`;
-- :func:`pose_of`: a pose / odometry / transform message -> (4,4) float64.
+- :func:`pose_of`: a pose / odometry / transform message -> (4,4) float64; :func:`stamp_of`: its
+  header stamp [ns];
+- :func:`header_stamp_ns`: the header stamp from the first bytes of a serialised message (no decoding).
 
 Sizes are checked before any array is shaped (a message declaring more pixels than it carries is
 refused); every error is a ValueError naming ``source`` (file, topic and message number).
@@ -210,3 +212,34 @@ def pose_of(msg, child_frame: str = ""):
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
               "nav_msgs/msg/Odometry", "geometry_msgs/msg/TransformStamped", "tf2_msgs/msg/TFMessage",
               "geometry_msgs/msg/Pose", "geometry_msgs/msg/Transform")
+
+
+def header_stamp_ns(head, ros1: bool) -> int:
+    """header.stamp [ns] of a serialised message whose first field is a std_msgs/Header (Image,
+    CompressedImage, CameraInfo, PoseStamped, Odometry ...) from its first 16 bytes ``head``; 0 when they
+    hold no valid stamp. ROS 1: ``uint32 seq, uint32 secs, uint32 nsecs``; ROS 2 (CDR): a 4-byte
+    encapsulation header (its 2nd byte odd: little-endian), then ``int32 sec, uint32 nanosec``."""
+    head = bytes(head[:16])
+    if len(head) < 12:
+        return 0
+    if ros1:
+        sec, nsec = struct.unpack_from("<II", head, 4)
+    else:
+        sec, nsec = struct.unpack_from("<iI" if head[1] & 1 else ">iI", head, 4)
+    if sec < 0 or nsec >= 1_000_000_000:
+        return 0
+    return sec * 1_000_000_000 + nsec
+
+
+def _stamp(header) -> int:
+    stamp = header.stamp
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def stamp_of(msg, child_frame: str = "") -> int:
+    """header.stamp [ns] of a deserialised message (of a TFMessage: of the transform ``pose_of`` takes);
+    0 when it has none."""
+    if hasattr(msg, "transforms"):
+        tfs = [t for t in msg.transforms if not child_frame or t.child_frame_id.lstrip("/") == child_frame.lstrip("/")]
+        return _stamp(tfs[0].header) if len(tfs) == 1 else 0
+    return _stamp(msg.header) if hasattr(msg, "header") else 0

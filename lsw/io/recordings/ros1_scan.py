@@ -15,28 +15,13 @@ from __future__ import annotations
 
 import bz2
 import struct
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
+from lsw.io.recordings.scan_index import CutShort as _Cut
+from lsw.io.recordings.scan_index import ScannedMessages
 
 OP_MSG, OP_BAG_HEADER, OP_INDEX, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
 _MAX_HEADER = 1 << 20          # a record header is a few hundred bytes; refuse absurd declared sizes
-
-
-@dataclass
-class ScanConnection:
-    """One connection of the scanned bag (the fields BagSource uses of a rosbags Connection)."""
-    id: int
-    topic: str
-    msgtype: str
-    msgdef: str
-    msgcount: int = 0
-    owner: object = None
-
-
-class _Cut(Exception):
-    """A record that is cut short or does not parse."""
 
 
 def _fields(buf: bytes) -> dict:
@@ -103,18 +88,21 @@ def _decompress(kind: bytes, data: bytes, size: int) -> bytes:
     return out
 
 
-class Ros1Scan:
-    """The scanned bag: ``connections`` (ScanConnection), ``message_count``, ``damage`` (None or a line)."""
+class Ros1Scan(ScannedMessages):
+    """The scanned bag: ``connections`` (ScanConnection), ``message_count``, ``damage`` (None or a line).
+    Index rows (:mod:`~lsw.io.recordings.scan_index`): ``a`` the chunk's data position, ``b`` the
+    message record's offset in the uncompressed chunk."""
+
+    ros2 = False
 
     def __init__(self, path):
-        self.path = Path(path)
-        self.damage = None
+        self._start(Path(path))
         self._f = self.path.open("rb")
         self._size = self.path.stat().st_size
-        self._conns: dict[int, ScanConnection] = {}
+        self._ids: dict[int, int] = {}        # the bag's connection id -> lsw's
         self._chunks: dict[int, tuple] = {}   # chunk key -> (compression, data_len, size, data position)
         self._cache = (-1, b"")
-        rows = []                                    # (time, chunk position, offset in chunk, conn)
+        rows = []                                    # (time, 0, chunk position, offset in chunk, bag conn)
         magic = self._f.readline()
         if not magic.startswith(b"#ROSBAG V2.0"):
             self._f.close()
@@ -123,37 +111,22 @@ class Ros1Scan:
             self._walk(self._f.tell(), rows)
         except (_Cut, struct.error, OSError, ValueError) as exc:
             self.damage = f"the file is damaged or cut short ({exc})"
-        rows.sort()
-        self._rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
-        for c in self._conns.values():
-            c.msgcount = int(np.count_nonzero(self._rows[:, 3] == c.id))
-        self.connections = list(self._conns.values())
-        self.message_count = len(self._rows)
-        self._typestore = None
+        self._finish([(t, f, a, b, self._ids[c]) for t, f, a, b, c in rows if c in self._ids])
 
     @classmethod
     def from_index(cls, reader) -> "Ros1Scan":
         """The messages of an indexed bag that rosbags' ROS 1 ``reader`` (open) has read the index of:
         the same reading path without a scan (the message data are sliced from the chunk, not copied)."""
         self = cls.__new__(cls)
-        self.path, self.damage = Path(reader.path), None
+        self._start(Path(reader.path))
         self._f = self.path.open("rb")
         self._size = self.path.stat().st_size
-        self._cache, self._typestore = (-1, b""), None
-        self._conns = {c.id: ScanConnection(c.id, c.topic, c.msgtype, c.msgdef.data, c.msgcount)
-                       for c in reader.connections}
+        self._cache = (-1, b"")
+        self._ids = {c.id: self._connection(c.topic, c.msgtype, c.msgdef.data) for c in reader.connections}
         self._chunks = {pos: (ch.decompressor, ch.datasize, None, ch.datapos) for pos, ch in reader.chunks.items()}
-        rows = [(e.time, e.chunk_pos, e.offset, cid) for cid, entries in reader.indexes.items() for e in entries]
-        rows.sort()
-        self._rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
-        self.connections = list(self._conns.values())
-        self.message_count = len(self._rows)
+        self._finish([(e.time, 0, e.chunk_pos, e.offset, self._ids[cid])
+                      for cid, entries in reader.indexes.items() for e in entries])
         return self
-
-    def times(self, conns) -> np.ndarray:
-        """(N,) int64 sorted times [ns] of the messages of the given connections."""
-        ids = np.array([c.id for c in conns], dtype=np.int64)
-        return np.sort(self._rows[np.isin(self._rows[:, 3], ids), 0])
 
     def _walk(self, pos: int, rows: list) -> None:
         while pos < self._size:
@@ -199,18 +172,18 @@ class Ros1Scan:
             if op == OP_CONNECTION:
                 self._add_connection(fields, data[start:start + dlen])
             elif op == OP_MSG:
-                rows.append((_time(fields), chunk_pos, pos, _u32(fields, "conn")))
+                rows.append((_time(fields), 0, chunk_pos, pos, _u32(fields, "conn")))
             pos = nxt
 
     def _add_connection(self, fields: dict, data: bytes) -> None:
         from rosbags.typesys.msg import normalize_msgtype
         cid = _u32(fields, "conn")
-        if cid in self._conns:
+        if cid in self._ids:
             return
         info = _fields(data)
         topic = fields.get("topic", b"").decode("utf-8", "replace")
         msgtype = normalize_msgtype(info.get("type", b"").decode("utf-8", "replace"))
-        self._conns[cid] = ScanConnection(cid, topic, msgtype, info.get("message_definition", b"").decode("utf-8"))
+        self._ids[cid] = self._connection(topic, msgtype, info.get("message_definition", b"").decode("utf-8"))
 
     def _chunk(self, chunk_pos: int) -> bytes:
         if self._cache[0] == chunk_pos:
@@ -226,31 +199,12 @@ class Ros1Scan:
         self._cache = (chunk_pos, data)
         return data
 
-    def messages(self, conns, start=None, stop=None):
-        """Yield (topic, time [ns], raw) of the given connections in time order, [start, stop) if given."""
-        ids = np.array([c.id for c in conns], dtype=np.int64)
-        rows = self._rows[np.isin(self._rows[:, 3], ids)]
-        if start is not None:
-            rows = rows[rows[:, 0] >= start]
-        if stop is not None:
-            rows = rows[rows[:, 0] < stop]
-        for t, chunk_pos, offset, cid in rows.tolist():
-            data = self._chunk(chunk_pos)
-            fields, s, dlen, _ = _record(data, offset, len(data))
-            while fields["op"][0] == OP_CONNECTION:     # rosbags' index may point at a connection record
-                fields, s, dlen, _ = _record(data, s + dlen, len(data))
-            yield self._conns[cid].topic, t, memoryview(data)[s:s + dlen]
-
-    def deserialize(self, raw: bytes, msgtype: str):
-        if self._typestore is None:
-            from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-            types = {}
-            for c in self._conns.values():
-                if c.msgdef:
-                    types.update(get_types_from_msg(c.msgdef, c.msgtype))
-            self._typestore = get_typestore(Stores.EMPTY)
-            self._typestore.register(types)
-        return self._typestore.deserialize_ros1(raw, msgtype)
+    def _raw(self, file: int, chunk_pos: int, offset: int):
+        data = self._chunk(chunk_pos)
+        fields, s, dlen, _ = _record(data, offset, len(data))
+        while fields["op"][0] == OP_CONNECTION:     # rosbags' index may point at a connection record
+            fields, s, dlen, _ = _record(data, s + dlen, len(data))
+        return memoryview(data)[s:s + dlen]
 
     def close(self) -> None:
         self._f.close()

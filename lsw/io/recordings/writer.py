@@ -56,10 +56,13 @@ class _Out:
             if chunk_bytes:
                 self.w.chunk_threshold = int(chunk_bytes)
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
+            from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
             plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
             self.w = Writer(path, version=8, storage_plugin=plugin)
+            if compression != "none":      # MCAP: zstd chunks (rosbags' storage compression)
+                self.w.set_compression(CompressionMode.STORAGE, CompressionFormat[compression.upper()])
         self.w.open()
+        self.mcap_chunk_bytes = chunk_bytes if storage == "mcap" else None
         self.conns = {}
         self.T = self.ts.types
 
@@ -73,6 +76,9 @@ class _Out:
             self.conns[topic] = self.w.add_connection(topic, msg.__msgtype__, typestore=self.ts)
         data = self.ts.serialize_ros1(msg, msg.__msgtype__) if self.ros1 else self.ts.serialize_cdr(msg, msg.__msgtype__)
         self.w.write(self.conns[topic], int(t_ns), data)
+        pending = getattr(getattr(self.w, "storage", None), "chunk", None)   # rosbags' McapWriter (1 MiB chunks)
+        if self.mcap_chunk_bytes and pending is not None and pending.bio.tell() > self.mcap_chunk_bytes:
+            self.w.storage.close_chunk()
 
     def close(self) -> None:
         self.w.close()
@@ -192,11 +198,14 @@ def _static(out: _Out, layout: str, registered: bool, scale: float) -> None:
 def write_bag(dataset, out, *, storage: str = "ros1", layout: str = "ros", color: str = "rgb8",
               depth: str = "16UC1", depth_scale: float | None = None, registered: bool = True, gt: bool = True,
               t0: float = 1.0, distortion=None, max_frames: int | None = None, compression: str = "none",
-              chunk_bytes: int | None = None) -> Path:
+              chunk_bytes: int | None = None, log_delay_s: float = 0.0, seed: int = 0) -> Path:
     """Write ``dataset`` (an RGBDDataset) to ``out`` (a ``.bag`` file for storage "ros1", else a ROS 2 bag
     folder with "sqlite3" or "mcap" storage); see the module doc. ``distortion``: plumb_bob coefficients
-    written into both CameraInfos (the images are written as they are); ``compression`` ("none", "bz2",
-    "lz4") and ``chunk_bytes`` (default 1 MiB): the ROS 1 chunks. Returns the path."""
+    written into both CameraInfos (the images are written as they are); ``compression`` ("none"; ROS 1
+    "bz2", "lz4"; MCAP "zstd") and ``chunk_bytes`` (default 1 MiB): the ROS 1 / MCAP chunks;
+    ``log_delay_s``: each per-frame message's log time is its header stamp plus a delay drawn uniformly
+    from [0, log_delay_s) (transport jitter; ``seed``), the frame's messages written in log-time order.
+    Returns the path."""
     if storage not in ("ros1", "sqlite3", "mcap") or layout not in ("ros", "realsense"):
         raise ValueError(f"write_bag: storage must be ros1 / sqlite3 / mcap and layout ros / realsense, got "
                          f"{storage!r}, {layout!r}")
@@ -204,23 +213,33 @@ def write_bag(dataset, out, *, storage: str = "ros1", layout: str = "ros", color
     scale = float(depth_scale or (dataset.depth_scale if layout == "realsense" else 1000.0))
     names = _topics(layout, registered, color)
     w = _Out(out, storage, compression, chunk_bytes)
-    K = dataset.intrinsics
+    rng = np.random.default_rng(seed)
     try:
         _static(w, layout, registered, scale)
         for n, frame in enumerate(dataset):
             if max_frames is not None and n >= max_frames:
                 break
             t_ns = int(round((frame.timestamp + t0) * 1e9))
-            for key, frame_id in (("rgb", names["rgb_frame"]), ("depth", names["depth_frame"])):
-                w.put(names[f"{key}_info"], t_ns, _camera_info(w, t_ns, frame_id, K.K, K.width, K.height, distortion))
-            w.put(names["rgb"], t_ns, _color_message(w, t_ns, names["rgb_frame"], frame.rgb, color))
-            w.put(names["depth"], t_ns, _depth_message(w, t_ns, names["depth_frame"], frame.depth, depth, scale))
-            if layout == "realsense":          # the SDK's per-frame metadata (its player expects one)
-                for stream in (names["rgb"], names["depth"]):
-                    w.put(stream.replace("/data", "/metadata"), t_ns, w.T["diagnostic_msgs/msg/KeyValue"](
-                        key="frame_timestamp", value=f"{t_ns / 1e6:.3f}"))
-            if gt and frame.c2w_gt is not None:
-                w.put(names["gt"], t_ns, _pose_stamped(w, t_ns, frame.c2w_gt))
+            msgs = _frame_messages(w, dataset.intrinsics, names, frame, t_ns, layout, color, depth, scale, distortion,
+                                   gt)
+            delays = rng.uniform(0.0, log_delay_s, len(msgs)) if log_delay_s > 0 else np.zeros(len(msgs))
+            for delay, (topic, msg) in sorted(zip((int(d * 1e9) for d in delays), msgs), key=lambda m: m[0]):
+                w.put(topic, t_ns + delay, msg)
     finally:
         w.close()
     return out
+
+
+def _frame_messages(w, K, names, frame, t_ns, layout, color, depth, scale, distortion, gt) -> list:
+    """(topic, message) of one frame, every header stamped ``t_ns``."""
+    msgs = [(names[f"{key}_info"], _camera_info(w, t_ns, frame_id, K.K, K.width, K.height, distortion))
+            for key, frame_id in (("rgb", names["rgb_frame"]), ("depth", names["depth_frame"]))]
+    msgs.append((names["rgb"], _color_message(w, t_ns, names["rgb_frame"], frame.rgb, color)))
+    msgs.append((names["depth"], _depth_message(w, t_ns, names["depth_frame"], frame.depth, depth, scale)))
+    if layout == "realsense":          # the SDK's per-frame metadata (its player expects one)
+        for stream in (names["rgb"], names["depth"]):
+            msgs.append((stream.replace("/data", "/metadata"), w.T["diagnostic_msgs/msg/KeyValue"](
+                key="frame_timestamp", value=f"{t_ns / 1e6:.3f}")))
+    if gt and frame.c2w_gt is not None:
+        msgs.append((names["gt"], _pose_stamped(w, t_ns, frame.c2w_gt)))
+    return msgs
