@@ -65,6 +65,15 @@ _METADATA_KEYS = ("version", "storage_identifier", "relative_file_paths", "topic
                   "duration", "starting_time", "message_count")
 
 
+def _blob_heads(db, rowids) -> list[bytes]:
+    """The first 16 bytes of the data of the given ``messages`` rows (SQLite incremental blob I/O)."""
+    heads = []
+    for rowid in rowids:
+        with db.blobopen("messages", "data", rowid, readonly=True) as blob:
+            heads.append(blob.read(16))
+    return heads
+
+
 def storage_files(folder: Path) -> list[Path]:
     """The ROS 2 storage files (``.db3``, ``.mcap``) of a bag folder, in name order (split bags: _0, _1 ...)."""
     files = [p for p in folder.iterdir() if p.suffix in (".db3", ".mcap") and p.is_file()]
@@ -227,11 +236,13 @@ class BagSource:
                 self._times[t] = self._scan.times(self._conns[t])
             return
         times = self._sqlite_times(todo)
-        if times is None:
-            found = {t: [] for t in todo}
-            for topic, stamp, _ in self.messages(todo):
+        if times is None:            # one pass over the raw messages: log times, and header stamps with them
+            found, heads = {t: [] for t in todo}, {t: [] for t in todo}
+            for topic, stamp, raw in self.messages(todo):
                 found[topic].append(stamp)
+                heads[topic].append(bytes(raw[:16]))
             times = {t: np.array(s, dtype=np.int64) for t, s in found.items()}
+            self._set_stamps(heads)
         self._times.update(times)
         for t, ts in times.items():
             if len(ts) != self.topics[t].count:      # metadata.yaml's count, not the storage's
@@ -245,24 +256,31 @@ class BagSource:
         serialised message (a std_msgs/Header leads it), nothing deserialised; cached."""
         todo = [t for t in topics if t not in self._stamps]
         if todo:
-            found = self._sqlite_column(todo, "substr(messages.data, 1, 16)")
+            found = self._sqlite_column(todo, "head")
+            if found is None and self._scan is not None:
+                found = self._scan.heads([c for t in todo for c in self._conns[t]])
             if found is None:
                 found = {t: [] for t in todo}
                 for topic, _, raw in self.messages(todo):
                     found[topic].append(raw[:16])
-            ros1 = self.format == "ros1"
-            for t, heads in found.items():
-                self._stamps[t] = np.array([header_stamp_ns(h, ros1) for h in heads], dtype=np.int64)
+            self._set_stamps(found)
         return {t: self._stamps[t] for t in topics}
+
+    def _set_stamps(self, heads: dict) -> None:
+        ros1 = self.format == "ros1"
+        for t, hs in heads.items():
+            self._stamps[t] = np.array([header_stamp_ns(h, ros1) for h in hs], dtype=np.int64)
 
     def _sqlite_times(self, topics):
         """{topic: sorted times} from the ``messages`` table (see ``_sqlite_column``), or None."""
-        found = self._sqlite_column(topics, "messages.timestamp")
+        found = self._sqlite_column(topics, "timestamp")
         return None if found is None else {t: np.sort(np.array(v, dtype=np.int64)) for t, v in found.items()}
 
-    def _sqlite_column(self, topics, column: str):
-        """{topic: [column of each message in time order]} read from the ``messages`` table of every
-        uncompressed sqlite3 file of a ROS 2 bag that rosbags reads, or None for another storage."""
+    def _sqlite_column(self, topics, what: str):
+        """{topic: [the timestamp, or the first 16 data bytes ("head"), of each message in time order]}
+        read from the ``messages`` table of every uncompressed sqlite3 file of a ROS 2 bag that rosbags
+        reads (heads through SQLite's incremental blob reads: the rest of the data is not read), or None
+        for another storage."""
         import sqlite3
         if self._reader is None or len(self._reader.readers) != 1:
             return None
@@ -271,16 +289,20 @@ class BagSource:
         paths = [getattr(p, "path", None) for p in parts]
         if not paths or any(p is None or Path(p).suffix != ".db3" or not Path(p).is_file() for p in paths):
             return None
-        if getattr(getattr(storage, "metadata", None), "compression_mode", None) == "file":
+        if getattr(getattr(storage, "metadata", None), "compression_mode", None) in ("file", "message"):
             return None
+        column = {"timestamp": "messages.timestamp", "head": "messages.id"}[what]
         found = {t: [] for t in topics}
         try:
             for p in paths:
                 with contextlib.closing(sqlite3.connect(f"file:{p}?mode=ro", uri=True)) as db:
+                    if what == "head" and not hasattr(db, "blobopen"):       # Python 3.10
+                        column = "substr(messages.data, 1, 16)"
                     for t in topics:
-                        found[t] += [r[0] for r in db.execute(
+                        values = [r[0] for r in db.execute(
                             f"SELECT {column} FROM messages JOIN topics ON topics.id = messages.topic_id "
                             "WHERE topics.name = ? ORDER BY messages.timestamp, messages.id", (t,))]
+                        found[t] += _blob_heads(db, values) if column == "messages.id" else values
         except sqlite3.Error:
             return None
         return found

@@ -73,6 +73,15 @@ def _time(fields) -> int:
     return sec * 1_000_000_000 + nsec
 
 
+def _uncompressed_marker():
+    """rosbags' decompressor of uncompressed ROS 1 chunks (to read them in place), or None."""
+    try:
+        from rosbags.rosbag1.reader import decompressors
+    except ImportError:
+        return None
+    return decompressors.get("none")
+
+
 def _decompress(kind: bytes, data: bytes, size: int) -> bytes:
     if kind == b"none":
         return data
@@ -123,7 +132,9 @@ class Ros1Scan(ScannedMessages):
         self._size = self.path.stat().st_size
         self._cache = (-1, b"")
         self._ids = {c.id: self._connection(c.topic, c.msgtype, c.msgdef.data) for c in reader.connections}
-        self._chunks = {pos: (ch.decompressor, ch.datasize, None, ch.datapos) for pos, ch in reader.chunks.items()}
+        none = _uncompressed_marker()
+        self._chunks = {pos: (b"none", ch.datasize, ch.datasize, ch.datapos) if ch.decompressor is none else
+                        (ch.decompressor, ch.datasize, None, ch.datapos) for pos, ch in reader.chunks.items()}
         self._finish([(e.time, 0, e.chunk_pos, e.offset, self._ids[cid])
                       for cid, entries in reader.indexes.items() for e in entries])
         return self
@@ -198,6 +209,24 @@ class Ros1Scan(ScannedMessages):
             data = _decompress(kind, self._f.read(dlen), size)
         self._cache = (chunk_pos, data)
         return data
+
+    def _head(self, file: int, chunk_pos: int, offset: int):
+        """The first bytes of a message: of an uncompressed chunk read from the file (a few hundred bytes,
+        not the chunk), else from its chunk."""
+        kind, dlen, _, datapos = self._chunks[chunk_pos]
+        if kind != b"none" or self._cache[0] == chunk_pos:
+            return self._raw(file, chunk_pos, offset)[:16]
+        while True:
+            self._f.seek(datapos + offset)
+            buf = self._f.read(4096)
+            (hlen,) = struct.unpack_from("<I", buf, 0)
+            if hlen + 24 > len(buf) or offset + 8 + hlen > dlen:
+                return self._raw(file, chunk_pos, offset)[:16]
+            fields = _fields(buf[4:4 + hlen])
+            (mlen,) = struct.unpack_from("<I", buf, 4 + hlen)
+            if fields.get("op") != bytes([OP_CONNECTION]):      # rosbags' index may point at a connection
+                return buf[8 + hlen:8 + hlen + min(16, mlen)]
+            offset += 8 + hlen + mlen
 
     def _raw(self, file: int, chunk_pos: int, offset: int):
         data = self._chunk(chunk_pos)

@@ -106,6 +106,17 @@ class ScannedMessages:
         for t, f, a, b, cid in self._select(conns, start, stop).tolist():
             yield self._conns[cid].topic, t, self._raw(f, a, b)
 
+    def heads(self, conns) -> dict:
+        """{topic: [the first 16 bytes of each message in time order]} of the given connections."""
+        found = {c.topic: [] for c in conns}
+        for t, f, a, b, cid in self._select(conns).tolist():
+            found[self._conns[cid].topic].append(bytes(self._head(f, a, b)))
+        return found
+
+    def _head(self, file: int, a: int, b: int):
+        """At least the first 16 bytes of a message (subclasses read less than the whole message)."""
+        return self._raw(file, a, b)[:16]
+
     def deserialize(self, raw, msgtype: str):
         if self._typestore is None:
             self._typestore = bag_types(self._conns.values(), self.ros2)
@@ -135,6 +146,9 @@ class ScanSet(ScannedMessages):
 
     def _raw(self, file: int, a: int, b: int):
         return self._scans[file]._raw(0, a, b)
+
+    def _head(self, file: int, a: int, b: int):
+        return self._scans[file]._head(0, a, b)
 
     def close(self) -> None:
         for scan in self._scans:
