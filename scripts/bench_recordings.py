@@ -7,7 +7,8 @@ per storage kind — ROS 1 bag, ROS 2 sqlite3, ROS 2 MCAP (raw rgb8 + 16UC1) and
 compressedDepth — then, each in a fresh process: opening time, frames/s (wall and per CPU second: the
 machine is shared) of ``for frame in ds`` and of ``ds.iter_prefetch()`` (what ``lsw run`` iterates:
 messages read in file order, deserialised and decoded to float32 frames in 2 threads), the process's
-peak RSS and the load average; each the best (and median) of ``--repeats`` passes. Needs lsw[ros].
+peak RSS and the load average; each the best (and median) of ``--repeats`` passes. ``--cut 0.5`` reads
+each recording cut to half its size instead (the damaged-bag readers). Needs lsw[ros].
 """
 from __future__ import annotations
 
@@ -44,12 +45,19 @@ class Repeated:
 
 
 def measure(path: str, repeats: int) -> dict:
-    """Open and stream one recording in this process (called in a child process)."""
+    """Open and stream one recording in this process (called in a child process). ``open_s``: the first
+    opening, as ``lsw run`` does (imports included; input.stamp auto: header stamps read); then opened
+    again, imports done: ``reopen_header_stamps_s`` (auto) and ``reopen_log_times_s`` (input.stamp log:
+    no header stamps read)."""
     from lsw.io.datasets import open_dataset
     t0 = time.perf_counter()
     ds = open_dataset(path)
-    t_open = time.perf_counter() - t0
-    out = {"open_s": round(t_open, 4), "repeats": repeats}
+    out = {"open_s": round(time.perf_counter() - t0, 4)}
+    for key, stamp in (("reopen_header_stamps_s", "auto"), ("reopen_log_times_s", "log")):
+        t0 = time.perf_counter()
+        open_dataset(path, input={"stamp": stamp}).source.close()
+        out[key] = round(time.perf_counter() - t0, 4)
+    out.update(stamp=ds.pairing["stamp"], frames=len(ds), damage=ds.damage, repeats=repeats)
     for name, frames in (("iter", lambda: iter(ds)), ("prefetch", lambda: ds.iter_prefetch())):
         walls, cpus = [], []
         for _ in range(repeats):          # best of: the machine is shared
@@ -65,12 +73,23 @@ def measure(path: str, repeats: int) -> dict:
     return out
 
 
+def cut_short(path: Path, fraction: float) -> None:
+    """Truncate a recording (a ``.bag`` file, or the storage file of a ROS 2 bag folder) to ``fraction``
+    of its size, as a recorder killed mid-write or a copy cut short leaves it."""
+    f = path if path.is_file() else next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+    with f.open("r+b") as fh:
+        fh.truncate(int(f.stat().st_size * fraction))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "bench_results" / "recordings_cpu.json"))
     ap.add_argument("--lengths", type=int, nargs=2, default=[150, 600], metavar=("SHORT", "LONG"))
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
     ap.add_argument("--repeats", type=int, default=3, help="passes over each recording (best and median reported)")
+    ap.add_argument("--cut", type=float, default=None, metavar="FRACTION",
+                    help="cut each recording's file (ROS 2: its storage file) to this fraction of its size before "
+                         "reading it: the damaged-bag path (ROS 1 scan, MCAP record scan, sqlite3 row scan)")
     ap.add_argument("--measure", default=None, help=argparse.SUPPRESS)   # child process: one recording
     args = ap.parse_args(argv)
     if args.measure:
@@ -92,10 +111,12 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 write_bag(Repeated(ds, frames, n), path, depth_scale=ds.depth_scale, gt=False, **KINDS[kind])
                 size = sum(p.stat().st_size for p in ([path] if path.is_file() else path.iterdir()))
+                if args.cut is not None:
+                    cut_short(path, args.cut)
                 proc = subprocess.run([sys.executable, __file__, "--measure", str(path), "--repeats", str(args.repeats)],
                                       capture_output=True,
                                       text=True, check=True, cwd=REPO)
-                row = dict(kind=kind, length=n, file_mb=round(size / 2**20, 1),
+                row = dict(kind=kind, length=n, file_mb=round(size / 2**20, 1), cut=args.cut,
                            write_s=round(time.perf_counter() - t0, 1), **json.loads(proc.stdout.splitlines()[-1]))
                 print(json.dumps(row), flush=True)
                 results["runs"].append(row)

@@ -32,3 +32,12 @@ def tiny_lsw_run(root):
     out = _prepare_out(root / "run", overwrite=False)
     slam, _ = run_slam(ds, cfg, device="cpu", progress=False, out=out)
     return scene, out, slam, [ds[i].c2w_gt for i in range(len(ds))]
+
+
+def fast_recording_run(depth_scale: float) -> list:
+    """``lsw run`` arguments for a quick CPU run (6 frames, few iterations) on a recording of the tiny
+    synthetic scene written with ``depth_scale`` and ground truth on /ground_truth/pose."""
+    return ["--config", "demo", "--no-progress", "--max-frames", "6", "--set", "tracking.iterations=10",
+            "--set", "mapping.iterations=8", "--set", "mapping.new_submap_iterations=15",
+            "--set", "mapping.keyframe_every=4", "--set", "run.plot=false",
+            "--set", f"input.depth_scale={depth_scale}", "--set", "input.gt_topic=/ground_truth/pose"]

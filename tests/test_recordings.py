@@ -13,6 +13,7 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
 
+from helpers import fast_recording_run  # noqa: E402
 from lsw.cli import main  # noqa: E402
 from lsw.io.datasets import BadFrameError, open_dataset  # noqa: E402
 from lsw.io.recordings.writer import write_bag  # noqa: E402
@@ -20,10 +21,7 @@ from lsw.io.recordings.writer import write_bag  # noqa: E402
 SCALE = 5000.0          # the synthetic scene's depth units per metre, written as is (lossless)
 INPUT = {"depth_scale": SCALE, "gt_topic": "/ground_truth/pose"}
 T0 = 1.0                # message time = frame timestamp + T0 seconds
-FAST = ["--config", "demo", "--no-progress", "--max-frames", "6", "--set", "tracking.iterations=10",
-        "--set", "mapping.iterations=8", "--set", "mapping.new_submap_iterations=15",
-        "--set", "mapping.keyframe_every=4", "--set", "run.plot=false",
-        "--set", f"input.depth_scale={SCALE}", "--set", "input.gt_topic=/ground_truth/pose"]
+FAST = fast_recording_run(SCALE)
 
 LOSSLESS = {
     "ros1-raw": dict(name="raw.bag"),

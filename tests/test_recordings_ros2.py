@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
 
+from helpers import fast_recording_run  # noqa: E402
 from lsw.cli import main  # noqa: E402
 from lsw.io.datasets import open_dataset  # noqa: E402
 from lsw.io.recordings.writer import write_bag  # noqa: E402
@@ -26,9 +27,14 @@ CUTS = (0.35, 0.6, 0.85, 0.995)
 
 
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory):
+def scene(tmp_path_factory):
     from lsw.io.synthetic import generate_sequence
-    return open_dataset(generate_sequence(tmp_path_factory.mktemp("rec2") / "tiny", size="tiny", seed=0))
+    return generate_sequence(tmp_path_factory.mktemp("rec2") / "tiny", size="tiny", seed=0)
+
+
+@pytest.fixture(scope="module")
+def folder(scene):
+    return open_dataset(scene)
 
 
 @pytest.fixture(scope="module")
@@ -85,6 +91,21 @@ def test_inspect_shows_the_damage(whole, tmp_path, capsys):
     assert main(["inspect", str(cut), "--set", "input.depth_scale=5000"]) == 0
     out = capsys.readouterr().out
     assert "damaged: the file is damaged or cut short (chunk at byte" in out and "colour-depth pairs" in out
+
+
+def test_lsw_run_on_a_cut_jittered_bag_gives_the_folder_trajectory(scene, folder, tmp_path):
+    """A sqlite3 bag with jittered log times, cut at 80 %: ``lsw run`` uses the frames before the cut,
+    paired on header stamps — the folder run's poses bit for bit, at the capture times."""
+    from lsw.io.trajectory import read_tum_trajectory
+    bag = write_bag(folder, tmp_path / "jit", storage="sqlite3", depth_scale=SCALE, t0=T0, log_delay_s=0.025, seed=1)
+    cut = _cut_copy(bag, tmp_path, 0.8)
+    assert len(open_dataset(cut, input=INPUT)) >= 6
+    runs = {}
+    for name, src in (("folder", scene), ("bag", cut)):
+        assert main(["run", str(src), "--out", str(tmp_path / name), *fast_recording_run(SCALE)]) == 0
+        runs[name] = read_tum_trajectory(tmp_path / name / "trajectory.txt")
+    assert np.array_equal(runs["bag"][1], runs["folder"][1])
+    np.testing.assert_allclose(runs["bag"][0], runs["folder"][0] + T0, atol=1e-6)
 
 
 @pytest.mark.parametrize("key", ["sqlite3", "mcap"])

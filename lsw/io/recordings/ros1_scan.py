@@ -145,7 +145,10 @@ class Ros1Scan(ScannedMessages):
             op = fields["op"][0]
             if missing and op == OP_CHUNK and fields.get("compression", b"none") == b"none":
                 self._chunks[start] = (b"none", dlen - missing, dlen - missing, start)   # the part that is there
-                self._index_chunk(start, rows)
+                try:
+                    self._index_chunk(start, rows)     # its whole records; the cut one ends the walk below
+                except _Cut:
+                    pass
             if missing:
                 raise _Cut(f"record at byte {pos} is cut short ({dlen} data bytes declared, {dlen - missing} left)")
             if op == OP_CONNECTION:
