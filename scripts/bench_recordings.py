@@ -4,7 +4,7 @@
 
 Writes 640x480 recordings (the synthetic ``bench`` scene's first frames, repeated at 30 Hz) of two lengths
 per storage kind — ROS 1 bag, ROS 2 sqlite3, ROS 2 MCAP (raw rgb8 + 16UC1) and ROS 1 with PNG colour +
-compressedDepth — then, each in a fresh process: opening time, frames/s (wall and per CPU second: the
+compressedDepth; on request (``--kinds``) ROS 1 with lz4 chunks and MCAP with zstd chunks — then, each in a fresh process: opening time, frames/s (wall and per CPU second: the
 machine is shared) of ``for frame in ds`` and of ``ds.iter_prefetch()`` (what ``lsw run`` iterates:
 messages read in file order, deserialised and decoded to float32 frames in 2 threads), the process's
 peak RSS and the load average; each the best (and median) of ``--repeats`` passes. ``--cut 0.5`` reads
@@ -29,7 +29,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 KINDS = {"ros1_raw": dict(storage="ros1"), "sqlite3_raw": dict(storage="sqlite3"),
          "mcap_raw": dict(storage="mcap"), "ros1_png_compresseddepth": dict(storage="ros1", color="png",
-                                                                            depth="compressedDepth")}
+                                                                            depth="compressedDepth"),
+         "ros1_lz4_raw": dict(storage="ros1", compression="lz4"), "mcap_zstd_raw": dict(storage="mcap", compression="zstd")}
+DEFAULT_KINDS = ["ros1_raw", "sqlite3_raw", "mcap_raw", "ros1_png_compresseddepth"]   # --kinds names the others
 
 
 class Repeated:
@@ -85,7 +87,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "bench_results" / "recordings_cpu.json"))
     ap.add_argument("--lengths", type=int, nargs=2, default=[150, 600], metavar=("SHORT", "LONG"))
-    ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    ap.add_argument("--kinds", nargs="+", default=DEFAULT_KINDS, choices=list(KINDS))
     ap.add_argument("--repeats", type=int, default=3, help="passes over each recording (best and median reported)")
     ap.add_argument("--cut", type=float, default=None, metavar="FRACTION",
                     help="cut each recording's file (ROS 2: its storage file) to this fraction of its size before "

@@ -181,7 +181,7 @@ class McapScan(ScannedMessages):
         else:
             d = _decompressor(kind)
             try:
-                data = d.decompress(stored)
+                data = d.decompress(stored, size + 1)      # no more than declared (+1 to see an excess)
             except Exception as exc:    # a damaged stream: zstd / lz4 raise their own error classes
                 if whole:
                     raise CutShort(f"chunk at byte {pos} does not decompress ({exc})") from None
@@ -192,6 +192,15 @@ class McapScan(ScannedMessages):
             raise CutShort(f"chunk at byte {pos} fails its CRC")
         self._cache = (pos, data)
         return data
+
+    def _head(self, file: int, chunk: int, offset: int):
+        """The first bytes of a message: of an uncompressed chunk read in place, else from its chunk."""
+        if chunk < 0 or self._chunks[chunk][0] != "" or self._cache[0] == chunk:
+            return self._raw(file, chunk, offset)[:16]
+        self._f.seek(self._chunks[chunk][1] + offset)
+        buf = self._f.read(9 + _MSG_HEAD.size + 16)
+        (rlen,) = struct.unpack_from("<Q", buf, 1)
+        return buf[9 + _MSG_HEAD.size:9 + min(rlen, _MSG_HEAD.size + 16)]
 
     def _raw(self, file: int, chunk: int, offset: int):
         if chunk < 0:

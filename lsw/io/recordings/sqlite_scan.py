@@ -132,6 +132,14 @@ class Sqlite3Scan(ScannedMessages):
         row = self._db.execute("SELECT data FROM messages WHERE id = ?", (rowid,)).fetchone()
         return row[0]
 
+    def _head(self, file: int, rowid: int, _):
+        """The first 16 bytes of a message (SQLite incremental blob I/O: the rest is not read)."""
+        blob = self._db.blob_open("main", "messages", "data", rowid, False)
+        try:
+            return blob.read(16)
+        finally:
+            blob.close()
+
     def close(self) -> None:
         if self._db is not None:
             self._db.close()
