@@ -86,6 +86,26 @@ def test_cut_ros2_bag_gives_the_frames_before_the_cut(key, fraction, whole, tmp_
     assert _same(expect[len(ds) - 1], ds[len(ds) - 1])          # random access to the last one too
 
 
+@pytest.mark.parametrize("key", ["sqlite3", "mcap", "mcap-zstd"])
+def test_a_cut_anywhere_is_the_frames_before_it_or_one_line(key, whole, tmp_path):
+    """40 cuts over the whole file: never a crash, never a frame unlike the uncut bag's, never more
+    frames from a shorter file; too little left is one ValueError line."""
+    bag, expect = whole[key]
+    data = _storage_file(bag).read_bytes()
+    cut = _cut_copy(bag, tmp_path, 1.0)
+    counts = []
+    for k in range(1, 41):
+        _storage_file(cut).write_bytes(data[:len(data) * k // 41])
+        try:
+            frames = list(open_dataset(cut, input=INPUT))
+        except ValueError as exc:
+            assert "\n" not in str(exc) and not counts, (k, exc)     # only before the first frames
+            continue
+        assert all(_same(a, b) for a, b in zip(expect, frames)), k
+        counts.append(len(frames))
+    assert counts == sorted(counts) and counts[-1] >= len(expect) - 1
+
+
 def test_inspect_shows_the_damage(whole, tmp_path, capsys):
     cut = _cut_copy(whole["mcap"][0], tmp_path, 0.6)
     assert main(["inspect", str(cut), "--set", "input.depth_scale=5000"]) == 0

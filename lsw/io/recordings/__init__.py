@@ -2,7 +2,9 @@
 SDK files, read with the optional ``rosbags`` package (``pip install "lsw[ros]"``); see
 docs/recordings.md.
 
-``is_recording(path)`` says whether a path is one (by name and layout, without rosbags);
+``is_recording(path)`` says whether a path is one (by name and layout, without rosbags); damaged
+recordings (cut short, without their index or metadata.yaml) give the messages before the damage
+(:mod:`lsw.io.recordings.bag`);
 ``open_recording(path, stride=1, max_frames=None, input=None)`` opens it
 (:class:`lsw.io.recordings.dataset.RecordingDataset`; ``input``: an ``lsw.config.InputConfig``, a
 dict of its recording keys, or None for the defaults).

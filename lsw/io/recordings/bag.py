@@ -2,14 +2,26 @@
 (sqlite3 or MCAP storage) or a bare ``.mcap`` / ``.db3`` file — read with the pure-Python ``rosbags``
 package (the optional extra ``lsw[ros]``, imported lazily).
 
-:class:`BagSource` gives per topic the sorted log times [ns] (the time each message was recorded), the
-k-th message's raw bytes on demand (random access through the bag's own index: the chunk holding it is
-read, nothing else), a stream of chosen messages in file order (each chunk read once: memory
-independent of the bag's length) and deserialisation with the types the bag itself declares.
+:class:`BagSource` gives per topic the sorted log times [ns] (the time each message was recorded), their
+header stamps (from the first bytes of each serialised message, nothing deserialised), the k-th
+message's raw bytes on demand (random access through the bag's own index: the chunk holding it is read,
+nothing else), a stream of chosen messages in file order (each chunk read once: memory independent of
+the bag's length) and deserialisation with the types the bag itself declares.
 
-A ROS 1 bag without its index — the recorder was killed (``.bag.active``) or the file was cut short —
-is scanned once instead (:mod:`lsw.io.recordings.ros1_scan`): the messages before the damage are used,
-and ``damage`` says where and what. Other unreadable files raise one ValueError naming the file.
+Damaged bags give the messages before the damage, one warning naming the file and where it stopped,
+and ``damage`` (what ``lsw inspect`` prints):
+
+- a ROS 1 bag without its index (the recorder was killed: ``.bag.active``; the file was cut short) is
+  scanned once (:mod:`lsw.io.recordings.ros1_scan`);
+- an MCAP file rosbags cannot open (no summary or footer, a chunk cut mid-way) is scanned record by
+  record (:mod:`lsw.io.recordings.mcap_scan`);
+- a sqlite3 file shorter than its header says or ending inside a page (SQLite refuses it, or reads the
+  missing bytes as zeros), or that SQLite finds malformed, is read row by row through a VFS that fails
+  every read past the file's end (:mod:`lsw.io.recordings.sqlite_scan`);
+- a ROS 2 folder whose ``metadata.yaml`` is missing, cut short or inconsistent is read from its storage
+  files without it; a topic count in metadata.yaml unlike the storage's is corrected with a warning.
+
+Other unreadable files raise one ValueError naming the file.
 """
 from __future__ import annotations
 
@@ -27,6 +39,7 @@ from lsw.io.recordings.messages import header_stamp_ns
 log = logging.getLogger("lsw.io")
 
 INSTALL_HINT = 'pip install "lsw[ros]"'
+_WARNED: set = set()          # warnings given about damaged files (BagSource._warn)
 
 
 class MissingRosbagsError(ImportError, ValueError):
@@ -109,6 +122,16 @@ def metadata_problem(folder: Path) -> str | None:
     return None
 
 
+def _compression_mode(folder: Path) -> str:
+    """The ``compression_mode`` metadata.yaml names ("" when it names none or cannot be read)."""
+    from lsw.config_support import read_yaml_file
+    try:
+        info = read_yaml_file(folder / "metadata.yaml")["rosbag2_bagfile_information"]
+        return str(info.get("compression_mode") or "").lower()
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return ""
+
+
 def sqlite_cut_short(path: Path) -> bool:
     """Whether an SQLite file is shorter than its header declares or ends inside a page (SQLite itself
     may open such a file and read the missing part of its last page as zeros)."""
@@ -165,6 +188,18 @@ class BagSource:
         self.topics = {t: TopicInfo(t, cs[0].msgtype, int(sum(c.msgcount for c in cs)))
                        for t, cs in sorted(self._conns.items())}
 
+    def _warn(self, fmt: str, *args) -> None:
+        """log.warning, once per process for the same message about the same unchanged file (``lsw
+        inspect`` opens a bag twice)."""
+        try:
+            st = self.path.stat()
+            key = (fmt % args, st.st_size, st.st_mtime_ns)
+        except OSError:
+            key = (fmt % args,)
+        if key not in _WARNED:
+            _WARNED.add(key)
+            log.warning(fmt, *args)
+
     def _open_ros1(self, hl) -> None:
         from lsw.io.recordings.ros1_scan import Ros1Scan
         try:
@@ -182,7 +217,7 @@ class BagSource:
             self._reader = None
             self._scan = Ros1Scan(self.path)
             self.damage = self._scan.damage or f"the bag has no index ({text})"
-            log.warning("%s: %s; scanned the file: %d messages before the damage are used", self.path,
+            self._warn("%s: %s; scanned the file: %d messages before the damage are used", self.path,
                         self.damage, self._scan.message_count)
 
     def _open_ros2(self, hl) -> None:
@@ -196,7 +231,7 @@ class BagSource:
                 if not paths:
                     raise ValueError(f"{self.path}: {problem}, and the folder holds no .db3 / .mcap storage file")
                 self.damage = f"{problem}; read {', '.join(p.name for p in paths)} without it"
-                log.warning("%s: %s", self.path, self.damage)
+                self._warn("%s: %s", self.path, self.damage)
         files = storage_files(self.path) if self.path.is_dir() and paths == [self.path] else paths
         short = next((f.name for f in files if f.suffix == ".db3" and sqlite_cut_short(f)), None)
         text = f"{short} is shorter than its header says" if short else None
@@ -212,10 +247,13 @@ class BagSource:
                 if not any(w in text.lower() for w in _ROS2_DAMAGE):
                     raise ValueError(f"{self.path}: cannot read the bag ({text})") from None
         self._reader = None
+        if self.path.is_dir() and _compression_mode(self.path) not in ("", "none"):
+            raise ValueError(f"{self.path}: cannot read the bag ({text}); its messages are compressed one by one "
+                             f"(compression_mode {_compression_mode(self.path)}), which lsw cannot salvage")
         self._scan = scan_storage(self.path, files)
         where = self._scan.damage or f"rosbags cannot open it ({text})"
         self.damage = f"{self.damage}; {where}" if self.damage else where
-        log.warning("%s: %s; scanned the storage: %d messages before the damage are used", self.path,
+        self._warn("%s: %s; scanned the storage: %d messages before the damage are used", self.path,
                     where, self._scan.message_count)
 
     # ---- index -------------------------------------------------------------------------------
@@ -246,7 +284,7 @@ class BagSource:
         self._times.update(times)
         for t, ts in times.items():
             if len(ts) != self.topics[t].count:      # metadata.yaml's count, not the storage's
-                log.warning("%s: metadata.yaml counts %d messages of %s, the storage holds %d: the storage's are "
+                self._warn("%s: metadata.yaml counts %d messages of %s, the storage holds %d: the storage's are "
                             "used", self.path, self.topics[t].count, t, len(ts))
                 self.topics[t].count = len(ts)
 
