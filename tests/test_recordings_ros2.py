@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,6 +105,53 @@ def test_a_cut_anywhere_is_the_frames_before_it_or_one_line(key, whole, tmp_path
         assert all(_same(a, b) for a, b in zip(expect, frames)), k
         counts.append(len(frames))
     assert counts == sorted(counts) and counts[-1] >= len(expect) - 1
+
+
+def _mcap_with_lz4_chunks(src: Path, dst: Path) -> None:
+    """``src`` (an MCAP file with uncompressed chunks) rewritten with lz4-compressed chunks and CRCs, up
+    to its data end record (no summary, no footer: rosbags writes no lz4, and the offsets would change)."""
+    import struct
+    import zlib
+
+    import lz4.frame
+    data, out, pos = src.read_bytes(), bytearray(src.read_bytes()[:8]), 8
+    while True:
+        op, n = struct.unpack_from("<BQ", data, pos)
+        body = data[pos + 9:pos + 9 + n]
+        if op == 0x06:
+            start, end, size, _ = struct.unpack_from("<QQQI", body, 0)
+            (clen,) = struct.unpack_from("<I", body, 28)
+            records = body[32 + clen + 8:]
+            packed = lz4.frame.compress(records)
+            body = (struct.pack("<QQQI", start, end, size, zlib.crc32(records)) + struct.pack("<I", 3) + b"lz4"
+                    + struct.pack("<Q", len(packed)) + packed)
+        out += struct.pack("<BQ", op, len(body)) + body
+        if op == 0x0F:
+            break
+        pos += 9 + n
+    dst.write_bytes(bytes(out))
+
+
+def test_mcap_with_lz4_chunks_and_no_summary(whole, tmp_path, caplog):
+    bag, expect = whole["mcap"]
+    whole_lz4 = tmp_path / "lz4.mcap"
+    _mcap_with_lz4_chunks(_storage_file(bag), whole_lz4)
+    with caplog.at_level(logging.WARNING, logger="lsw.io"):
+        ds = open_dataset(whole_lz4, input=INPUT)
+    assert "summary and footer after the data are cut short" in caplog.text
+    assert len(ds) == len(expect) and all(_same(a, b) for a, b in zip(expect, ds))
+    data = whole_lz4.read_bytes()
+    for fraction in (0.4, 0.7):
+        cut = tmp_path / f"cut{fraction}.mcap"
+        cut.write_bytes(data[:int(len(data) * fraction)])
+        frames = list(open_dataset(cut, input=INPUT))
+        assert 1 <= len(frames) < len(expect) and all(_same(a, b) for a, b in zip(expect, frames))
+    flipped = bytearray(data)                      # one byte changed mid-file: its chunk fails lz4 or its CRC
+    flipped[len(data) // 2] ^= 0x55
+    (tmp_path / "flip.mcap").write_bytes(bytes(flipped))
+    ds = open_dataset(tmp_path / "flip.mcap", input=INPUT)
+    assert "chunk at byte" in ds.damage and 1 <= len(ds) < len(expect)
+    assert all(_same(a, b) for a, b in zip(expect, ds))
 
 
 def test_inspect_shows_the_damage(whole, tmp_path, capsys):
