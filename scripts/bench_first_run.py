@@ -55,9 +55,14 @@ sys.exit(code)
 """
 
 
+
+def _pythonpath() -> str:
+    """The repository first, then what PYTHONPATH already held (e.g. a Warp unpacked beside the tree)."""
+    return os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+
 def timed_lsw(argv, cache_dir: Path, record: Path) -> dict:
     """Run ``lsw argv`` in a fresh process on the Warp cache ``cache_dir``: wall seconds, module loads."""
-    env = dict(os.environ, WARP_CACHE_PATH=str(cache_dir), PYTHONPATH=str(REPO))
+    env = dict(os.environ, WARP_CACHE_PATH=str(cache_dir), PYTHONPATH=_pythonpath())
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", _WRAPPER, str(record)] + list(argv), cwd=str(REPO), env=env,
                           capture_output=True, text=True)
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
         scene = tmp / "scene"
         if args.command == "run":
             subprocess.run([sys.executable, "-m", "lsw", "synth", str(scene), "--size", "tiny"], cwd=str(REPO),
-                           env=dict(os.environ, PYTHONPATH=str(REPO)), check=True, capture_output=True)
+                           env=dict(os.environ, PYTHONPATH=_pythonpath()), check=True, capture_output=True)
         cache = tmp / "warp_cache"
         cache.mkdir()
         doc = {"device": args.device, "command": args.command, "warmup_first": args.warmup_first,

@@ -7,7 +7,12 @@ tracking:
   cull: true
   recovery: true
   fail_loss_ratio: 3.0     # a frame whose final loss is > 3x the median of the last 10 failed
+  depth_only_retry: true   # ... and still failed after the odometry retry: aligned once more on depth alone
+                           # (measured, H200, tum: sensor-like benchmark 500 frames ATE 1.07 -> 0.68 cm, its three
+                           # auto-exposure steps no longer start submaps; 500 real 7-Scenes frames unchanged)
 mapping:
+  overlap: true            # keyframe updates overlap the next frames' tracking (measured, H200: bench scene
+                           # 23.0 -> 23.2 FPS, 500 real frames 17.1 -> 18.8 FPS, ATE unchanged)
   # lean mapping: a keyframe when the camera moved 10 cm / 10 deg since the last one (at most 10 frames
   # apart), 40 iterations with an early stop on a loss plateau (measured on the small synthetic loop,
   # 60 frames, CPU: ATE 0.73 cm as with the paper's every-5-frames / 100 iterations, 2.6x less time)
