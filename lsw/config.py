@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import yaml
 
 from lsw.config_support import (FRACTION, NON_NEGATIVE, POSITIVE, PRESET_DIR, Check, at_least,  # noqa: F401
-                                between, checked, describe_fields, load_raw_sourced, one_of, resolve_preset)
+                                between, build_dataclass, check_value, checked, describe_fields, load_raw_sourced,
+                                one_of, resolve_preset)
 
 
 # ------------------------------------------------------------------------------------ dataclasses
@@ -78,6 +79,8 @@ class TrackingConfig:
     fail_loss_ratio: float = checked(0.0, NON_NEGATIVE)    # gn: failure when the final loss > ratio × its running level (0: off)
     depth_only_retry: bool = False     # gn, recovery: a frame still failed after the odometry retry is aligned once more
                                        # on depth alone (colour off: an exposure jump, glare) before it counts as failed
+    depth_only_residual_ratio: float = checked(1.5, POSITIVE)  # ... kept only if its median depth residual is
+                                       # within this x the running level of the last frames
 
 
 @dataclass
@@ -366,7 +369,7 @@ def validate(cfg, source: str = "config", prefix: str = ""):
                 raise ValueError(f"{source}: {key} must be a {typ.__name__}, got {value!r}")
             validate(value, source, key + ".")
             continue
-        value = _check_value(value, typ, key, source)
+        value = check_value(value, typ, key, source)
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{source}: {key} must be a finite number, got {value!r}")
         check = f.metadata.get("check")
@@ -381,68 +384,8 @@ def validate(cfg, source: str = "config", prefix: str = ""):
 
 # ----------------------------------------------------------------------------------------- loading
 
-def _check_value(value, typ, key: str, source: str):
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{source}: {key} must be a number, got {value!r}")
-        return float(value)
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{source}: {key} must be an integer, got {value!r}")
-        return value
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
-        return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{source}: {key} must be a string, got {value!r}")
-        return value
-    origin = typing.get_origin(typ)
-    if origin is typing.Union:
-        args = typing.get_args(typ)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _check_value(value, a, key, source)
-            except ValueError as exc:
-                errors.append(exc)
-        raise errors[0] if errors else ValueError(f"{source}: {key} has an invalid value {value!r}")
-    if origin in (list, tuple):
-        (elem,) = typing.get_args(typ)[:1] or (object,)
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{source}: {key} must be a list, got {value!r}")
-        return [_check_value(v, elem, f"{key}[{i}]", source) for i, v in enumerate(value)]
-    if typ is object or typ is typing.Any:
-        return value
-    raise ValueError(f"{source}: {key} has an unsupported type {typ}")
-
-
-def _build(cls, data: dict, source: str, prefix: str = ""):
-    """Instantiate dataclass ``cls`` from ``data``, validating every key and type."""
-    if not isinstance(data, dict):
-        raise ValueError(f"{source}: {prefix.rstrip('.') or 'config'} must be a mapping, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for k, v in data.items():
-        key = f"{prefix}{k}"
-        if k not in names:
-            raise ValueError(f"{source}: unknown key {key!r} (known: {', '.join(sorted(names))})")
-        typ = hints[k]
-        if dataclasses.is_dataclass(typ):
-            kwargs[k] = _build(typ, v, source, key + ".")
-        else:
-            kwargs[k] = _check_value(v, typ, key, source)
-    return cls(**kwargs)
-
-
 def config_from_dict(data: dict, source: str = "<dict>") -> Config:
-    return validate(_build(Config, data, source), source)
+    return validate(build_dataclass(Config, data, source), source)
 
 
 def load_config(name_or_path="base", overrides=None) -> Config:

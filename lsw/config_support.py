@@ -72,6 +72,71 @@ def checked(default, check: Check):
     return field(default=default, metadata={"check": check})
 
 
+# ------------------------------------------------------------------------------ typed dataclass building
+
+def check_value(value, typ, key: str, source: str):
+    """``value`` checked against the annotation ``typ`` (float, int, bool, str, Optional / Union, list, Any) of
+    config key ``key``: returned as that type (an int for a float field becomes a float); ValueError
+    "<source>: <key> must be ..." otherwise."""
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{source}: {key} must be a number, got {value!r}")
+        return float(value)
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{source}: {key} must be an integer, got {value!r}")
+        return value
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
+        return value
+    if typ is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{source}: {key} must be a string, got {value!r}")
+        return value
+    origin = typing.get_origin(typ)
+    if origin is typing.Union:
+        args = typing.get_args(typ)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return check_value(value, a, key, source)
+            except ValueError as exc:
+                errors.append(exc)
+        raise errors[0] if errors else ValueError(f"{source}: {key} has an invalid value {value!r}")
+    if origin in (list, tuple):
+        (elem,) = typing.get_args(typ)[:1] or (object,)
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{source}: {key} must be a list, got {value!r}")
+        return [check_value(v, elem, f"{key}[{i}]", source) for i, v in enumerate(value)]
+    if typ is object or typ is typing.Any:
+        return value
+    raise ValueError(f"{source}: {key} has an unsupported type {typ}")
+
+
+def build_dataclass(cls, data: dict, source: str, prefix: str = ""):
+    """Instantiate dataclass ``cls`` from ``data``, validating every key and type."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: {prefix.rstrip('.') or 'config'} must be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if k not in names:
+            raise ValueError(f"{source}: unknown key {key!r} (known: {', '.join(sorted(names))})")
+        typ = hints[k]
+        if dataclasses.is_dataclass(typ):
+            kwargs[k] = build_dataclass(typ, v, source, key + ".")
+        else:
+            kwargs[k] = check_value(v, typ, key, source)
+    return cls(**kwargs)
+
+
 # ----------------------------------------------------------------------------------- preset files
 
 def resolve_preset(name_or_path, relative_to: Path | None = None) -> Path:

@@ -64,6 +64,7 @@ tracking:
   recovery: false          # on a detected tracking failure re-localise, else start a new submap (fast.yaml: on)
   fail_loss_ratio: 0.0     # gn: a failure when the final loss > this x its running level (0: off; fast.yaml: 3)
   depth_only_retry: false  # gn, recovery: a frame still failed after the odometry retry is aligned on depth alone
+  depth_only_residual_ratio: 1.5  # ... kept only if its median depth residual <= this x the running level
 mapping:
   keyframe_every: 1        # Gaussian-SLAM configs/TUM_RGBD/tum_rgbd.yaml map_every
   iterations: 100          # iter_m

@@ -257,8 +257,9 @@ class Tracker:
 
     def _retry_depth_only(self, gaussians, rgb, depth, c2w_init, res, resid):
         """``depth_only_retry``: align the failed frame again from ``c2w_init`` with the colour term off (its
-        own GaussNewtonTracker, λ_c = 0, no exposure); kept when it passes the alignment and jump checks,
-        and then the running level of the final loss (``fail_loss_ratio``) starts again: the colour loss of
+        own GaussNewtonTracker, λ_c = 0, no exposure); kept when it passes the alignment and jump checks
+        and its median depth residual is within ``depth_only_residual_ratio`` × the running level (depth alone
+        can fit a wrong pose: a 1 m jump fitted at 3.9x the level in tests/test_faults.py), and then the running level of the final loss (``fail_loss_ratio``) starts again: the colour loss of
         the next frames is the new normal, not a failure. Returns (result, depth residual, failed)."""
         if self._gn_depth is None:
             from lsw.slam.frontend.tracking_gn import GaussNewtonTracker
@@ -266,7 +267,12 @@ class Tracker:
             self._gn_depth = GaussNewtonTracker(depth_cfg, self.intr, self.device, mode=self.mode)
         res_d = self._gn_depth.track(gaussians, rgb, depth, invert_pose(c2w_init))
         resid_d, failed_d = self._gn_check(res_d, self._gn_depth, check_loss=False)
-        log.info("tracking: depth-only retry %s (depth residual %.3g m)", "failed" if failed_d else "kept", resid_d)
+        level = float(np.median(self._residuals)) if self._residuals else float("nan")
+        ratio = self.cfg.depth_only_residual_ratio
+        if not failed_d and np.isfinite(level) and not resid_d <= ratio * max(level, 1e-4):
+            failed_d = True      # depth alone fits, but worse than the recent frames: not the frame's own pose
+        log.info("tracking: depth-only retry %s (median depth residual %.3g m, running level %.3g m)",
+                 "failed" if failed_d else "kept", resid_d, level)
         if failed_d:
             return res, resid, True
         self.depth_only_frames += 1
